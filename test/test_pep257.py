@@ -1,0 +1,10 @@
+"""ROS-style lint: ament_pep257 docstring conventions."""
+from ament_pep257.main import main
+import pytest
+
+
+@pytest.mark.linter
+@pytest.mark.pep257
+def test_pep257():
+    rc = main(argv=[])
+    assert rc == 0, 'Found code style errors / warnings'
