@@ -1,9 +1,8 @@
 """Split-conformal intervals: coverage where the error distribution is known."""
 import numpy as np
 import pytest
-from scipy import stats
-
 from roll_forecaster import conformal
+from scipy import stats
 
 
 def _case(rng, n, p, heteroscedastic):
