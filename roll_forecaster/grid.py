@@ -1,0 +1,257 @@
+"""
+Put asynchronous sensor samples on the model grid t_k = k*dt (ROS-free).
+
+The live node and the offline tools (``train --bag``, ``evaluate bag``) build their windows with
+the same functions here, so the node feeds the model exactly the window that offline code
+computes from the same bag. Each grid value is the linear interpolation between the two samples
+(by header stamp) either side of t_k; a grid time whose neighbouring samples are further apart
+than ``max_gap`` is not used (a dropout is never bridged by a straight line).
+"""
+
+import math
+
+import numpy as np
+
+from roll_forecaster.cli import UserError
+from roll_forecaster.dataset import Series
+
+DEFAULT_MAX_GAP = 0.5  # s: longest dropout between two samples that is still interpolated
+BUFFER_MARGIN = 1.0  # s kept beyond the d*dt window, for the bracketing samples and late ticks
+MAX_SAMPLE_RATE = 1000.0  # Hz: sizes the ring buffers; faster inputs keep a shorter history
+
+
+def first_tick(t, dt):
+    """Return the smallest k with k*dt >= t (computed exactly as the grid times are)."""
+    k = math.ceil(t / dt)
+    while (k - 1) * dt >= t:
+        k -= 1
+    while k * dt < t:
+        k += 1
+    return k
+
+
+def last_tick(t, dt):
+    """Return the largest k with k*dt <= t."""
+    k = math.floor(t / dt)
+    while (k + 1) * dt <= t:
+        k += 1
+    while k * dt > t:
+        k -= 1
+    return k
+
+
+def tick_times(k_first, k_last, dt):
+    """Grid times k*dt for k_first..k_last inclusive."""
+    return np.arange(k_first, k_last + 1) * dt
+
+
+def bracket_gaps(stamps, times):
+    """
+    Return the spacing of the two samples around each time (0 where a sample lies on it).
+
+    ``stamps`` must be increasing and cover ``times``.
+    """
+    right = np.searchsorted(stamps, times, side='left')
+    on_sample = stamps[np.minimum(right, len(stamps) - 1)] == times
+    left = np.maximum(right - 1, 0)
+    return np.where(on_sample, 0.0, stamps[np.minimum(right, len(stamps) - 1)] - stamps[left])
+
+
+def place(stamps, values, times, out=None):
+    """Linearly interpolate one channel's samples at the grid ``times``."""
+    placed = np.interp(times, stamps, values)
+    if out is None:
+        return placed
+    out[:] = placed
+    return out
+
+
+class ChannelBuffer:
+    """
+    Ring buffer of (stamp, value) samples of one channel, in stamp order.
+
+    It holds at most ``capacity`` samples and drops those older than ``history`` seconds
+    before the newest (keeping one beyond, so the oldest window edge stays bracketed).
+    """
+
+    def __init__(self, capacity, history):
+        self.capacity = int(capacity)
+        self.history = float(history)
+        self._stamps = np.empty(self.capacity)
+        self._values = np.empty(self.capacity)
+        self._count = 0
+        self._next = 0
+
+    def __len__(self):
+        return self._count
+
+    def clear(self):
+        """Forget every sample."""
+        self._count = 0
+        self._next = 0
+
+    @property
+    def newest(self):
+        """Stamp of the newest sample, or None."""
+        return self._stamps[self._next - 1] if self._count else None
+
+    @property
+    def oldest(self):
+        """Stamp of the oldest sample still held, or None."""
+        return self._stamp_at(0) if self._count else None
+
+    def _stamp_at(self, index):
+        return self._stamps[(self._next - self._count + index) % self.capacity]
+
+    def push(self, stamp, value):
+        """Append a sample; return False (and keep nothing) unless it is newer than the newest."""
+        if self._count and stamp <= self.newest:
+            return False
+        self._stamps[self._next] = stamp
+        self._values[self._next] = value
+        self._next = (self._next + 1) % self.capacity
+        self._count = min(self._count + 1, self.capacity)
+        horizon = stamp - self.history
+        while self._count > 2 and self._stamp_at(1) <= horizon:
+            self._count -= 1
+        return True
+
+    def arrays(self):
+        """Return (stamps, values) of the held samples, oldest first."""
+        order = (np.arange(self._count) + self._next - self._count) % self.capacity
+        return self._stamps[order], self._values[order]
+
+
+class WindowAssembler:
+    """
+    Collect samples of several channels and hand out model windows tick by tick.
+
+    The window of tick k is the grid times (k-d+1..k)*dt; tick k is ready once every channel
+    has a sample at or after k*dt. A stamp that goes back in time by more than the buffered
+    history (a looping bag, a clock reset) restarts every channel.
+    """
+
+    def __init__(self, channels, d, dt, max_gap=DEFAULT_MAX_GAP, margin=BUFFER_MARGIN,
+                 max_rate=MAX_SAMPLE_RATE):
+        self.channels = tuple(channels)
+        self.d = int(d)
+        self.dt = float(dt)
+        self.max_gap = float(max_gap)
+        self.history = self.d * self.dt + margin
+        capacity = math.ceil(self.history * max_rate) + 2
+        self.buffers = {c: ChannelBuffer(capacity, self.history) for c in self.channels}
+        self.next_tick = None
+        self.out_of_order = 0
+        self.restarts = 0
+        self.skipped_ticks = 0
+
+    def push(self, channel, stamp, value):
+        """Add one sample; return False if it was dropped as out of order."""
+        buffer = self.buffers[channel]
+        if buffer.newest is not None and stamp < buffer.newest - self.history:
+            self.restart()
+        if buffer.push(stamp, value):
+            return True
+        self.out_of_order += 1
+        return False
+
+    def restart(self):
+        """Drop all samples and start the grid again (time went backwards)."""
+        for buffer in self.buffers.values():
+            buffer.clear()
+        self.next_tick = None
+        self.restarts += 1
+
+    def fill(self, channel):
+        """Return the seconds of history held for ``channel`` as a fraction of d*dt."""
+        buffer = self.buffers[channel]
+        if len(buffer) < 2:
+            return 0.0
+        return float((buffer.newest - buffer.oldest) / (self.d * self.dt))
+
+    def _window_bounds(self):
+        """Return (earliest, latest) tick whose window the buffers cover, or None."""
+        if any(len(b) < 1 for b in self.buffers.values()):
+            return None
+        earliest = max(first_tick(b.oldest, self.dt) for b in self.buffers.values()) + self.d - 1
+        latest = min(last_tick(b.newest, self.dt) for b in self.buffers.values())
+        return earliest, latest
+
+    def next_window(self, out):
+        """
+        Write the window of the next ready tick into ``out`` [d, channels]; return k or None.
+
+        Call it until it returns None to drain the ready ticks; at most one window per call so
+        a caller can bound the time it spends. Ticks whose window spans a dropout are skipped.
+        """
+        while True:
+            bounds = self._window_bounds()
+            if bounds is None:
+                return None
+            earliest, latest = bounds
+            if self.next_tick is None:
+                self.next_tick = earliest
+            elif self.next_tick < earliest:
+                self.skipped_ticks += earliest - self.next_tick
+                self.next_tick = earliest
+            if self.next_tick > latest:
+                return None
+            tick = self.next_tick
+            self.next_tick += 1
+            times = tick_times(tick - self.d + 1, tick, self.dt)
+            if self._assemble(times, out):
+                return tick
+            self.skipped_ticks += 1
+
+    def _assemble(self, times, out):
+        for column, channel in enumerate(self.channels):
+            stamps, values = self.buffers[channel].arrays()
+            if bracket_gaps(stamps, times).max() > self.max_gap:
+                return False
+            place(stamps, values, times, out[:, column])
+        return True
+
+
+def segments_from_channels(samples, dt, channels, max_gap=DEFAULT_MAX_GAP, scenario=None):
+    """
+    Put whole recorded channels on the grid: a list of gap-free Series.
+
+    ``samples`` maps channel name to (stamps_s, values). Every channel is placed on the grid
+    times both ends of which every channel covers; the grid is cut wherever a channel has a
+    dropout longer than ``max_gap``. Segments shorter than two ticks are left out.
+    """
+    channels = tuple(channels)
+    missing = [c for c in channels if c not in samples or len(samples[c][0]) == 0]
+    if missing:
+        raise UserError(f'recording has no samples for channel(s) {missing}')
+    arrays = {c: (np.asarray(samples[c][0], float), np.asarray(samples[c][1], float))
+              for c in channels}
+    k_first = max(first_tick(s[0], dt) for s, _ in arrays.values())
+    k_last = min(last_tick(s[-1], dt) for s, _ in arrays.values())
+    if k_last < k_first:
+        return []
+    times = tick_times(k_first, k_last, dt)
+    grid = np.empty((len(times), len(channels)))
+    usable = np.ones(len(times), bool)
+    for column, channel in enumerate(channels):
+        stamps, values = arrays[channel]
+        if np.any(np.diff(stamps) <= 0):
+            keep = np.concatenate([[True], np.diff(np.maximum.accumulate(stamps)) > 0])
+            stamps, values = stamps[keep], values[keep]
+        usable &= bracket_gaps(stamps, times) <= max_gap
+        place(stamps, values, times, grid[:, column])
+    segments = []
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], usable.astype(int), [0]])))
+    for start, stop in zip(edges[::2], edges[1::2]):
+        if stop - start >= 2:
+            segments.append(Series(time=times[start:stop], values=grid[start:stop],
+                                   channels=channels, dt=dt, scenario=dict(scenario or {})))
+    return segments
+
+
+def segments_from_bag(path, dt, channels, max_gap=DEFAULT_MAX_GAP):
+    """Read a rosbag2 bag (``bagio.read_bag``) and put it on the grid: list of Series."""
+    from roll_forecaster import bagio
+    recording = bagio.read_bag(path)
+    return segments_from_channels(recording.channels, dt, channels, max_gap,
+                                  scenario=recording.scenario)

@@ -1,0 +1,103 @@
+"""The grid core: the live window assembler gives exactly the offline windows of the same data."""
+import numpy as np
+from hypothesis import given, settings, strategies as st
+
+from roll_forecaster import grid
+
+DT = 0.1
+D = 20
+CHANNELS = ('roll', 'wave_bow')
+
+
+def recording(seed, duration=12.0, drop=None):
+    """IMU-like roll at ~100 Hz and a gauge at ~20 Hz, jittered stamps, starting off-grid."""
+    rng = np.random.default_rng(seed)
+    samples = {}
+    for channel, rate in (('roll', 100.0), ('wave_bow', 20.0)):
+        stamps = 1000.013 + np.arange(0, duration, 1 / rate) + rng.uniform(0, 0.3 / rate)
+        values = np.sin(2 * np.pi * stamps / 7.3) + 0.1 * rng.standard_normal(len(stamps))
+        if drop is not None and channel == 'wave_bow':
+            keep = (stamps < drop[0]) | (stamps > drop[1])
+            stamps, values = stamps[keep], values[keep]
+        samples[channel] = (stamps, values)
+    return samples
+
+
+def live_windows(samples, assembler):
+    """Feed samples in stamp order as a node receives them; collect {tick: window}."""
+    events = sorted((t, c, v) for c, (ts, vs) in samples.items() for t, v in zip(ts, vs))
+    out = np.empty((assembler.d, len(assembler.channels)))
+    windows = {}
+    for stamp, channel, value in events:
+        assembler.push(channel, stamp, value)
+        tick = assembler.next_window(out)
+        while tick is not None:
+            windows[tick] = out.copy()
+            tick = assembler.next_window(out)
+    return windows
+
+
+def offline_windows(samples, max_gap=grid.DEFAULT_MAX_GAP):
+    windows = {}
+    for segment in grid.segments_from_channels(samples, DT, CHANNELS, max_gap):
+        ticks = np.rint(segment.time / DT).astype(int)
+        for end in range(D - 1, len(ticks)):
+            windows[ticks[end]] = segment.values[end - D + 1:end + 1]
+    return windows
+
+
+@given(st.floats(-1e4, 1e9, allow_nan=False))
+def test_ticks_bracket_any_time(t):
+    assert grid.first_tick(t, DT) * DT >= t > (grid.first_tick(t, DT) - 1) * DT
+    assert grid.last_tick(t, DT) * DT <= t < (grid.last_tick(t, DT) + 1) * DT
+
+
+@settings(max_examples=10, deadline=None)
+@given(st.integers(0, 2**16))
+def test_live_windows_equal_offline_windows(seed):
+    samples = recording(seed)
+    live = live_windows(samples, grid.WindowAssembler(CHANNELS, D, DT))
+    offline = offline_windows(samples)
+    assert sorted(live) == sorted(offline)
+    for tick, window in offline.items():
+        np.testing.assert_array_equal(live[tick], window)
+
+
+def test_window_interpolates_between_neighbouring_samples():
+    stamps = np.array([0.0, 0.25, 0.5, 1.0, 3.0])
+    samples = {c: (stamps, 2 * stamps + 1) for c in CHANNELS}
+    (segment,) = grid.segments_from_channels(samples, DT, CHANNELS, max_gap=2.5)
+    np.testing.assert_allclose(segment.time, np.arange(31) * DT)
+    np.testing.assert_allclose(segment.values[:, 0], 2 * segment.time + 1)
+
+
+def test_dropout_splits_the_grid_and_live_skips_the_same_ticks():
+    samples = recording(3, drop=(1004.0, 1005.0))
+    segments = grid.segments_from_channels(samples, DT, CHANNELS)
+    assert len(segments) == 2
+    assert segments[0].time[-1] < 1004.0 and segments[1].time[0] > 1005.0
+    assembler = grid.WindowAssembler(CHANNELS, D, DT)
+    live = live_windows(samples, assembler)
+    assert sorted(live) == sorted(offline_windows(samples))
+    assert assembler.skipped_ticks > 0
+
+
+def test_out_of_order_samples_are_dropped_and_a_time_jump_back_restarts():
+    assembler = grid.WindowAssembler(CHANNELS, D, DT)
+    assert assembler.push('roll', 10.0, 1.0)
+    assert not assembler.push('roll', 9.99, 1.0)
+    assert not assembler.push('roll', 10.0, 1.0)
+    assert assembler.out_of_order == 2
+    assembler.push('roll', 1.0, 1.0)  # far back: a looping bag or a reset clock
+    assert assembler.restarts == 1
+    assert len(assembler.buffers['roll']) == 1
+
+
+def test_buffers_stay_bounded_by_the_window_history():
+    assembler = grid.WindowAssembler(CHANNELS, D, DT)
+    for i in range(20000):
+        assembler.push('roll', i * 0.001, 0.0)
+    buffer = assembler.buffers['roll']
+    assert len(buffer) <= buffer.capacity
+    assert buffer.newest - buffer.oldest <= assembler.history + 0.001
+    assert assembler.history == D * DT + grid.BUFFER_MARGIN
