@@ -12,6 +12,7 @@ import math
 
 import numpy as np
 
+from roll_forecaster import bagio
 from roll_forecaster.cli import UserError
 from roll_forecaster.dataset import Series
 
@@ -251,7 +252,6 @@ def segments_from_channels(samples, dt, channels, max_gap=DEFAULT_MAX_GAP, scena
 
 def segments_from_bag(path, dt, channels, max_gap=DEFAULT_MAX_GAP):
     """Read a rosbag2 bag (``bagio.read_bag``) and put it on the grid: list of Series."""
-    from roll_forecaster import bagio
     recording = bagio.read_bag(path)
     return segments_from_channels(recording.channels, dt, channels, max_gap,
                                   scenario=recording.scenario)

@@ -1,0 +1,267 @@
+"""
+Play a rosbag2 (MCAP) bag into the ROS graph, optionally recording the node's answers.
+
+Messages go out as the recorded CDR bytes (never decoded) with their original spacing in log
+time, scaled by ``--rate`` (0: as fast as possible), on publishers with the recorded QoS. With
+``--clock`` the bag time is published on ``/clock`` before every message, so nodes running with
+``use_sim_time`` follow the bag. ``--record OUT`` writes an MCAP bag of the played messages (log
+time = wall-clock publish time) and of ``--record-topics`` (log time = wall-clock receive time),
+which is what ``evaluate live`` scores and what the publish-to-forecast latency is measured on.
+"""
+
+import importlib
+import sys
+import threading
+import time
+
+import rclpy
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.utilities import remove_ros_args
+from roll_forecaster import cli
+from rosbags.rosbag2 import Reader, StoragePlugin, Writer
+from rosbags.typesys import get_typestore, Stores
+from tqdm import tqdm
+
+CLOCK_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)
+RECORD_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+DEFAULT_RECORD_TOPICS = ('roll_forecast', 'roll_forecast/trajectory', 'roll_forecast/interval')
+DISCOVERY_PERIOD = 0.5  # s between looks for record topics that appeared in the graph
+SETTLE = 0.5  # s after the subscribers appeared, before the first message
+
+
+def message_class(msgtype):
+    """Import the rclpy message class of ``pkg/msg/Name``."""
+    package, _, name = msgtype.partition('/msg/')
+    try:
+        return getattr(importlib.import_module(f'{package}.msg'), name)
+    except (ImportError, AttributeError):
+        raise cli.UserError(f'message type {msgtype} is not installed') from None
+
+
+def _policy(enum, recorded, default):
+    """Map a recorded rosbags QoS policy onto rclpy (same rmw numbering); unknown -> default."""
+    try:
+        policy = enum(recorded.value)
+    except ValueError:
+        return default
+    return default if policy.name in ('UNKNOWN', 'BEST_AVAILABLE') else policy
+
+
+def recorded_qos(connection):
+    """Return the QoS the topic was recorded with (first offered profile), else reliable."""
+    profiles = getattr(connection.ext, 'offered_qos_profiles', None) or []
+    if not profiles:
+        return QoSProfile(depth=10)
+    offered = profiles[0]
+    return QoSProfile(
+        history=_policy(HistoryPolicy, offered.history, HistoryPolicy.KEEP_LAST),
+        depth=max(int(offered.depth), 10),
+        reliability=_policy(ReliabilityPolicy, offered.reliability, ReliabilityPolicy.RELIABLE),
+        durability=_policy(DurabilityPolicy, offered.durability, DurabilityPolicy.VOLATILE))
+
+
+def _parse_remaps(pairs):
+    remaps = {}
+    for pair in pairs:
+        source, sep, target = pair.partition(':=')
+        if not sep or not source or not target:
+            raise cli.UserError(f'--remap {pair!r} is not FROM:=TO')
+        remaps['/' + source.lstrip('/')] = '/' + target.lstrip('/')
+    return remaps
+
+
+class Recorder:
+    """Write played and received messages to an MCAP bag; thread-safe."""
+
+    def __init__(self, node, path, topics):
+        self.node = node
+        self.typestore = get_typestore(Stores.ROS2_JAZZY)
+        self.lock = threading.Lock()
+        try:
+            self.writer = Writer(path, version=9, storage_plugin=StoragePlugin.MCAP)
+            self.writer.open()
+        except Exception as error:
+            raise cli.UserError(f'--record {path}: cannot write bag ({error})') from None
+        self.connections = {}
+        self.wanted = {node.resolve_topic_name(t) for t in topics}
+        self.subscriptions = {}
+
+    def connection(self, topic, msgtype):
+        if topic not in self.connections:
+            self.connections[topic] = self.writer.add_connection(
+                topic, msgtype, typestore=self.typestore,
+                serialization_format='cdr')
+        return self.connections[topic]
+
+    def write(self, topic, msgtype, data):
+        stamp = time.time_ns()
+        with self.lock:
+            if self.writer is not None:
+                self.writer.write(self.connection(topic, msgtype), stamp, data)
+
+    def subscribe_new(self):
+        """Subscribe to the wanted topics that have appeared in the graph since the last look."""
+        for topic, types in self.node.get_topic_names_and_types():
+            if topic in self.wanted and topic not in self.subscriptions:
+                msgtype = types[0]
+
+                def on_message(data, topic=topic, msgtype=msgtype):
+                    self.write(topic, msgtype, data)
+                self.subscriptions[topic] = self.node.create_subscription(
+                    message_class(msgtype), topic, on_message, RECORD_QOS, raw=True)
+
+    def close(self):
+        with self.lock:
+            writer, self.writer = self.writer, None
+            writer.close()
+
+
+def _open_bag(path):
+    try:
+        reader = Reader(path)
+        reader.open()
+    except Exception as error:
+        reason = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+        raise cli.UserError(f'{path}: cannot read bag ({reason})') from None
+    return reader
+
+
+def _wait(seconds, interval=0.05):
+    """Sleep up to ``seconds`` in small steps; return False once ROS is shut down."""
+    end = time.monotonic() + seconds
+    while rclpy.ok():
+        left = end - time.monotonic()
+        if left <= 0:
+            return True
+        time.sleep(min(left, interval))
+    return False
+
+
+def play(node, reader, connections, publishers, args, recorder, clock_pub):
+    """Publish the bag once; return False if interrupted."""
+    begin = reader.start_time + round(args.start_offset * 1e9)
+    total = sum(c.msgcount for c in connections)
+    wall_start, bag_start = None, None
+    next_look = time.monotonic()
+    with tqdm(total=total, unit='msg', file=sys.stderr, mininterval=1.0,
+              desc='replay') as progress:
+        for connection, stamp, data in reader.messages(connections=connections, start=begin):
+            if wall_start is None:
+                wall_start, bag_start = time.monotonic(), stamp
+            if args.rate > 0:
+                due = wall_start + (stamp - bag_start) * 1e-9 / args.rate
+                if not _wait(due - time.monotonic()):
+                    return False
+            elif not rclpy.ok():
+                return False
+            if clock_pub is not None:
+                clock = clock_pub.msg_type()
+                clock.clock.sec, clock.clock.nanosec = divmod(stamp, 10**9)
+                clock_pub.publish(clock)
+            topic, publisher = publishers[connection.topic]
+            data = bytes(data)
+            publisher.publish(data)
+            if recorder is not None:
+                recorder.write(topic, connection.msgtype, data)
+                if time.monotonic() >= next_look:
+                    recorder.subscribe_new()
+                    next_look = time.monotonic() + DISCOVERY_PERIOD
+            progress.update()
+    return True
+
+
+@cli.run_main
+def main(argv=None):
+    """Replay a bag; exit 0 at its end (or on SIGINT with --loop)."""
+    argv = sys.argv if argv is None else ['replay', *argv]
+    parser = cli.parser(__doc__.strip().splitlines()[0])
+    parser.add_argument('bag', help='rosbag2 directory (metadata.yaml + .mcap)')
+    parser.add_argument('--rate', type=float, default=1.0,
+                        help='playback speed factor; 0 plays as fast as possible')
+    parser.add_argument('--loop', action='store_true', help='play again and again until SIGINT')
+    parser.add_argument('--start-offset', type=float, default=0.0, metavar='S',
+                        help='skip the first S seconds of the bag')
+    parser.add_argument('--clock', action='store_true', help='publish the bag time on /clock')
+    parser.add_argument('--topics', nargs='+', metavar='TOPIC',
+                        help='play only these topics (default: all)')
+    parser.add_argument('--remap', nargs='+', default=[], metavar='FROM:=TO',
+                        help='publish a recorded topic under another name')
+    parser.add_argument('--record', metavar='OUT', help='record to this new MCAP bag directory')
+    parser.add_argument('--record-topics', nargs='+', default=list(DEFAULT_RECORD_TOPICS),
+                        metavar='TOPIC', help='topics to record (besides the played ones)')
+    parser.add_argument('--wait-for-subscribers', type=float, default=0.0, metavar='S',
+                        help='wait up to S seconds for a subscriber on every played topic')
+    parser.add_argument('--linger', type=float, default=1.0, metavar='S',
+                        help='with --record: keep recording S seconds after the last message')
+    args = parser.parse_args(remove_ros_args(argv)[1:])
+    if args.rate < 0 or args.start_offset < 0 or args.wait_for_subscribers < 0:
+        parser.error('--rate, --start-offset and --wait-for-subscribers must be >= 0')
+    remaps = _parse_remaps(args.remap)
+    reader = _open_bag(args.bag)
+    try:
+        connections = reader.connections
+        if args.topics:
+            wanted = {'/' + t.lstrip('/') for t in args.topics}
+            unknown = wanted - {c.topic for c in connections}
+            if unknown:
+                raise cli.UserError(f'{args.bag}: bag has no topic(s) {sorted(unknown)}')
+            connections = [c for c in connections if c.topic in wanted]
+        return _run(argv, args, reader, connections, remaps)
+    finally:
+        reader.close()
+
+
+def _run(argv, args, reader, connections, remaps):
+    rclpy.init(args=argv)
+    node = rclpy.create_node('replay')
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    spinner = threading.Thread(target=_spin, args=(executor,), daemon=True)
+    recorder = None
+    try:
+        publishers = {}
+        for connection in connections:
+            topic = remaps.get(connection.topic, connection.topic)
+            publishers[connection.topic] = (topic, node.create_publisher(
+                message_class(connection.msgtype), topic, recorded_qos(connection)))
+        clock_pub = None
+        if args.clock:
+            clock_pub = node.create_publisher(message_class('rosgraph_msgs/msg/Clock'),
+                                              '/clock', CLOCK_QOS)
+        if args.record:
+            recorder = Recorder(node, args.record, args.record_topics)
+        spinner.start()
+        deadline = time.monotonic() + args.wait_for_subscribers
+        while (time.monotonic() < deadline and rclpy.ok()
+               and any(p.get_subscription_count() == 0 for _, p in publishers.values())):
+            time.sleep(0.05)
+        if args.wait_for_subscribers:
+            _wait(SETTLE)  # let the subscribers' side of discovery finish too
+        if recorder is not None:
+            recorder.subscribe_new()
+        while play(node, reader, connections, publishers, args, recorder, clock_pub):
+            if not args.loop:
+                break
+        if recorder is not None:
+            _wait(args.linger)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if recorder is not None:
+            recorder.close()
+        executor.shutdown(timeout_sec=1.0)
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+def _spin(executor):
+    try:
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,160 @@
+"""
+Score a model on a bag, offline or from the forecasts a live node published (ROS-free).
+
+Both scores use the same truth (the bag's roll on the model grid, ``roll_forecaster.grid``) and
+the same per-step RMSE, so a node that forecasts every window exactly as the offline model does
+scores the offline RMSE. A forecast made at tick k is scored against the roll at ticks
+k+1..k+p; forecasts whose horizon runs past the data are not scored.
+"""
+
+import numpy as np
+
+from roll_forecaster import artifact, bagio, grid
+from roll_forecaster.cli import UserError
+from rosbags.rosbag2 import Reader
+from rosbags.typesys import get_typestore, Stores
+import torch
+
+BATCH = 1024
+
+
+def _ticks(times, dt):
+    return np.rint(np.asarray(times) / dt).astype(np.int64)
+
+
+def offline_forecasts(module, meta, bag_path):
+    """Run the model over every window of the bag: {tick: forecast [p] rad}."""
+    d, dt = meta['d'], float(meta['dt'])
+    forecasts = {}
+    for segment in grid.segments_from_bag(bag_path, dt, meta['channels']):
+        if len(segment.time) < d:
+            continue
+        windows = np.lib.stride_tricks.sliding_window_view(segment.values, d, axis=0)
+        windows = torch.from_numpy(np.ascontiguousarray(windows.transpose(0, 2, 1), np.float32))
+        with torch.inference_mode():
+            out = torch.cat([module(windows[i:i + BATCH]) for i in range(0, len(windows), BATCH)])
+        for tick, forecast in zip(_ticks(segment.time[d - 1:], dt), out.double().numpy()):
+            forecasts[int(tick)] = forecast
+    return forecasts
+
+
+def roll_on_grid(bag_path, dt):
+    """Return the bag's roll on the grid: {tick: roll rad}."""
+    truth = {}
+    for segment in grid.segments_from_bag(bag_path, dt, ['roll']):
+        truth.update(zip(_ticks(segment.time, dt).tolist(), segment.values[:, 0]))
+    return truth
+
+
+def per_step_rmse(forecasts, truth, p):
+    """Return per-step RMSE (rad) and the count of the forecasts whose whole horizon has truth."""
+    errors = [forecast - np.array([truth[tick + k] for k in range(1, p + 1)])
+              for tick, forecast in sorted(forecasts.items())
+              if all(tick + k in truth for k in range(1, p + 1))]
+    if not errors:
+        raise UserError('no forecast has its whole horizon inside the bag')
+    return np.sqrt(np.mean(np.square(errors), axis=0)), len(errors)
+
+
+def _summary(rmse_rad, count):
+    rmse_deg = np.degrees(rmse_rad)
+    return {'forecasts_scored': count, 'rmse_deg_per_step': [round(float(v), 6) for v in rmse_deg],
+            'rmse_deg_mean': float(np.mean(rmse_deg))}
+
+
+def score_bag_offline(model_path, bag_path):
+    """Run the model over every window of a bag; return per-step RMSE in degrees and counts."""
+    module, meta = artifact.load(model_path)
+    forecasts = offline_forecasts(module, meta, bag_path)
+    result = {'model': str(model_path), 'bag': str(bag_path), 'windows': len(forecasts)}
+    result.update(_summary(*per_step_rmse(forecasts, roll_on_grid(bag_path, meta['dt']),
+                                          meta['p'])))
+    return result
+
+
+def read_recording(recorded_bag, dt):
+    """
+    Read what ``replay --record`` wrote.
+
+    Returns ({tick: live forecast [p]}, {tick: receive time ns}, {channel: (stamps_s,
+    publish times ns)}) from the ``roll_forecast/trajectory`` and input topics.
+    """
+    typestore = get_typestore(Stores.ROS2_JAZZY)
+    forecasts, received, inputs = {}, {}, {}
+    try:
+        with Reader(recorded_bag) as reader:
+            for connection, log_time, data in reader.messages():
+                topic, msgtype = connection.topic, connection.msgtype
+                if topic.endswith('roll_forecast/trajectory'):
+                    msg = typestore.deserialize_cdr(data, msgtype)
+                    tick = int(round((msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9)
+                                     / dt))
+                    forecasts[tick] = np.array([point.positions[0] for point in msg.points])
+                    received[tick] = log_time
+                    continue
+                channel = bagio._channel_of(topic)
+                if channel is not None:
+                    msg = typestore.deserialize_cdr(data, msgtype)
+                    stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+                    inputs.setdefault(channel, ([], []))
+                    inputs[channel][0].append(stamp)
+                    inputs[channel][1].append(log_time)
+    except Exception as error:
+        reason = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+        raise UserError(f'{recorded_bag}: cannot read recording ({reason})') from None
+    if not forecasts:
+        raise UserError(f'{recorded_bag}: holds no roll_forecast/trajectory messages')
+    inputs = {c: (np.array(s), np.array(t)) for c, (s, t) in inputs.items()}
+    return forecasts, received, inputs
+
+
+def publish_to_forecast_latency(received, inputs, channels, dt):
+    """
+    Return seconds from the publish of the input that completed each tick to its forecast.
+
+    Tick k is complete once every channel has a sample stamped at or after k*dt.
+    """
+    if any(c not in inputs for c in channels):
+        return np.array([])
+    latencies = []
+    for tick, receive_ns in received.items():
+        completed = []
+        for channel in channels:
+            stamps, published = inputs[channel]
+            index = np.searchsorted(stamps, tick * dt, side='left')
+            if index == len(stamps):
+                break
+            completed.append(published[index])
+        else:
+            latencies.append((receive_ns - max(completed)) * 1e-9)
+    return np.array(latencies)
+
+
+def score_live(recorded_bag, input_bag, model_path):
+    """
+    Score the live forecasts of a recording against the roll that followed in the input bag.
+
+    Returns the live and the offline per-step RMSE (degrees; offline over all windows and over
+    the live ticks only), the fraction of eligible ticks
+    (windows the offline model forecasts) that got a live forecast, the largest live-offline
+    difference (rad) and the median publish-to-forecast latency (ms).
+    """
+    module, meta = artifact.load(model_path)
+    dt, p = float(meta['dt']), meta['p']
+    live, received, inputs = read_recording(recorded_bag, dt)
+    offline = offline_forecasts(module, meta, input_bag)
+    truth = roll_on_grid(input_bag, dt)
+    matched = sorted(set(live) & set(offline))
+    latency = publish_to_forecast_latency(received, inputs, meta['channels'], dt)
+    return {
+        'model': str(model_path), 'bag': str(input_bag), 'recording': str(recorded_bag),
+        'eligible_ticks': len(offline), 'live_forecasts': len(live),
+        'fraction_forecast': len(matched) / len(offline) if offline else 0.0,
+        'max_abs_diff_rad': max((float(np.max(np.abs(live[t] - offline[t]))) for t in matched),
+                                default=float('nan')),
+        'latency_ms_median': float(np.median(latency) * 1e3) if len(latency) else float('nan'),
+        'live': _summary(*per_step_rmse(live, truth, p)),
+        'offline': _summary(*per_step_rmse(offline, truth, p)),
+        'offline_on_live_ticks': _summary(*per_step_rmse(
+            {t: offline[t] for t in matched}, truth, p)),
+    }
