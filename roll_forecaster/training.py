@@ -1,0 +1,287 @@
+"""
+The paper's training protocol (section 5.1-5.2), free of ROS.
+
+Each series is split chronologically 8:2 into a training and a test part; the validation slice
+for early stopping is the end of the training part, never the test part. Min-max scaling to
+(0, 1) is fitted on the training parts only. Windows have look-back d and horizon p; a window
+belongs to the part that holds all of its targets (its look-back may reach into the past before
+the part, which a forecaster at sea also has). Adam, batch 50, MSE, deterministic by seed.
+Several series (headings, bag segments) can be trained together; ``balance`` then weights each
+series' windows by the inverse variance of its normalised roll, so a heading with small motions
+counts as much in the loss as the beam-sea run with large ones.
+"""
+
+import copy
+from dataclasses import asdict, dataclass, replace
+
+import numpy as np
+from roll_forecaster.baselines import ARX
+from roll_forecaster.cli import UserError
+from roll_forecaster.dataset import sliding_windows
+from roll_forecaster.models import Highway, make_model, ScaledForecaster
+import torch
+
+
+@dataclass
+class Protocol:
+    """Split, optimiser and stopping settings of one training run."""
+
+    train_fraction: float = 0.8
+    validation_fraction: float = 0.2  # of the training part, taken from its end
+    batch_size: int = 50
+    learning_rate: float = 1e-3
+    max_epochs: int = 200
+    patience: int = 20
+    balance: bool = False
+    highway_lr_factor: float = 0.01
+
+
+@dataclass
+class Part:
+    """Windows of one part (fit, validation or test) of all series, raw SI units."""
+
+    x: np.ndarray  # [n, d, C]
+    y: np.ndarray  # [n, p] roll, rad
+    group: np.ndarray  # [n] index of the series each window came from
+
+
+@dataclass
+class Scaler:
+    """Min-max constants: inputs per channel, roll for the target."""
+
+    input_min: np.ndarray
+    input_range: np.ndarray
+    roll_min: float
+    roll_range: float
+
+    def inputs(self, x):
+        """Normalise raw input windows."""
+        return (x - self.input_min) / self.input_range
+
+    def roll(self, y):
+        """Normalise raw roll."""
+        return (y - self.roll_min) / self.roll_range
+
+    def as_meta(self, channels):
+        """JSON-ready constants."""
+        return {'method': 'min-max to (0, 1), fitted on the training parts only',
+                'input_min': dict(zip(channels, self.input_min.tolist())),
+                'input_range': dict(zip(channels, self.input_range.tolist())),
+                'roll_min': self.roll_min, 'roll_range': self.roll_range}
+
+
+@dataclass
+class Splits:
+    """The fit, validation and test windows of a set of series and the scaler of their training."""
+
+    fit: Part
+    validation: Part
+    test: Part
+    scaler: Scaler
+    channels: tuple
+    d: int
+    p: int
+
+
+def _range(values):
+    """Max minus min, 1 where a channel is constant (so it normalises to 0, not NaN)."""
+    spread = np.max(values, axis=0) - np.min(values, axis=0)
+    return np.where(spread > 0, spread, 1.0)
+
+
+def _windows(inputs, roll, start, stop, d, p):
+    """Windows whose targets lie in [start, stop), look-back allowed before start."""
+    low = max(0, start - d)
+    if stop - max(start, d) < p:
+        return np.zeros((0, d, inputs.shape[1])), np.zeros((0, p))
+    return sliding_windows(inputs[low:stop], roll[low:stop], d, p)
+
+
+def _part(pieces):
+    """Concatenate (x, y, group) pieces into a Part."""
+    return Part(np.concatenate([x for x, _, _ in pieces]),
+                np.concatenate([y for _, y, _ in pieces]),
+                np.concatenate([np.full(len(x), g) for x, _, g in pieces]).astype(int))
+
+
+def make_splits(series_list, channels, d, p, protocol=Protocol()):
+    """Split every series chronologically, fit the scaler on the training parts, make windows."""
+    if not series_list:
+        raise UserError('no data to train on')
+    arrays, bounds = [], []
+    for series in series_list:
+        inputs, roll = series.select(channels), series.select(['roll'])[:, 0]
+        n_train = int(round(protocol.train_fraction * len(roll)))
+        n_fit = n_train - int(round(protocol.validation_fraction * n_train))
+        arrays.append((inputs, roll))
+        bounds.append((n_fit, n_train, len(roll)))
+    train_inputs = np.concatenate([a[0][:b[1]] for a, b in zip(arrays, bounds)])
+    train_roll = np.concatenate([a[1][:b[1]] for a, b in zip(arrays, bounds)])
+    scaler = Scaler(np.min(train_inputs, axis=0), _range(train_inputs),
+                    float(np.min(train_roll)), float(_range(train_roll[:, None])[0]))
+    parts = {'fit': [], 'validation': [], 'test': []}
+    for g, ((inputs, roll), (n_fit, n_train, n)) in enumerate(zip(arrays, bounds)):
+        for name, (start, stop) in zip(parts, [(0, n_fit), (n_fit, n_train), (n_train, n)]):
+            x, y = _windows(inputs, roll, start, stop, d, p)
+            parts[name].append((x, y, g))
+    splits = Splits(**{name: _part(pieces) for name, pieces in parts.items()}, scaler=scaler,
+                    channels=tuple(channels), d=d, p=p)
+    for name in parts:
+        if not len(getattr(splits, name).x):
+            raise UserError(
+                f'{name} part has no windows for d={d}, p={p}: the series are too short')
+    return splits
+
+
+def series_weights(splits, groups):
+    """Per-window loss weights: 1 or, balanced, 1/var of each series' normalised roll."""
+    weights = np.ones(len(groups))
+    variance = {}
+    for g in np.unique(splits.fit.group):
+        variance[g] = np.var(splits.scaler.roll(splits.fit.y[splits.fit.group == g]))
+    for g, var in variance.items():
+        weights[groups == g] = 1.0 / max(var, 1e-12)
+    return weights / np.mean(weights[np.isin(groups, list(variance))])
+
+
+def _tensor(array):
+    return torch.as_tensor(np.asarray(array, dtype=np.float32))
+
+
+def _init_highway(net, splits, weights):
+    """
+    Start the highway at the ARX fit and the network at zero output.
+
+    A small ridge keeps the coefficients of nearly collinear (noise-free) windows within float32.
+    """
+    scaler = splits.scaler
+    arx = ARX(ridge=1e-6).fit(scaler.inputs(splits.fit.x), scaler.roll(splits.fit.y), weights)
+    with torch.no_grad():
+        net.linear.weight.copy_(_tensor(arx.coef.T))
+        net.linear.bias.copy_(_tensor(arx.intercept))
+        last = net.net.head[-1]
+        last.weight.zero_()
+        last.bias.zero_()
+
+
+def _parameter_groups(net, protocol):
+    """Adam groups: a highway's linear (ARX) part is fine-tuned at a smaller learning rate."""
+    if not isinstance(net, Highway):
+        return [{'params': list(net.parameters())}]
+    return [{'params': list(net.net.parameters())},
+            {'params': list(net.linear.parameters()),
+             'lr': protocol.learning_rate * protocol.highway_lr_factor}]
+
+
+def train(arch, splits, seed=0, protocol=Protocol(), hyperparameters=None, progress=None):
+    """
+    Train ``arch`` on ``splits``; return (ScaledForecaster, history).
+
+    Early stopping keeps the weights of the epoch with the lowest validation loss and stops after
+    ``patience`` epochs without improvement. ``progress`` is called once per epoch (for tqdm).
+    """
+    torch.manual_seed(seed)
+    scaler = splits.scaler
+    net = make_model(arch, len(splits.channels), splits.d, splits.p, **(hyperparameters or {}))
+    fit_weights = (series_weights(splits, splits.fit.group) if protocol.balance
+                   else np.ones(len(splits.fit.x)))
+    val_weights = (series_weights(splits, splits.validation.group) if protocol.balance
+                   else np.ones(len(splits.validation.x)))
+    if isinstance(net, Highway):
+        _init_highway(net, splits, fit_weights)
+    x_fit, y_fit = _tensor(scaler.inputs(splits.fit.x)), _tensor(scaler.roll(splits.fit.y))
+    w_fit = _tensor(fit_weights)
+    x_val, y_val = (_tensor(scaler.inputs(splits.validation.x)),
+                    _tensor(scaler.roll(splits.validation.y)))
+    w_val = _tensor(val_weights)
+    optimiser = torch.optim.Adam(_parameter_groups(net, protocol), lr=protocol.learning_rate)
+    generator = torch.Generator().manual_seed(seed)
+
+    def validation_loss():
+        net.eval()
+        with torch.no_grad():
+            return float(torch.mean(((net(x_val) - y_val) ** 2).mean(dim=1) * w_val))
+
+    # Epoch 0 is the initial state: a highway net that cannot improve on ARX stays ARX.
+    best_loss, best_state, best_epoch = validation_loss(), copy.deepcopy(net.state_dict()), 0
+    history = [best_loss]
+    for epoch in range(1, protocol.max_epochs + 1):
+        net.train()
+        order = torch.randperm(len(x_fit), generator=generator)
+        for start in range(0, len(order), protocol.batch_size):
+            batch = order[start:start + protocol.batch_size]
+            error = (net(x_fit[batch]) - y_fit[batch]) ** 2
+            loss = torch.mean(error.mean(dim=1) * w_fit[batch])
+            optimiser.zero_grad()
+            loss.backward()
+            optimiser.step()
+        val_loss = validation_loss()
+        history.append(val_loss)
+        if val_loss < best_loss:
+            best_loss, best_state, best_epoch = val_loss, copy.deepcopy(net.state_dict()), epoch
+        if progress is not None:
+            progress(epoch, val_loss)
+        if epoch - best_epoch >= protocol.patience:
+            break
+    net.load_state_dict(best_state)
+    module = ScaledForecaster(net.eval(), scaler.input_min, scaler.input_range,
+                              scaler.roll_min, scaler.roll_range).eval()
+    return module, {'epochs_run': len(history) - 1, 'best_epoch': best_epoch,
+                    'validation_loss': history, 'protocol': asdict(protocol)}
+
+
+def predict(module, x, batch_size=4096):
+    """Run a (scripted or eager) forecaster over raw windows ``[n, d, C]``: roll ``[n, p]``."""
+    outputs = []
+    with torch.no_grad():
+        for start in range(0, len(x), batch_size):
+            outputs.append(module(_tensor(x[start:start + batch_size])).double().numpy())
+    return np.concatenate(outputs) if outputs else np.zeros((0, 0))
+
+
+def rmse_deg_per_step(forecast, actual):
+    """RMSE per horizon step in degrees (forecast and actual in rad, ``[n, p]``)."""
+    return np.degrees(np.sqrt(np.mean((np.asarray(forecast) - np.asarray(actual)) ** 2, axis=0)))
+
+
+def rolling_origin_folds(series_list, blocks=5, first=2):
+    """
+    Cut series for rolling-origin CV over the training parts (the paper's Fig. 11).
+
+    The training part (first 80 %) of each series is cut into ``blocks`` blocks; round k trains
+    on blocks 1..k and tests on block k+1, for k = first..blocks-1. Each round is returned as
+    (series truncated to k+1 blocks, train_fraction k/(k+1)) for make_splits.
+    """
+    rounds = []
+    for k in range(first, blocks):
+        truncated = []
+        for series in series_list:
+            n_train = int(round(Protocol.train_fraction * len(series.time)))
+            stop = int(round(n_train * (k + 1) / blocks))
+            truncated.append(replace(series, time=series.time[:stop],
+                                     values=series.values[:stop]))
+        rounds.append((truncated, k / (k + 1)))
+    return rounds
+
+
+def series_label(series, fallback):
+    """Name a series in reports: its heading from the scenario, else ``fallback``."""
+    for key in ('heading_deg', 'heading'):
+        if key in series.scenario:
+            return f'{float(series.scenario[key]):g}'
+    return str(fallback)
+
+
+def test_rmse_by_group(module, splits, labels):
+    """Per-step test RMSE (deg) of ``module`` for each series, keyed by ``labels``."""
+    forecast = predict(module, splits.test.x)
+    return {label: rmse_deg_per_step(forecast[splits.test.group == g],
+                                     splits.test.y[splits.test.group == g]).tolist()
+            for g, label in enumerate(labels)}
+
+
+def model_meta(arch, hyperparameters, splits, dt, training_info):
+    """Artifact metadata (the contract's 'Model artifact') apart from the scores."""
+    return {'arch': arch, 'hyperparameters': hyperparameters, 'd': splits.d, 'p': splits.p,
+            'dt': float(dt), 'channels': list(splits.channels),
+            'normalisation': splits.scaler.as_meta(splits.channels), 'training': training_info}

@@ -1,0 +1,29 @@
+"""Synthetic roll series for tests: a damped oscillator driven by a random-phase wave sum."""
+import numpy as np
+from roll_forecaster import CHANNELS
+from roll_forecaster.dataset import Series
+
+
+def oscillator_series(n=800, dt=0.1, seed=0, amplitude=0.1, heading=90.0):
+    """Roll (rad) of a lightly damped oscillator and three phase-shifted gauge signals (m)."""
+    rng = np.random.default_rng(seed)
+    omega = np.linspace(2.0, 4.5, 24)
+    phases = rng.uniform(-np.pi, np.pi, (3, len(omega)))
+    time = np.arange(n) * dt
+    fine = np.arange(10 * n) * (dt / 10)
+    waves = 0.02 * np.cos(omega[None, None, :] * fine[None, :, None] + phases[:, None, :]).sum(-1)
+    forcing = waves.mean(axis=0)
+    natural, damping = 2.9, 0.05
+    roll, rate = 0.0, 0.0
+    history = np.empty(len(fine))
+    step = dt / 10
+    for i, force in enumerate(forcing):
+        acceleration = -natural ** 2 * roll - 2 * damping * natural * rate + 10.0 * force
+        rate += acceleration * step
+        roll += rate * step
+        history[i] = roll
+    roll = history[::10]
+    roll *= amplitude / np.std(roll)
+    values = np.column_stack([roll, waves[0, ::10], waves[1, ::10], waves[2, ::10]])
+    return Series(time=time, values=values, channels=CHANNELS, dt=dt,
+                  scenario={'heading_deg': heading, 'generator': 'test oscillator', 'seed': seed})
