@@ -17,7 +17,6 @@ import time
 import rclpy
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from rclpy.utilities import remove_ros_args
 from roll_forecaster import cli
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 from rosbags.typesys import get_typestore, Stores
@@ -194,7 +193,9 @@ def main(argv=None):
                         help='wait up to S seconds for a subscriber on every played topic')
     parser.add_argument('--linger', type=float, default=1.0, metavar='S',
                         help='with --record: keep recording S seconds after the last message')
-    args = parser.parse_args(remove_ros_args(argv)[1:])
+    # FROM:=TO outside --ros-args would be taken by rcl as a (deprecated) remap: split by hand.
+    ros_start = argv.index('--ros-args') if '--ros-args' in argv else len(argv)
+    args = parser.parse_args(argv[1:ros_start])
     if args.rate < 0 or args.start_offset < 0 or args.wait_for_subscribers < 0:
         parser.error('--rate, --start-offset and --wait-for-subscribers must be >= 0')
     remaps = _parse_remaps(args.remap)
@@ -207,7 +208,7 @@ def main(argv=None):
             if unknown:
                 raise cli.UserError(f'{args.bag}: bag has no topic(s) {sorted(unknown)}')
             connections = [c for c in connections if c.topic in wanted]
-        return _run(argv, args, reader, connections, remaps)
+        return _run([argv[0], *argv[ros_start:]], args, reader, connections, remaps)
     finally:
         reader.close()
 
@@ -251,6 +252,8 @@ def _run(argv, args, reader, connections, remaps):
         if recorder is not None:
             recorder.close()
         executor.shutdown(timeout_sec=1.0)
+        if spinner.is_alive():
+            spinner.join()
         node.destroy_node()
         rclpy.try_shutdown()
     return 0
