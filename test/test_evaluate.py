@@ -1,0 +1,96 @@
+"""evaluate: the studies in quick mode end to end, and scoring a bag with a model."""
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from roll_forecaster import artifact, bagio, CHANNELS, evaluate, training
+from roll_forecaster.dataset import save_series
+from synthetic import oscillator_series
+import torch
+
+torch.set_num_threads(1)
+HEADINGS = ('150', '120', '090')
+
+
+def run_tool(*args):
+    return subprocess.run([sys.executable, '-m', 'roll_forecaster.evaluate', *args],
+                          capture_output=True, text=True, timeout=600, env=os.environ.copy())
+
+
+@pytest.fixture(scope='module')
+def study_run(tmp_path_factory):
+    root = tmp_path_factory.mktemp('studies')
+    (root / 'paper').mkdir()
+    (root / 'bench').mkdir()
+    for k, heading in enumerate(HEADINGS):
+        amplitude = 0.05 * (k + 1)
+        save_series(root / 'paper' / f'paper_{heading}.npz',
+                    oscillator_series(300, seed=k, heading=float(heading), amplitude=amplitude))
+        save_series(root / 'bench' / f'bench_{heading}.npz',
+                    oscillator_series(400, seed=10 + k, heading=float(heading),
+                                      amplitude=amplitude))
+        save_series(root / 'bench' / f'bench_fresh_{heading}.npz',
+                    oscillator_series(200, seed=20 + k, heading=float(heading),
+                                      amplitude=amplitude))
+    result = run_tool('studies', '--quick', '--paper-dir', str(root / 'paper'),
+                      '--benchmark-dir', str(root / 'bench'), '--out-dir', str(root / 'docs'),
+                      '--models-dir', str(root / 'models'))
+    return root, result
+
+
+def test_quick_studies_write_tables_figures_json_and_models(study_run):
+    root, result = study_run
+    assert result.returncode == 0, result.stderr
+    assert 'benchmark #3 (90°) 20-step mean RMSE deg: CNN' in result.stdout
+    results = json.loads((root / 'docs' / 'results.json').read_text())
+    assert set(results['table4']) == {'convlstmpnet', 'lstm', 'cnn'}
+    for name in ('paper', 'benchmark'):
+        for heading in HEADINGS:
+            row = results['study2'][name][heading]
+            assert set(row) == {'cnn', 'lstm', 'convlstmpnet', 'convlstmpnet_highway', 'arx',
+                                'persistence'}
+            assert len(row['convlstmpnet']['per_step_mean']) == 20
+            assert set(results['study1'][name][heading]) == {'10', '20'}
+            assert set(results['study1'][name][heading]['10']) == {'roll', 'waves', 'roll+waves'}
+    figures = sorted(p.name for p in (root / 'docs' / 'figures').glob('res_*.png'))
+    assert len(figures) == 11 and 'res_fig16_benchmark.png' in figures
+    text = (root / 'docs' / 'results.md').read_text()
+    for needle in ('Table 4', 'Table 5 (paper data)', 'Table 6 (benchmark data)', 'ARX',
+                   'persistence', 'STAR-CCM+', 'Closing note', 'Wall time'):
+        assert needle in text
+    module, meta = artifact.load(root / 'models' / 'convlstmpnet_d20_p20.pt')
+    assert sorted(meta['test_rmse_deg_per_step_by_heading']) == sorted(HEADINGS)
+    assert sorted(meta['fresh_rmse_deg_per_step_by_heading']) == sorted(HEADINGS)
+    assert artifact.load(root / 'models' / 'convlstmpnet_d10_p10.pt')[1]['p'] == 10
+
+
+def test_evaluate_bag_scores_every_window(tmp_path):
+    series = oscillator_series(400)
+    splits = training.make_splits([series], CHANNELS, 10, 10, training.Protocol(max_epochs=1))
+    module, _ = training.train('cnn', splits, 0, training.Protocol(max_epochs=1))
+    meta = training.model_meta('cnn', {}, splits, 0.1, {'data': ['synthetic']})
+    artifact.save(module, meta, tmp_path / 'm.pt')
+    imu_t = np.arange(0.0, 39.9, 0.01)
+    gauge_t = np.arange(0.0, 39.9, 0.05)
+    gauges = {name: (gauge_t, np.interp(gauge_t, series.time, series.values[:, k + 1]))
+              for k, name in enumerate(('bow', 'port', 'starboard'))}
+    bagio.write_bag(tmp_path / 'bag', imu_t, np.interp(imu_t, series.time, series.values[:, 0]),
+                    None, gauges, {'source': 'test'})
+    result = run_tool('bag', str(tmp_path / 'bag'), '--model', str(tmp_path / 'm.pt'))
+    assert result.returncode == 0, result.stderr
+    line = [s for s in result.stdout.splitlines() if 'RMSE deg per step' in s][0]
+    assert len(line.split(':', 1)[1].split('(')[0].split()) == 10
+
+
+def test_evaluate_fails_with_one_line_on_missing_data(tmp_path):
+    result = run_tool('studies', '--quick', '--paper-dir', str(tmp_path))
+    assert result.returncode == 2 and 'paper_150.npz' in result.stderr
+    assert 'Traceback' not in result.stderr
+
+
+def test_paper_numbers_are_the_published_ones():
+    assert evaluate.PAPER_TABLE6['120']['convlstmpnet'] == 3.22126
+    assert evaluate.PAPER_TABLE5['090']['20']['roll+waves'] == 1.46759
