@@ -197,7 +197,7 @@ def main(argv=None):
     ros_start = argv.index('--ros-args') if '--ros-args' in argv else len(argv)
     args = parser.parse_args(argv[1:ros_start])
     if args.rate < 0 or args.start_offset < 0 or args.wait_for_subscribers < 0:
-        parser.error('--rate, --start-offset and --wait-for-subscribers must be >= 0')
+        raise cli.UserError('--rate, --start-offset and --wait-for-subscribers must be >= 0')
     remaps = _parse_remaps(args.remap)
     reader = _open_bag(args.bag)
     try:

@@ -1,0 +1,159 @@
+"""The replay tool as a separate process, observed over DDS by a probe node in this process."""
+import os
+import pathlib
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+from geometry_msgs.msg import PointStamped
+import numpy as np
+import pytest
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.qos import DurabilityPolicy, qos_profile_sensor_data, QoSProfile, ReliabilityPolicy
+from roll_forecaster import bagio
+from rosbags.interfaces import (Qos, QosDurability, QosHistory, QosLiveliness, QosReliability,
+                                QosTime)
+from rosbags.rosbag2 import Reader, StoragePlugin, Writer
+from rosbags.typesys import get_typestore, Stores
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import Imu
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+TIMEOUT = 60
+GAUGE = '/wave_height/bow'
+
+
+@pytest.fixture(scope='module')
+def bag(tmp_path_factory):
+    t = np.arange(0, 4.0, 0.01)
+    t_gauge = np.arange(0, 4.0, 0.05)
+    gauges = {name: (t_gauge, np.sin(t_gauge)) for name in ('bow', 'port', 'starboard')}
+    path = tmp_path_factory.mktemp('replay') / 'bag'
+    bagio.write_bag(path, t, 0.1 * np.sin(t), None, gauges, {'name': 'replay-test'})
+    return path
+
+
+@pytest.fixture(scope='module')
+def probe():
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    node = rclpy.create_node('replay_probe', context=context)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    threading.Thread(target=executor.spin, daemon=True).start()
+    yield node
+    executor.shutdown(timeout_sec=2)
+    node.destroy_node()
+    rclpy.shutdown(context=context)
+
+
+def collect(node, msg_type, topic, qos=100, raw=False):
+    received = []
+    node.create_subscription(msg_type, topic, received.append, qos, raw=raw)
+    return received
+
+
+def replay_command(*args):
+    return [sys.executable, '-m', 'roll_forecaster.replay', *map(str, args)]
+
+
+def replay(*args, wait=True):
+    extra = ['--wait-for-subscribers', '30'] if wait else []
+    return subprocess.run(replay_command(*args, *extra), cwd=REPO, env=os.environ.copy(),
+                          capture_output=True, text=True, timeout=TIMEOUT)
+
+
+def bag_messages(path, topic):
+    with Reader(path) as reader:
+        connections = [c for c in reader.connections if c.topic == topic]
+        return [bytes(data) for _, _, data in reader.messages(connections=connections)]
+
+
+def stamp_of(data):
+    msg = get_typestore(Stores.ROS2_JAZZY).deserialize_cdr(data, 'geometry_msgs/msg/PointStamped')
+    return msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+
+
+def wait_for(condition):
+    end = time.monotonic() + TIMEOUT
+    while not condition():
+        assert time.monotonic() < end, 'timed out'
+        time.sleep(0.05)
+
+
+def test_plays_the_recorded_bytes_in_order_and_records_what_it_played(bag, probe, tmp_path):
+    raw = collect(probe, PointStamped, GAUGE, raw=True)
+    for topic in ('/imu', '/wave_height/port', '/wave_height/starboard'):
+        collect(probe, Imu if topic == '/imu' else PointStamped, topic)
+    result = replay(bag, '--rate', '4', '--record', tmp_path / 'rec')
+    assert result.returncode == 0, result.stderr
+    assert 'replay: 100%' in result.stderr  # the progress line
+    wait_for(lambda: len(raw) == len(bag_messages(bag, GAUGE)))
+    assert raw == bag_messages(bag, GAUGE)
+    for topic in ('/imu', GAUGE):
+        assert bag_messages(tmp_path / 'rec', topic) == bag_messages(bag, topic)
+
+
+def test_start_offset_topic_selection_and_remapping(bag, probe):
+    remapped = collect(probe, PointStamped, '/gauge/bow', raw=True)
+    result = replay(bag, '--rate', '4', '--start-offset', '2', '--topics', GAUGE,
+                    '--remap', f'{GAUGE}:=/gauge/bow')
+    assert result.returncode == 0, result.stderr
+    expected = [m for m in bag_messages(bag, GAUGE) if stamp_of(m) >= bagio.STAMP_ORIGIN + 2]
+    wait_for(lambda: len(remapped) == len(expected))
+    assert remapped == expected
+
+
+def test_clock_follows_the_bag(bag, probe):
+    clocks = collect(probe, Clock, '/clock', qos=QoSProfile(
+        depth=100, reliability=ReliabilityPolicy.BEST_EFFORT))
+    imu = collect(probe, Imu, '/imu')
+    result = replay(bag, '--rate', '4', '--clock', '--topics', '/imu')
+    assert result.returncode == 0, result.stderr
+    wait_for(lambda: clocks and clocks[-1].clock.sec == bagio.STAMP_ORIGIN + 3)
+    seconds = [c.clock.sec + c.clock.nanosec * 1e-9 for c in clocks]
+    assert np.all(np.diff(seconds) >= 0)
+    assert bagio.STAMP_ORIGIN <= seconds[0] and seconds[-1] < bagio.STAMP_ORIGIN + 4
+    assert imu
+
+
+def test_recorded_qos_is_offered_and_loop_plays_until_sigint(probe, tmp_path):
+    qos = Qos(QosHistory.KEEP_LAST, 5, QosReliability.BEST_EFFORT, QosDurability.TRANSIENT_LOCAL,
+              QosTime(0, 0), QosTime(0, 0), QosLiveliness.AUTOMATIC, QosTime(0, 0), False)
+    typestore = get_typestore(Stores.ROS2_JAZZY)
+    point_t = typestore.types['geometry_msgs/msg/PointStamped']
+    with Writer(tmp_path / 'qos', version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        connection = writer.add_connection('/latched', 'geometry_msgs/msg/PointStamped',
+                                           typestore=typestore, offered_qos_profiles=[qos])
+        for i in range(5):
+            msg = point_t(header=typestore.types['std_msgs/msg/Header'](
+                stamp=typestore.types['builtin_interfaces/msg/Time'](sec=i, nanosec=0),
+                frame_id='base_link'), point=typestore.types['geometry_msgs/msg/Point'](
+                x=0.0, y=0.0, z=float(i)))
+            writer.write(connection, i * 10**8,
+                         typestore.serialize_cdr(msg, 'geometry_msgs/msg/PointStamped'))
+    received = collect(probe, PointStamped, '/latched', qos=qos_profile_sensor_data)
+    process = subprocess.Popen(replay_command(tmp_path / 'qos', '--loop', '--rate', '2'),
+                               cwd=REPO, env=os.environ.copy(), stderr=subprocess.PIPE)
+    wait_for(lambda: len(received) > 12)  # more than two passes of the five messages
+    (info,) = probe.get_publishers_info_by_topic('/latched')
+    assert info.qos_profile.reliability == ReliabilityPolicy.BEST_EFFORT
+    assert info.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL
+    process.send_signal(signal.SIGINT)
+    _, err = process.communicate(timeout=TIMEOUT)
+    assert process.returncode == 0, err
+
+
+@pytest.mark.parametrize('args, reason', [
+    (['/no/such/bag'], 'cannot read bag'),
+    (['BAG', '--rate', '-1'], 'must be >= 0'),
+    (['BAG', '--topics', '/nope'], "no topic(s) ['/nope']"),
+    (['BAG', '--remap', 'nonsense'], 'is not FROM:=TO'),
+])
+def test_bad_arguments_exit_non_zero_with_one_line(bag, args, reason):
+    result = replay(*[bag if a == 'BAG' else a for a in args], wait=False)
+    assert result.returncode == 2
+    assert reason in result.stderr and len(result.stderr.strip().splitlines()) == 1
