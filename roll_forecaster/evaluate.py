@@ -6,7 +6,6 @@ datasets and can write the shipped models; ``evaluate bag`` runs a model over ev
 bag offline; ``evaluate live`` compares a node's recorded forecasts with that offline run.
 """
 
-from dataclasses import asdict, replace
 import json
 import pathlib
 import sys
@@ -145,25 +144,21 @@ def plot_headings(path, table, per_heading):
     figure.savefig(path, dpi=90)
 
 
-def ship(benchmark, extra, chosen, trained20, models_dir, settings, protocol, data_files):
+def ship(benchmark, extra, chosen, shipped, models_dir, settings, data_files):
     """
-    Write the shipped models: the chosen all-heading d = p = 20 model and its p = 10 variant.
+    Write the chosen all-heading models, d = p = 20 and d = p = 10, to ``models_dir``.
 
     Each carries per-heading test RMSE per step (and on the unseen benchmark runs if present).
     """
-    arch, module, splits, epochs = trained20
     labels = list(benchmark)
-    shipped = {}
-    for p in (20, 10):
-        if p == 10:
-            splits = training.make_splits(list(benchmark.values()), list(CHANNELS), 10, 10,
-                                          protocol)
-            module, history = training.train(arch, splits, settings.seeds[0], protocol)
-            epochs = history['epochs_run']
+    written = {}
+    pathlib.Path(models_dir).mkdir(parents=True, exist_ok=True)
+    for p, (module, history, splits) in sorted(shipped.items(), reverse=True):
         info = {'data': data_files, 'labels': labels, 'seed': settings.seeds[0],
-                'epochs_run': epochs, 'protocol': asdict(protocol),
-                'selection': f'{chosen}: lowest mean validation RMSE/ARX over headings'}
-        meta = training.model_meta(arch, hyperparameters_of(make_config(arch)), splits,
+                'epochs_run': history['epochs_run'], 'best_epoch': history['best_epoch'],
+                'protocol': history['protocol'],
+                'selection': 'lowest mean validation RMSE/ARX over headings (d = p = 20)'}
+        meta = training.model_meta(chosen, hyperparameters_of(make_config(chosen)), splits,
                                    benchmark[labels[0]].dt, info)
         meta['validation_rmse_deg_per_step'] = training.rmse_deg_per_step(
             training.predict(module, splits.validation.x), splits.validation.y).tolist()
@@ -173,60 +168,49 @@ def ship(benchmark, extra, chosen, trained20, models_dir, settings, protocol, da
             meta[f'{kind}_rmse_deg_per_step_by_heading'] = dict(zip(
                 series, studies.score_on_windows(module, list(series.values()), p, p,
                                                  list(CHANNELS))))
-        pathlib.Path(models_dir).mkdir(parents=True, exist_ok=True)
         path = pathlib.Path(models_dir) / DEFAULT_MODELS[p]
         artifact.save(module, meta, path)
-        shipped[str(p)] = {'path': str(path), 'arch': arch, **{
+        written[str(p)] = {'path': str(path), 'arch': chosen, **{
             key: value for key, value in meta.items() if key.endswith('_by_heading')}}
-    return shipped
+    return written
 
 
 def run_studies(args):
-    """All studies; return the results dict (JSON-ready) and the figure inputs."""
+    """Run all studies; return the results dict (JSON-ready) and the figure inputs."""
     settings = studies.Settings.quick() if args.quick else studies.Settings()
     sets, extra = read_sets(args.paper_dir, args.benchmark_dir)
-    dt = sets['benchmark']['150'].dt
-    n_sets = len(sets)
     per_set = len(studies.HEADINGS) * len(settings.seeds) * (
         len(settings.horizons) * len(studies.FEATURES) + len(studies.STUDY2_ARCHS))
-    total = n_sets * per_set + studies.count_cv(sets['paper'], settings) + 3 + (
-        1 if args.models_dir else 0)
-    results = {'settings': settings.as_dict(), 'command': args.command_line,
-               'datasets': {name: {h: s.scenario for h, s in data.items()}
-                            for name, data in sets.items()}}
+    total = len(sets) * per_set + studies.count_cv(sets['paper'], settings) + 5
+    results = {'settings': settings.as_dict(), 'command': args.command_line, 'jobs': args.jobs,
+               'datasets': {name: {h: dict(s.scenario, samples=len(s.time))
+                                   for h, s in data.items()} for name, data in sets.items()}}
     figures = {}
     start = time.perf_counter()
-    with tqdm(total=total, desc='studies', unit='run') as bar:
-        def tick():
-            bar.update(1)
+    with tqdm(total=total, desc='studies', unit='run') as bar, studies.Trainer(
+            args.jobs, lambda: bar.update(1)) as trainer:
         bar.set_postfix(stage='Table 4 CV')
-        results['table4'] = studies.cross_validate(sets['paper'], settings, tick)
+        results['table4'] = studies.cross_validate(sets['paper'], settings, trainer)
         for name, data in sets.items():
             protocol = settings.paper_protocol if name == 'paper' else settings.benchmark_protocol
             bar.set_postfix(stage=f'Study I {name}')
             results.setdefault('study1', {})[name], traces1 = studies.study_one(
-                data, settings, protocol, tick)
+                data, settings, protocol, trainer)
             bar.set_postfix(stage=f'Study II {name}')
             results.setdefault('study2', {})[name], traces2 = studies.study_two(
-                data, settings, protocol, tick)
+                data, settings, protocol, trainer)
             figures[name] = (traces1, traces2)
-        bar.set_postfix(stage='all-heading model')
-        protocol = settings.benchmark_protocol
-        table, chosen, module, splits, labels = studies.all_heading_models(
-            sets['benchmark'], settings, protocol, tick)
-        results['all_headings'] = table
-        results['all_headings_chosen'] = chosen
-        if args.models_dir:
-            bar.set_postfix(stage='shipped models')
-            data_files = [str(pathlib.Path(args.benchmark_dir) / f'bench_{h}.npz')
-                          for h in studies.HEADINGS]
-            trained20 = (*module, splits, table[chosen]['epochs_run'])
-            results['shipped'] = ship(sets['benchmark'], extra, chosen, trained20,
-                                      args.models_dir, settings,
-                                      replace(protocol, balance=True), data_files)
-            tick()
+        bar.set_postfix(stage='all-heading models')
+        table, chosen, shipped = studies.all_heading_models(
+            sets['benchmark'], settings, settings.benchmark_protocol, trainer)
+        results['all_headings'], results['all_headings_chosen'] = table, chosen
+    if args.models_dir:
+        data_files = [str(pathlib.Path(args.benchmark_dir) / f'bench_{h}.npz')
+                      for h in studies.HEADINGS]
+        results['shipped'] = ship(sets['benchmark'], extra, chosen, shipped, args.models_dir,
+                                  settings, data_files)
     results['wall_time_s'] = time.perf_counter() - start
-    return results, figures, dt
+    return results, figures, sets['benchmark']['150'].dt
 
 
 def write_figures(out_dir, figures, results, dt):
@@ -440,6 +424,8 @@ def main(argv=None):
     run.add_argument('--out-dir', default='docs', help='results.md, results.json, figures/')
     run.add_argument('--models-dir', help='also write the shipped models here (models)')
     run.add_argument('--quick', action='store_true', help='one seed, two epochs (tests)')
+    run.add_argument('--jobs', type=int, default=1,
+                     help='worker processes (one thread each); results do not depend on it')
     bag = commands.add_parser('bag', help='score a model over every window of a bag')
     bag.add_argument('bag', help='rosbag2 bag with the model inputs')
     bag.add_argument('--model', default=str(pathlib.Path('models') / DEFAULT_MODELS[20]))

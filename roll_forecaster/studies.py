@@ -7,15 +7,17 @@ Every network is trained with several seeds (mean +- std reported) and stands be
 persistence fitted on the same splits and windows.
 """
 
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
 import itertools
-import time
+from multiprocessing import get_context
 
 import numpy as np
 from roll_forecaster import CHANNELS, training
 from roll_forecaster.baselines import ARX, persistence_forecast
 from roll_forecaster.dataset import sliding_windows
 from roll_forecaster.models import hyperparameters_of, make_config
+import torch
 
 HEADINGS = ('150', '120', '090')  # the paper's datasets #1, #2, #3
 FEATURES = {'roll': ['roll'], 'waves': ['wave_bow', 'wave_port', 'wave_starboard'],
@@ -75,18 +77,54 @@ def baselines(splits):
     return rows
 
 
-def trained(arch, splits, settings_seeds, protocol, hyperparameters=None, tick=None):
-    """Train ``arch`` once per seed; return summary, seed-0 test forecast, seed-0 module."""
-    curves, first = [], None
-    for seed in settings_seeds:
-        module, _ = training.train(arch, splits, seed, protocol, hyperparameters)
-        forecast = training.predict(module, splits.test.x)
-        curves.append(training.rmse_deg_per_step(forecast, splits.test.y))
-        if first is None:
-            first = (forecast, module)
-        if tick:
-            tick()
-    return summarise(curves), first[0], first[1]
+def _start_worker():
+    torch.set_num_threads(1)
+
+
+def _train_task(task):
+    arch, splits, seed, protocol, hyperparameters = task
+    return training.train(arch, splits, seed, protocol, hyperparameters)
+
+
+class Trainer:
+    """
+    Run training tasks here (jobs=1) or in worker processes with one thread each.
+
+    A task is (arch, splits, seed, protocol, hyperparameters); every task is seeded on its own,
+    so the results do not depend on the number of jobs.
+    """
+
+    def __init__(self, jobs=1, tick=None):
+        self.jobs, self.tick, self.pool = jobs, tick, None
+
+    def __enter__(self):
+        if self.jobs > 1:
+            self.pool = ProcessPoolExecutor(self.jobs, mp_context=get_context('spawn'),
+                                            initializer=_start_worker)
+        return self
+
+    def __exit__(self, *exc):
+        if self.pool is not None:
+            self.pool.shutdown(cancel_futures=True)
+
+    def run(self, tasks):
+        """Return (module, history) per task, in order."""
+        results = []
+        outputs = (map(_train_task, tasks) if self.pool is None
+                   else self.pool.map(_train_task, tasks))
+        for output in outputs:
+            results.append(output)
+            if self.tick:
+                self.tick()
+        return results
+
+
+def scored(fits, splits):
+    """Summary over seeds of test RMSE curves, and the first seed's test forecast."""
+    forecasts = [training.predict(module, splits.test.x) for module, _ in fits]
+    summary = summarise([training.rmse_deg_per_step(f, splits.test.y) for f in forecasts])
+    summary['epochs_run'] = [history['epochs_run'] for _, history in fits]
+    return summary, forecasts[0]
 
 
 def origins(n_windows, count=4):
@@ -94,31 +132,38 @@ def origins(n_windows, count=4):
     return np.linspace(0, n_windows - 1, count + 2)[1:-1].round().astype(int).tolist()
 
 
-def study_one(datasets, settings, protocol, tick=None):
+def study_one(datasets, settings, protocol, trainer):
     """Study I: LSTM with roll / waves / roll+waves, p = 10 and 20, per heading."""
+    cases = [(heading, p, feature, training.make_splits([series], channels, p, p, protocol))
+             for heading, series in datasets.items()
+             for p, (feature, channels) in itertools.product(settings.horizons, FEATURES.items())]
+    n = len(settings.seeds)
+    fits = trainer.run([('lstm', case[3], seed, protocol, None)
+                        for case in cases for seed in settings.seeds])
     results, traces = {}, {}
-    for heading, series in datasets.items():
-        for p, (feature, channels) in itertools.product(settings.horizons, FEATURES.items()):
-            splits = training.make_splits([series], channels, p, p, protocol)
-            summary, forecast, _ = trained('lstm', splits, settings.seeds, protocol, tick=tick)
-            row = {'lstm': summary}
-            for name, (stats, _) in baselines(splits).items():
-                row[name] = stats
-            results.setdefault(heading, {}).setdefault(str(p), {})[feature] = row
-            traces.setdefault(heading, {}).setdefault(str(p), {})[feature] = (
-                forecast, splits.test.y)
+    for k, (heading, p, feature, splits) in enumerate(cases):
+        summary, forecast = scored(fits[k * n:(k + 1) * n], splits)
+        row = {'lstm': summary}
+        for name, (stats, _) in baselines(splits).items():
+            row[name] = stats
+        results.setdefault(heading, {}).setdefault(str(p), {})[feature] = row
+        traces.setdefault(heading, {}).setdefault(str(p), {})[feature] = (forecast, splits.test.y)
     return results, traces
 
 
-def study_two(datasets, settings, protocol, tick=None):
+def study_two(datasets, settings, protocol, trainer):
     """Study II: CNN, LSTM, ConvLSTMPNet (plain, highway), roll+waves, p = 20, per heading."""
+    cases = {heading: training.make_splits([series], list(CHANNELS), 20, 20, protocol)
+             for heading, series in datasets.items()}
+    n = len(settings.seeds)
+    fits = trainer.run([(arch, splits, seed, protocol, None) for splits in cases.values()
+                        for arch in STUDY2_ARCHS for seed in settings.seeds])
     results, traces = {}, {}
-    for heading, series in datasets.items():
-        splits = training.make_splits([series], list(CHANNELS), 20, 20, protocol)
+    for k, (heading, splits) in enumerate(cases.items()):
         row, forecasts = {}, {}
-        for arch in STUDY2_ARCHS:
-            row[arch], forecasts[arch], _ = trained(arch, splits, settings.seeds, protocol,
-                                                    tick=tick)
+        for j, arch in enumerate(STUDY2_ARCHS):
+            start = (k * len(STUDY2_ARCHS) + j) * n
+            row[arch], forecasts[arch] = scored(fits[start:start + n], splits)
         for name, (stats, forecast) in baselines(splits).items():
             row[name], forecasts[name] = stats, forecast
         results[heading] = row
@@ -136,34 +181,35 @@ def cv_candidates(settings):
     return grid
 
 
-def cross_validate(datasets, settings, tick=None):
+def cross_validate(datasets, settings, trainer):
     """
     Table 4: rolling-origin CV (Fig. 11) over the training parts, roll+waves, d = p = 20.
 
     Score: mean over rounds and headings of the test-block MSE (deg^2), one seed.
     """
-    grid, table = cv_candidates(settings), {}
-    folds = {heading: training.rolling_origin_folds([series], settings.cv_blocks,
-                                                    settings.cv_first)
-             for heading, series in datasets.items()}
-    for arch, candidates in grid.items():
-        scores = []
-        for hyperparameters in candidates:
-            mse = []
-            for rounds in folds.values():
-                for truncated, fraction in rounds:
-                    protocol = replace(settings.cv_protocol, train_fraction=fraction)
-                    splits = training.make_splits(truncated, list(CHANNELS), 20, 20, protocol)
-                    module, _ = training.train(arch, splits, settings.seeds[0], protocol,
-                                               hyperparameters)
-                    forecast = training.predict(module, splits.test.x)
-                    mse.append(float(np.mean(np.degrees(forecast - splits.test.y) ** 2)))
-                    if tick:
-                        tick()
-            scores.append({'hyperparameters': hyperparameters, 'mse_deg2': float(np.mean(mse))})
-        best = min(scores, key=lambda s: s['mse_deg2'])
-        table[arch] = {'candidates': scores, 'best': best['hyperparameters'],
-                       'paper': hyperparameters_of(make_config(arch))}
+    folds = []
+    for series in datasets.values():
+        for truncated, fraction in training.rolling_origin_folds(
+                [series], settings.cv_blocks, settings.cv_first):
+            protocol = replace(settings.cv_protocol, train_fraction=fraction)
+            folds.append((training.make_splits(truncated, list(CHANNELS), 20, 20, protocol),
+                          protocol))
+    candidates = [(arch, hyperparameters) for arch, grid in cv_candidates(settings).items()
+                  for hyperparameters in grid]
+    fits = trainer.run([(arch, splits, settings.seeds[0], protocol, hyperparameters)
+                        for arch, hyperparameters in candidates for splits, protocol in folds])
+    table = {}
+    for k, (arch, hyperparameters) in enumerate(candidates):
+        mse = [float(np.mean(np.degrees(training.predict(module, splits.test.x)
+                                        - splits.test.y) ** 2))
+               for (module, _), (splits, _) in zip(fits[k * len(folds):(k + 1) * len(folds)],
+                                                   folds)]
+        entry = table.setdefault(arch, {'candidates': [],
+                                        'paper': hyperparameters_of(make_config(arch))})
+        entry['candidates'].append({'hyperparameters': hyperparameters,
+                                    'mse_deg2': float(np.mean(mse))})
+    for entry in table.values():
+        entry['best'] = min(entry['candidates'], key=lambda c: c['mse_deg2'])['hyperparameters']
     return table
 
 
@@ -186,43 +232,48 @@ def validation_ratio(module, splits, arx):
     return ratios
 
 
-def all_heading_models(datasets, settings, protocol, tick=None):
+def all_heading_models(datasets, settings, protocol, trainer):
     """
     Train one ConvLSTMPNet for every heading and choose the shipped architecture.
 
-    Candidates: plain and highway with the heading-balanced loss, and plain unbalanced to show
-    the problem; the choice is made on the validation slices.
-
-    Returns the comparison table and the chosen (arch, d=p=20 module, splits, labels).
+    Candidates at d = p = 20: plain and highway with the heading-balanced loss, and plain with
+    the plain loss to show the problem; the choice is made on the validation slices (RMSE over
+    ARX's, averaged over headings). Both balanced candidates are also trained at d = p = 10.
+    Returns the comparison table, the chosen arch, and {p: (module, history, splits)} of it.
     """
     labels = list(datasets)
-    splits = training.make_splits(list(datasets.values()), list(CHANNELS), 20, 20,
-                                  replace(protocol, balance=True))
-    arx = ARX().fit(splits.fit.x, splits.fit.y)
-    candidates = [('convlstmpnet', False), ('convlstmpnet', True),
-                  ('convlstmpnet_highway', True)]
-    table, modules = {}, {}
-    for arch, balance in candidates:
-        run_protocol = replace(protocol, balance=balance)
-        module, history = training.train(arch, splits, settings.seeds[0], run_protocol)
-        name = f"{arch}{'' if balance else ' (unbalanced loss)'}"
-        table[name] = {'test_rmse_deg_per_step_by_heading':
-                       training.test_rmse_by_group(module, splits, labels),
-                       'validation_rmse_over_arx_by_heading':
-                       dict(zip(labels, validation_ratio(module, splits, arx))),
-                       'epochs_run': history['epochs_run'], 'balance': balance}
-        modules[name] = (arch, module)
-        if tick:
-            tick()
-    forecast = arx.predict(splits.test.x)
+    balanced = replace(protocol, balance=True)
+    splits = {p: training.make_splits(list(datasets.values()), list(CHANNELS), p, p, balanced)
+              for p in (20, 10)}
+    candidates = [('convlstmpnet', False, 20), ('convlstmpnet', True, 20),
+                  ('convlstmpnet_highway', True, 20), ('convlstmpnet', True, 10),
+                  ('convlstmpnet_highway', True, 10)]
+    fits = trainer.run([(arch, splits[p], settings.seeds[0],
+                         balanced if balance else protocol, None)
+                        for arch, balance, p in candidates])
+    arx = ARX().fit(splits[20].fit.x, splits[20].fit.y)
+    table = {}
+    for (arch, balance, p), (module, history) in zip(candidates, fits):
+        if p != 20:
+            continue
+        table[f"{arch}{'' if balance else ' (unbalanced loss)'}"] = {
+            'arch': arch, 'balance': balance, 'epochs_run': history['epochs_run'],
+            'test_rmse_deg_per_step_by_heading':
+            training.test_rmse_by_group(module, splits[20], labels),
+            'validation_rmse_over_arx_by_heading':
+            dict(zip(labels, validation_ratio(module, splits[20], arx)))}
+    forecast = arx.predict(splits[20].test.x)
+    group = splits[20].test.group
     table['arx'] = {'test_rmse_deg_per_step_by_heading': {
-        label: training.rmse_deg_per_step(forecast[splits.test.group == g],
-                                          splits.test.y[splits.test.group == g]).tolist()
+        label: training.rmse_deg_per_step(forecast[group == g],
+                                          splits[20].test.y[group == g]).tolist()
         for g, label in enumerate(labels)}}
-    balanced = [name for name, arch_balance in zip(table, candidates) if arch_balance[1]]
-    chosen = min(balanced, key=lambda n: np.mean(
-        list(table[n]['validation_rmse_over_arx_by_heading'].values())))
-    return table, chosen, modules[chosen], splits, labels
+    chosen = min((arch for arch, balance, p in candidates if balance and p == 20),
+                 key=lambda arch: np.mean(list(
+                     table[arch]['validation_rmse_over_arx_by_heading'].values())))
+    shipped = {p: (*fit, splits[p]) for (arch, balance, p), fit in zip(candidates, fits)
+               if arch == chosen and balance}
+    return table, chosen, shipped
 
 
 def score_on_windows(module, series_list, d, p, channels):
@@ -232,8 +283,3 @@ def score_on_windows(module, series_list, d, p, channels):
         x, y = sliding_windows(series.select(channels), series.select(['roll'])[:, 0], d, p)
         scores.append(training.rmse_deg_per_step(training.predict(module, x), y).tolist())
     return scores
-
-
-def elapsed(start):
-    """Seconds since ``start`` (time.perf_counter)."""
-    return time.perf_counter() - start
