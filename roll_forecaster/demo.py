@@ -22,6 +22,7 @@ import numpy as np
 
 from roll_forecaster import artifact, cli, scoring
 from roll_forecaster.cli import UserError
+import torch
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 STARTUP_TIMEOUT = 60.0  # s the replay waits for the node's subscriptions
@@ -126,6 +127,7 @@ def main(argv=None):
                         help='colcon install base holding roll_forecaster')
     parser.add_argument('--out', default=str(REPO / 'out' / 'demo'), help='output folder')
     args = parser.parse_args(argv)
+    torch.set_num_threads(1)  # scoring shares the machine with the node it just measured
     if args.rate <= 0:
         raise UserError('--rate must be > 0: the demo measures real-time latency')
     meta = artifact.load(args.model)[1]

@@ -98,6 +98,7 @@ class RollForecaster(Node):
 
     def __init__(self):
         super().__init__('roll_forecaster')
+        self.assembler = None  # until the parameters are declared and the model is loaded
         self.add_on_set_parameters_callback(self._on_set_parameters)
         try:
             for name, (default, descriptor) in PARAMETERS.items():
@@ -157,7 +158,7 @@ class RollForecaster(Node):
             if reason:
                 return SetParametersResult(successful=False, reason=reason)
         for parameter in parameters:
-            if not hasattr(self, 'assembler'):
+            if self.assembler is None:
                 break  # still declaring: __init__ reads the values itself
             if parameter.name == 'max_input_staleness':
                 self.assembler.max_gap = parameter.value

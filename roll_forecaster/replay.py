@@ -55,7 +55,7 @@ def recorded_qos(connection):
     offered = profiles[0]
     return QoSProfile(
         history=_policy(HistoryPolicy, offered.history, HistoryPolicy.KEEP_LAST),
-        depth=max(int(offered.depth), 10),
+        depth=int(offered.depth) or 10,
         reliability=_policy(ReliabilityPolicy, offered.reliability, ReliabilityPolicy.RELIABLE),
         durability=_policy(DurabilityPolicy, offered.durability, DurabilityPolicy.VOLATILE))
 
@@ -89,8 +89,7 @@ class Recorder:
     def connection(self, topic, msgtype):
         if topic not in self.connections:
             self.connections[topic] = self.writer.add_connection(
-                topic, msgtype, typestore=self.typestore,
-                serialization_format='cdr')
+                topic, msgtype, typestore=self.typestore)
         return self.connections[topic]
 
     def write(self, topic, msgtype, data):

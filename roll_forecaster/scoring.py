@@ -22,6 +22,16 @@ def _ticks(times, dt):
     return np.rint(np.asarray(times) / dt).astype(np.int64)
 
 
+def _channel_of(topic):
+    """Return the input channel a recorded topic carries (namespaced too), or None."""
+    if topic.endswith(bagio.IMU_TOPIC):
+        return 'roll'
+    for gauge, gauge_topic in bagio.GAUGE_TOPICS.items():
+        if topic.endswith(gauge_topic):
+            return f'wave_{gauge}'
+    return None
+
+
 def offline_forecasts(module, meta, bag_path):
     """Run the model over every window of the bag: {tick: forecast [p] rad}."""
     d, dt = meta['d'], float(meta['dt'])
@@ -92,7 +102,7 @@ def read_recording(recorded_bag, dt):
                     forecasts[tick] = np.array([point.positions[0] for point in msg.points])
                     received[tick] = log_time
                     continue
-                channel = bagio._channel_of(topic)
+                channel = _channel_of(topic)
                 if channel is not None:
                     msg = typestore.deserialize_cdr(data, msgtype)
                     stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
