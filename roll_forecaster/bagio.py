@@ -93,13 +93,15 @@ def write_bag(path, imu_t, roll, pitch, gauges, scenario, angular_velocity=None,
         raise ValueError('imu_t must increase strictly')
     unknown_gauges = set(gauges) - set(GAUGE_TOPICS)
     if unknown_gauges:
-        raise ValueError(f'unknown gauges {sorted(unknown_gauges)}; expected {sorted(GAUGE_TOPICS)}')
+        raise ValueError(
+            f'unknown gauges {sorted(unknown_gauges)}; expected {sorted(GAUGE_TOPICS)}')
 
     ts = _typestore()
     types = ts.types
     header_t, time_t = types['std_msgs/msg/Header'], types['builtin_interfaces/msg/Time']
-    quat_t, vec_t, point_t = (types['geometry_msgs/msg/Quaternion'], types['geometry_msgs/msg/Vector3'],
-                              types['geometry_msgs/msg/Point'])
+    quat_t = types['geometry_msgs/msg/Quaternion']
+    vec_t = types['geometry_msgs/msg/Vector3']
+    point_t = types['geometry_msgs/msg/Point']
     imu_msg_t, point_msg_t = types[IMU_TYPE], types[POINT_TYPE]
 
     def header(stamp_ns):
@@ -152,15 +154,16 @@ def write_bag(path, imu_t, roll, pitch, gauges, scenario, angular_velocity=None,
                     accel, accel_cov = vec_t(*map(float, linear_acceleration[i])), zero_cov
                 msg = imu_msg_t(
                     header=header(stamp),
-                    orientation=quat_t(x=float(qx[i]), y=float(qy[i]), z=float(qz[i]), w=float(qw[i])),
+                    orientation=quat_t(x=float(qx[i]), y=float(qy[i]), z=float(qz[i]),
+                                       w=float(qw[i])),
                     orientation_covariance=orientation_cov, angular_velocity=omega,
                     angular_velocity_covariance=omega_cov, linear_acceleration=accel,
                     linear_acceleration_covariance=accel_cov)
                 writer.write(imu_conn, int(stamp), ts.serialize_cdr(msg, IMU_TYPE))
             else:
                 x, y = GAUGES[name]
-                msg = point_msg_t(header=header(stamp),
-                                  point=point_t(x=float(x), y=float(y), z=float(gauge_data[name][i])))
+                point = point_t(x=float(x), y=float(y), z=float(gauge_data[name][i]))
+                msg = point_msg_t(header=header(stamp), point=point)
                 writer.write(gauge_conns[name], int(stamp), ts.serialize_cdr(msg, POINT_TYPE))
     except BaseException:
         writer.abort()
