@@ -37,6 +37,7 @@ NAMES = {'cnn': 'CNN', 'lstm': 'LSTM', 'convlstmpnet': 'ConvLSTMPNet',
          'convlstmpnet_highway': 'ConvLSTMPNet+highway', 'arx': 'ARX',
          'persistence': 'persistence'}
 DEFAULT_MODELS = {20: 'convlstmpnet_d20_p20.pt', 10: 'convlstmpnet_d10_p10.pt'}
+SOURCE_MODELS = pathlib.Path(__file__).resolve().parents[1] / 'models'
 
 
 def read_sets(paper_dir, benchmark_dir):
@@ -428,11 +429,11 @@ def main(argv=None):
                      help='worker processes (one thread each); results do not depend on it')
     bag = commands.add_parser('bag', help='score a model over every window of a bag')
     bag.add_argument('bag', help='rosbag2 bag with the model inputs')
-    bag.add_argument('--model', default=str(pathlib.Path('models') / DEFAULT_MODELS[20]))
+    bag.add_argument('--model', default=str(SOURCE_MODELS / DEFAULT_MODELS[20]))
     live = commands.add_parser('live', help='score recorded live forecasts of the node')
     live.add_argument('recorded', help='bag recorded from the node (roll_forecast topics)')
     live.add_argument('inputs', help='the input bag replayed into the node')
-    live.add_argument('--model', default=str(pathlib.Path('models') / DEFAULT_MODELS[20]))
+    live.add_argument('--model', default=str(SOURCE_MODELS / DEFAULT_MODELS[20]))
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     args.command_line = 'evaluate ' + ' '.join(sys.argv[1:] if argv is None else argv)

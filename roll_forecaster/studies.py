@@ -33,9 +33,10 @@ class Settings:
     paper_protocol: training.Protocol = field(
         default_factory=lambda: training.Protocol(max_epochs=150, patience=15))
     benchmark_protocol: training.Protocol = field(
-        default_factory=lambda: training.Protocol(max_epochs=30, patience=5))
+        default_factory=lambda: training.Protocol(max_epochs=30, patience=5,
+                                                  max_fit_windows=4000))
     cv_protocol: training.Protocol = field(
-        default_factory=lambda: training.Protocol(max_epochs=100, patience=10))
+        default_factory=lambda: training.Protocol(max_epochs=80, patience=10))
     cv_blocks: int = 5
     cv_first: int = 2
     cv_filters: tuple = (32, 64, 128)

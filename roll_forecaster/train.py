@@ -79,6 +79,8 @@ def main(argv=None):
     parser.add_argument('--seed', type=int, default=0)
     parser.add_argument('--max-epochs', type=int, default=training.Protocol.max_epochs)
     parser.add_argument('--patience', type=int, default=training.Protocol.patience)
+    parser.add_argument('--max-fit-windows', type=int, default=0,
+                        help='per series, keep every k-th training window above this (0: all)')
     parser.add_argument('--balance', action='store_true',
                         help='weight each series by 1/var(roll) (one model for all headings)')
     parser.add_argument('--quick', action='store_true', help='3 epochs (tests)')
@@ -94,7 +96,8 @@ def main(argv=None):
     dt = args.dt if args.dt is not None else (0.1 if args.bag and not args.data else None)
     series, labels = read_data(args.data, args.bag, dt, channels)
     protocol = training.Protocol(max_epochs=3 if args.quick else args.max_epochs,
-                                 patience=args.patience, balance=args.balance)
+                                 patience=args.patience, balance=args.balance,
+                                 max_fit_windows=args.max_fit_windows)
     splits = training.make_splits(series, channels, args.lookback, args.horizon, protocol)
     with tqdm(total=protocol.max_epochs, desc=f'train {args.arch}', unit='epoch') as bar:
         def progress(epoch, loss):

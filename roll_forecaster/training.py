@@ -5,7 +5,9 @@ Each series is split chronologically 8:2 into a training and a test part; the va
 for early stopping is the end of the training part, never the test part. Min-max scaling to
 (0, 1) is fitted on the training parts only. Windows have look-back d and horizon p; a window
 belongs to the part that holds all of its targets (its look-back may reach into the past before
-the part, which a forecaster at sea also has). Adam, batch 50, MSE, deterministic by seed.
+the part, which a forecaster at sea also has). Adam, batch 50, MSE, deterministic by seed. On
+long runs ``max_fit_windows`` bounds the cost: consecutive windows overlap by all but one
+sample, so keeping every k-th origin loses little.
 Several series (headings, bag segments) can be trained together; ``balance`` then weights each
 series' windows by the inverse variance of its normalised roll, so a heading with small motions
 counts as much in the loss as the beam-sea run with large ones.
@@ -34,6 +36,7 @@ class Protocol:
     patience: int = 20
     balance: bool = False
     highway_lr_factor: float = 0.01
+    max_fit_windows: int = 0  # per series; above it every k-th origin is kept (0: all)
 
 
 @dataclass
@@ -123,6 +126,9 @@ def make_splits(series_list, channels, d, p, protocol=Protocol()):
     for g, ((inputs, roll), (n_fit, n_train, n)) in enumerate(zip(arrays, bounds)):
         for name, (start, stop) in zip(parts, [(0, n_fit), (n_fit, n_train), (n_train, n)]):
             x, y = _windows(inputs, roll, start, stop, d, p)
+            if name == 'fit' and 0 < protocol.max_fit_windows < len(x):
+                stride = -(-len(x) // protocol.max_fit_windows)
+                x, y = x[::stride], y[::stride]
             parts[name].append((x, y, g))
     splits = Splits(**{name: _part(pieces) for name, pieces in parts.items()}, scaler=scaler,
                     channels=tuple(channels), d=d, p=p)

@@ -147,3 +147,14 @@ def test_train_cli_fails_with_one_line(args, message):
     result = run_tool('roll_forecaster.train', *args)
     assert result.returncode == 2
     assert message in result.stderr and 'Traceback' not in result.stderr
+
+
+def test_long_runs_keep_every_kth_training_window_and_all_test_windows():
+    series = oscillator_series(2000)
+    full = training.make_splits([series], CHANNELS, 20, 20)
+    capped = training.make_splits([series], CHANNELS, 20, 20,
+                                  training.Protocol(max_fit_windows=400))
+    stride = -(-len(full.fit.x) // 400)
+    assert len(capped.fit.x) <= 400
+    assert np.array_equal(capped.fit.x, full.fit.x[::stride])
+    assert np.array_equal(capped.test.y, full.test.y)
