@@ -4,11 +4,9 @@ The colcon-installed node, started as `ros2 run` resolves it, fed by the replay 
 Real processes on loopback: the node and the replay run as their installed executables, a probe
 node in this process subscribes to the forecasts.
 """
-import os
 import pathlib
 import signal
 import subprocess
-import sys
 import threading
 import time
 
@@ -60,26 +58,6 @@ def make_model(path, channels):
 
 
 @pytest.fixture(scope='module')
-def installed(tmp_path_factory):
-    """Colcon-build into a temporary prefix; the environment `source install/setup.bash` gives."""
-    base = tmp_path_factory.mktemp('colcon')
-    colcon = pathlib.Path(sys.executable).parent / 'colcon'
-    subprocess.run(
-        [str(colcon), '--log-base', str(base / 'log'), 'build', '--base-paths', str(REPO),
-         '--build-base', str(base / 'build'), '--install-base', str(base / 'install'),
-         '--packages-select', 'roll_forecaster'],
-        cwd=base, check=True, capture_output=True, env=os.environ.copy())
-    prefix = base / 'install' / 'roll_forecaster'
-    env = os.environ.copy()
-    site = next((prefix / 'lib').glob('python3*/site-packages'))
-    env['AMENT_PREFIX_PATH'] = os.pathsep.join(
-        [str(prefix)] + [p for p in [os.environ.get('AMENT_PREFIX_PATH')] if p])
-    env['PYTHONPATH'] = os.pathsep.join(
-        [str(site)] + [p for p in [os.environ.get('PYTHONPATH')] if p])
-    return {'env': env, 'lib': prefix / 'lib' / 'roll_forecaster'}
-
-
-@pytest.fixture(scope='module')
 def data(tmp_path_factory):
     base = tmp_path_factory.mktemp('data')
     return {'bag': make_bag(base / 'voyage', 12.0),
@@ -109,9 +87,9 @@ def collect(node, msg_type, topic):
     return received
 
 
-def start_node(installed, *ros_args):
+def start_node(install, *ros_args):
     return subprocess.Popen(
-        [str(installed['lib'] / 'node'), '--ros-args', *ros_args], env=installed['env'],
+        [str(install['lib'] / 'node'), '--ros-args', *ros_args], env=install['env'],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
@@ -124,10 +102,10 @@ def wait_for(condition, process=None):
         time.sleep(0.05)
 
 
-def replay(installed, *args):
+def replay(install, *args):
     result = subprocess.run(
-        [str(installed['lib'] / 'replay'), *map(str, args), '--wait-for-subscribers', '30'],
-        env=installed['env'], capture_output=True, text=True, timeout=TIMEOUT)
+        [str(install['lib'] / 'replay'), *map(str, args), '--wait-for-subscribers', '30'],
+        env=install['env'], capture_output=True, text=True, timeout=TIMEOUT)
     assert result.returncode == 0, result.stderr
     return result
 
@@ -143,14 +121,15 @@ def tick_of(trajectory):
     return round((trajectory.header.stamp.sec + trajectory.header.stamp.nanosec * 1e-9) / DT)
 
 
-def test_live_forecasts_equal_the_offline_model_on_the_same_windows(installed, data, probe):
+def test_live_forecasts_equal_the_offline_model_on_the_same_windows(
+        colcon_install, data, probe):
     trajectories = collect(probe, JointTrajectory, '/roll_forecast/trajectory')
-    node = start_node(installed, '-p', f"model_path:={data['model']}", '-p', 'use_sim_time:=true',
-                      '-p', 'diagnostics_period:=0.5')
+    node = start_node(colcon_install, '-p', f"model_path:={data['model']}",
+                      '-p', 'use_sim_time:=true', '-p', 'diagnostics_period:=0.5')
     diagnostics = collect(probe, DiagnosticArray, '/diagnostics')
     wait_for(lambda: probe.count_publishers('/roll_forecast/trajectory') > 0, node)
     record = data['dir'] / 'live'
-    replay(installed, data['bag'], '--clock', '--rate', '2', '--record', record)
+    replay(colcon_install, data['bag'], '--clock', '--rate', '2', '--record', record)
     stop(node)
 
     module, meta = artifact.load(data['model'])
@@ -185,20 +164,20 @@ def test_live_forecasts_equal_the_offline_model_on_the_same_windows(installed, d
     assert (values['arch'], values['d'], values['p']) == ('window-linear', str(D), str(P))
 
 
-def test_namespace_remap_params_file_and_a_roll_only_model(installed, data, probe):
+def test_namespace_remap_params_file_and_a_roll_only_model(colcon_install, data, probe):
     overrides = data['dir'] / 'overrides.yaml'
     overrides.write_text(yaml.safe_dump({'/**/roll_forecaster': {'ros__parameters': {
         'model_path': str(data['roll_model']), 'forecast_topic': 'roll_ahead'}}}))
     arrays = collect(probe, Float64MultiArray, '/ship/roll_ahead')
     trajectories = collect(probe, JointTrajectory, '/ship/roll_ahead/trajectory')
     node = start_node(
-        installed, '-r', '__ns:=/ship', '-r', 'imu:=sensors/imu',
+        colcon_install, '-r', '__ns:=/ship', '-r', 'imu:=sensors/imu',
         '--params-file', str(REPO / 'config' / 'roll_forecaster.yaml'),
         '--params-file', str(overrides))
     wait_for(lambda: probe.count_publishers('/ship/roll_ahead') > 0, node)
     assert probe.count_subscribers('/ship/sensors/imu') == 1
     assert probe.count_subscribers('/ship/wave_height/bow') == 0  # roll-only: no gauges
-    replay(installed, data['bag'], '--rate', '4', '--topics', '/imu',
+    replay(colcon_install, data['bag'], '--rate', '4', '--topics', '/imu',
            '--remap', '/imu:=/ship/sensors/imu')
     wait_for(lambda: len(arrays) == len(trajectories) > 0)
     stop(node, signal.SIGTERM)
@@ -212,8 +191,9 @@ def test_namespace_remap_params_file_and_a_roll_only_model(installed, data, prob
     assert (dim.label, dim.size, dim.stride, len(arrays[0].data)) == ('horizon', P, P, P)
 
 
-def test_parameters_are_validated_with_a_reason(installed, data, probe):
-    node = start_node(installed, '-r', '__node:=checked', '-p', f"model_path:={data['model']}")
+def test_parameters_are_validated_with_a_reason(colcon_install, data, probe):
+    node = start_node(colcon_install, '-r', '__node:=checked',
+                      '-p', f"model_path:={data['model']}")
     client = AsyncParameterClient(probe, 'checked')
     assert client.wait_for_services(timeout_sec=TIMEOUT)
 
@@ -235,10 +215,10 @@ def test_parameters_are_validated_with_a_reason(installed, data, probe):
     (['-p', 'model_path:=/no/such/model.pt'], 'not a file'),
 ])
 def test_unusable_configuration_exits_at_start_up_with_one_line(
-        installed, data, ros_args, reason):
+        colcon_install, data, ros_args, reason):
     ros_args = ['-p', f"model_path:={data['model']}", *ros_args]  # a later -p wins
-    result = subprocess.run([str(installed['lib'] / 'node'), '--ros-args', *ros_args],
-                            env=installed['env'], capture_output=True, text=True,
+    result = subprocess.run([str(colcon_install['lib'] / 'node'), '--ros-args', *ros_args],
+                            env=colcon_install['env'], capture_output=True, text=True,
                             timeout=TIMEOUT)
     assert result.returncode == 2
     assert len(result.stderr.strip().splitlines()) == 1 and reason in result.stderr

@@ -1,9 +1,6 @@
-"""The replay tool as a separate process, observed over DDS by a probe node in this process."""
-import os
-import pathlib
+"""The installed replay tool as a separate process, observed over DDS by a probe node here."""
 import signal
 import subprocess
-import sys
 import threading
 import time
 
@@ -21,7 +18,6 @@ from rosbags.typesys import get_typestore, Stores
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import Imu
 
-REPO = pathlib.Path(__file__).resolve().parents[1]
 TIMEOUT = 60
 GAUGE = '/wave_height/bow'
 
@@ -56,13 +52,14 @@ def collect(node, msg_type, topic, qos=100, raw=False):
     return received
 
 
-def replay_command(*args):
-    return [sys.executable, '-m', 'roll_forecaster.replay', *map(str, args)]
+def replay_command(install, *args):
+    """Return the command line of the installed replay executable (as `ros2 run` finds it)."""
+    return [str(install['lib'] / 'replay'), *map(str, args)]
 
 
-def replay(*args, wait=True):
+def replay(install, *args, wait=True):
     extra = ['--wait-for-subscribers', '30'] if wait else []
-    return subprocess.run(replay_command(*args, *extra), cwd=REPO, env=os.environ.copy(),
+    return subprocess.run(replay_command(install, *args, *extra), env=install['env'],
                           capture_output=True, text=True, timeout=TIMEOUT)
 
 
@@ -84,11 +81,12 @@ def wait_for(condition):
         time.sleep(0.05)
 
 
-def test_plays_the_recorded_bytes_in_order_and_records_what_it_played(bag, probe, tmp_path):
+def test_plays_the_recorded_bytes_in_order_and_records_what_it_played(
+        colcon_install, bag, probe, tmp_path):
     raw = collect(probe, PointStamped, GAUGE, raw=True)
     for topic in ('/imu', '/wave_height/port', '/wave_height/starboard'):
         collect(probe, Imu if topic == '/imu' else PointStamped, topic)
-    result = replay(bag, '--rate', '4', '--record', tmp_path / 'rec')
+    result = replay(colcon_install, bag, '--rate', '4', '--record', tmp_path / 'rec')
     assert result.returncode == 0, result.stderr
     assert 'replay: 100%' in result.stderr  # the progress line
     wait_for(lambda: len(raw) == len(bag_messages(bag, GAUGE)))
@@ -97,9 +95,9 @@ def test_plays_the_recorded_bytes_in_order_and_records_what_it_played(bag, probe
         assert bag_messages(tmp_path / 'rec', topic) == bag_messages(bag, topic)
 
 
-def test_start_offset_topic_selection_and_remapping(bag, probe):
+def test_start_offset_topic_selection_and_remapping(colcon_install, bag, probe):
     remapped = collect(probe, PointStamped, '/gauge/bow', raw=True)
-    result = replay(bag, '--rate', '4', '--start-offset', '2', '--topics', GAUGE,
+    result = replay(colcon_install, bag, '--rate', '4', '--start-offset', '2', '--topics', GAUGE,
                     '--remap', f'{GAUGE}:=/gauge/bow')
     assert result.returncode == 0, result.stderr
     expected = [m for m in bag_messages(bag, GAUGE) if stamp_of(m) >= bagio.STAMP_ORIGIN + 2]
@@ -107,11 +105,11 @@ def test_start_offset_topic_selection_and_remapping(bag, probe):
     assert remapped == expected
 
 
-def test_clock_follows_the_bag(bag, probe):
+def test_clock_follows_the_bag(colcon_install, bag, probe):
     clocks = collect(probe, Clock, '/clock', qos=QoSProfile(
         depth=100, reliability=ReliabilityPolicy.BEST_EFFORT))
     imu = collect(probe, Imu, '/imu')
-    result = replay(bag, '--rate', '4', '--clock', '--topics', '/imu')
+    result = replay(colcon_install, bag, '--rate', '4', '--clock', '--topics', '/imu')
     assert result.returncode == 0, result.stderr
     wait_for(lambda: clocks and clocks[-1].clock.sec == bagio.STAMP_ORIGIN + 3)
     seconds = [c.clock.sec + c.clock.nanosec * 1e-9 for c in clocks]
@@ -120,7 +118,7 @@ def test_clock_follows_the_bag(bag, probe):
     assert imu
 
 
-def test_recorded_qos_is_offered_and_loop_plays_until_sigint(probe, tmp_path):
+def test_recorded_qos_is_offered_and_loop_plays_until_sigint(colcon_install, probe, tmp_path):
     qos = Qos(QosHistory.KEEP_LAST, 5, QosReliability.BEST_EFFORT, QosDurability.TRANSIENT_LOCAL,
               QosTime(0, 0), QosTime(0, 0), QosLiveliness.AUTOMATIC, QosTime(0, 0), False)
     typestore = get_typestore(Stores.ROS2_JAZZY)
@@ -136,8 +134,9 @@ def test_recorded_qos_is_offered_and_loop_plays_until_sigint(probe, tmp_path):
             writer.write(connection, i * 10**8,
                          typestore.serialize_cdr(msg, 'geometry_msgs/msg/PointStamped'))
     received = collect(probe, PointStamped, '/latched', qos=qos_profile_sensor_data)
-    process = subprocess.Popen(replay_command(tmp_path / 'qos', '--loop', '--rate', '2'),
-                               cwd=REPO, env=os.environ.copy(), stderr=subprocess.PIPE)
+    process = subprocess.Popen(
+        replay_command(colcon_install, tmp_path / 'qos', '--loop', '--rate', '2'),
+        env=colcon_install['env'], stderr=subprocess.PIPE)
     wait_for(lambda: len(received) > 12)  # more than two passes of the five messages
     (info,) = probe.get_publishers_info_by_topic('/latched')
     assert info.qos_profile.reliability == ReliabilityPolicy.BEST_EFFORT
@@ -153,7 +152,7 @@ def test_recorded_qos_is_offered_and_loop_plays_until_sigint(probe, tmp_path):
     (['BAG', '--topics', '/nope'], "no topic(s) ['/nope']"),
     (['BAG', '--remap', 'nonsense'], 'is not FROM:=TO'),
 ])
-def test_bad_arguments_exit_non_zero_with_one_line(bag, args, reason):
-    result = replay(*[bag if a == 'BAG' else a for a in args], wait=False)
+def test_bad_arguments_exit_non_zero_with_one_line(colcon_install, bag, args, reason):
+    result = replay(colcon_install, *[bag if a == 'BAG' else a for a in args], wait=False)
     assert result.returncode == 2
     assert reason in result.stderr and len(result.stderr.strip().splitlines()) == 1
