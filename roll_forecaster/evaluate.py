@@ -181,7 +181,7 @@ def run_studies(args):
     settings = studies.Settings.quick() if args.quick else studies.Settings()
     sets, extra = read_sets(args.paper_dir, args.benchmark_dir)
     per_set = len(studies.HEADINGS) * len(settings.seeds) * (
-        len(settings.horizons) * len(studies.FEATURES) + len(studies.STUDY2_ARCHS))
+        len(settings.horizons) * len(studies.FEATURES) + len(studies.STUDY2_ARCHS) - 1)
     total = len(sets) * per_set + studies.count_cv(sets['paper'], settings) + 5
     results = {'settings': settings.as_dict(), 'command': args.command_line, 'jobs': args.jobs,
                'datasets': {name: {h: dict(s.scenario, samples=len(s.time))
@@ -199,7 +199,7 @@ def run_studies(args):
                 data, settings, protocol, trainer)
             bar.set_postfix(stage=f'Study II {name}')
             results.setdefault('study2', {})[name], traces2 = studies.study_two(
-                data, settings, protocol, trainer)
+                data, settings, protocol, trainer, (results['study1'][name], traces1))
             figures[name] = (traces1, traces2)
         bar.set_postfix(stage='all-heading models')
         table, chosen, shipped = studies.all_heading_models(
@@ -257,6 +257,17 @@ def write_figures(out_dir, figures, results, dt):
     return written
 
 
+def describe(hyperparameters):
+    """Hyperparameters as the paper writes them: 'filters 32,64; hidden units 64'."""
+    parts = []
+    if 'filters' in hyperparameters:
+        parts.append('filters ' + ','.join(str(f) for f in hyperparameters['filters']))
+    for key in ('lstm_units', 'units'):
+        if key in hyperparameters:
+            parts.append(f'hidden units {hyperparameters[key]}')
+    return '; '.join(parts)
+
+
 def markdown(results):
     """docs/results.md from the results dict."""
     lines = ["# Results: the paper's studies on our simulated data", '',
@@ -279,8 +290,10 @@ def markdown(results):
               'd = p = 20)', '',
               f"Training part cut into {results['settings']['cv_blocks']} blocks; round k trains "
               'on blocks 1..k and tests on block k+1 (paper Fig. 11); score = mean test MSE '
-              '(deg²) over rounds and the three headings, seed '
-              f"{results['settings']['seeds'][0]}.", '',
+              '(deg²) over the rounds on dataset(s) '
+              + ', '.join(DATASET_NAMES[h] for h in results['settings']['cv_headings'])
+              + f", seed {results['settings']['seeds'][0]}; "
+              f"{results['settings']['cv_protocol']['max_epochs']} epochs at most.", '',
               "| model | paper's choice | our CV optimum | MSE (deg²) of optimum | MSE of "
               "paper's choice |", '| --- | --- | --- | --- | --- |']
     for arch, row in results['table4'].items():
@@ -288,7 +301,8 @@ def markdown(results):
                       if all(row['paper'].get(k) == v for k, v in c['hyperparameters'].items())),
                      None)
         best = min(c['mse_deg2'] for c in row['candidates'])
-        lines.append(f"| {NAMES[arch]} | {PAPER_TABLE4[arch]} | {row['best']} | {best:.4f} | "
+        lines.append(f"| {NAMES[arch]} | {PAPER_TABLE4[arch]} | {describe(row['best'])} | "
+                     f'{best:.4f} | '
                      f"{'not in grid' if paper is None else f'{paper:.4f}'} |")
     lines += ['', "The studies below use the paper's architectures (its Table 4), "
               "so that they test the paper's claims.", '']

@@ -31,12 +31,13 @@ class Settings:
 
     seeds: tuple = (0, 1, 2)
     paper_protocol: training.Protocol = field(
-        default_factory=lambda: training.Protocol(max_epochs=150, patience=15))
+        default_factory=lambda: training.Protocol(max_epochs=150, patience=10))
     benchmark_protocol: training.Protocol = field(
         default_factory=lambda: training.Protocol(max_epochs=30, patience=5,
                                                   max_fit_windows=4000))
     cv_protocol: training.Protocol = field(
-        default_factory=lambda: training.Protocol(max_epochs=80, patience=10))
+        default_factory=lambda: training.Protocol(max_epochs=60, patience=8))
+    cv_headings: tuple = ('120',)  # dataset #2, the paper's main case (Fig. 16)
     cv_blocks: int = 5
     cv_first: int = 2
     cv_filters: tuple = (32, 64, 128)
@@ -152,18 +153,27 @@ def study_one(datasets, settings, protocol, trainer):
     return results, traces
 
 
-def study_two(datasets, settings, protocol, trainer):
-    """Study II: CNN, LSTM, ConvLSTMPNet (plain, highway), roll+waves, p = 20, per heading."""
+def study_two(datasets, settings, protocol, trainer, study1):
+    """
+    Study II: CNN, LSTM, ConvLSTMPNet (plain, highway), roll+waves, p = 20, per heading.
+
+    The LSTM on roll+waves at p = 20 is the same run as in Study I (same splits, seeds and
+    protocol, so the same result): ``study1`` = (results, traces) of study_one is reused.
+    """
     cases = {heading: training.make_splits([series], list(CHANNELS), 20, 20, protocol)
              for heading, series in datasets.items()}
-    n = len(settings.seeds)
+    n, archs = len(settings.seeds), [a for a in STUDY2_ARCHS if a != 'lstm']
     fits = trainer.run([(arch, splits, seed, protocol, None) for splits in cases.values()
-                        for arch in STUDY2_ARCHS for seed in settings.seeds])
+                        for arch in archs for seed in settings.seeds])
     results, traces = {}, {}
     for k, (heading, splits) in enumerate(cases.items()):
         row, forecasts = {}, {}
-        for j, arch in enumerate(STUDY2_ARCHS):
-            start = (k * len(STUDY2_ARCHS) + j) * n
+        for arch in STUDY2_ARCHS:
+            if arch == 'lstm':
+                row[arch] = study1[0][heading]['20']['roll+waves']['lstm']
+                forecasts[arch] = study1[1][heading]['20']['roll+waves'][0]
+                continue
+            start = (k * len(archs) + archs.index(arch)) * n
             row[arch], forecasts[arch] = scored(fits[start:start + n], splits)
         for name, (stats, forecast) in baselines(splits).items():
             row[name], forecasts[name] = stats, forecast
@@ -186,10 +196,10 @@ def cross_validate(datasets, settings, trainer):
     """
     Table 4: rolling-origin CV (Fig. 11) over the training parts, roll+waves, d = p = 20.
 
-    Score: mean over rounds and headings of the test-block MSE (deg^2), one seed.
+    Score: mean over rounds (and ``cv_headings``) of the test-block MSE (deg^2), one seed.
     """
     folds = []
-    for series in datasets.values():
+    for series in (datasets[heading] for heading in settings.cv_headings):
         for truncated, fraction in training.rolling_origin_folds(
                 [series], settings.cv_blocks, settings.cv_first):
             protocol = replace(settings.cv_protocol, train_fraction=fraction)
@@ -217,7 +227,8 @@ def cross_validate(datasets, settings, trainer):
 def count_cv(datasets, settings):
     """Count the trainings cross_validate runs (for the progress bar)."""
     rounds = settings.cv_blocks - settings.cv_first
-    return sum(len(c) for c in cv_candidates(settings).values()) * rounds * len(datasets)
+    return (sum(len(c) for c in cv_candidates(settings).values()) * rounds
+            * len(settings.cv_headings))
 
 
 def validation_ratio(module, splits, arx):
