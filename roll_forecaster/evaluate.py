@@ -13,7 +13,7 @@ import time
 
 from matplotlib.figure import Figure
 import numpy as np
-from roll_forecaster import artifact, CHANNELS, cli, studies, training
+from roll_forecaster import artifact, cli, studies, training
 from roll_forecaster.dataset import load_series
 from roll_forecaster.models import hyperparameters_of, make_config
 import torch
@@ -163,16 +163,17 @@ def ship(benchmark, extra, chosen, shipped, models_dir, settings, data_files):
                                    benchmark[labels[0]].dt, info)
         meta['validation_rmse_deg_per_step'] = training.rmse_deg_per_step(
             training.predict(module, splits.validation.x), splits.validation.y).tolist()
-        meta['test_rmse_deg_per_step_by_heading'] = training.test_rmse_by_group(
-            module, splits, labels)
-        for kind, series in extra.items():
-            meta[f'{kind}_rmse_deg_per_step_by_heading'] = dict(zip(
-                series, studies.score_on_windows(module, list(series.values()), p, p,
-                                                 list(CHANNELS))))
+        scores = studies.shipped_scores(module, splits, labels, extra)
+        for kind, by_heading in scores.items():
+            meta[f'{kind}_rmse_deg_per_step_by_heading'] = {
+                heading: entry['model'] for heading, entry in by_heading.items()}
+        meta['baselines_rmse_deg_per_step'] = {
+            kind: {heading: {k: v for k, v in entry.items() if k != 'model'}
+                   for heading, entry in by_heading.items()}
+            for kind, by_heading in scores.items()}
         path = pathlib.Path(models_dir) / DEFAULT_MODELS[p]
         artifact.save(module, meta, path)
-        written[str(p)] = {'path': str(path), 'arch': chosen, **{
-            key: value for key, value in meta.items() if key.endswith('_by_heading')}}
+        written[str(p)] = {'path': str(path), 'arch': chosen, 'scores': scores}
     return written
 
 
@@ -308,15 +309,16 @@ def markdown(results):
               "so that they test the paper's claims.", '']
     for name in results['study1']:
         lines += [f'## Table 5 ({name} data): LSTM by feature space, average RMSE (deg)', '',
-                  '| dataset | p | roll | waves | roll + waves | ARX (roll + waves) | '
-                  'persistence | paper: roll / waves / both |',
-                  '| --- | --- | --- | --- | --- | --- | --- | --- |']
+                  '| dataset | p | LSTM roll | LSTM waves | LSTM roll + waves | ARX roll | '
+                  'ARX waves | ARX roll + waves | persistence | paper LSTM: roll / waves / both |',
+                  '| --- ' * 10 + '|']
         for heading, by_p in results['study1'][name].items():
             for p, row in by_p.items():
                 paper = PAPER_TABLE5[heading][p]
                 lines.append(
                     f"| {DATASET_NAMES[heading]} | {p} | {fmt(row['roll']['lstm'])} | "
                     f"{fmt(row['waves']['lstm'])} | {fmt(row['roll+waves']['lstm'])} | "
+                    f"{fmt(row['roll']['arx'])} | {fmt(row['waves']['arx'])} | "
                     f"{fmt(row['roll+waves']['arx'])} | {fmt(row['roll']['persistence'])} | "
                     f"{paper['roll']} / {paper['waves']} / {paper['roll+waves']} |")
         lines += ['', f'Figures: `figures/res_fig13_{name}_p10.png`, '
@@ -358,17 +360,20 @@ def markdown(results):
     lines += ['', 'Test RMSE (deg, 20-step mean) on the benchmark test parts. Figure: '
               '`figures/res_headings.png`.', '']
     if 'shipped' in results:
-        lines += ['## Shipped models (`models/`)', '']
+        lines += ['## Shipped models (`models/`)', '',
+                  'One model for all headings each, seed '
+                  f"{results['settings']['seeds'][0]}, heading-balanced loss. Mean RMSE (deg) "
+                  'over the horizon; ARX fitted on the same pooled training windows. "test": '
+                  'the benchmark test parts; "fresh": unseen runs with fresh seeds; "short": '
+                  'short-crested runs (never trained on).', '',
+                  '| model | data | heading | model | ARX | persistence |', '| --- ' * 6 + '|']
         for p, entry in results['shipped'].items():
-            cells = ', '.join(f'{h}: {np.mean(v):.4f}' for h, v in
-                              entry['test_rmse_deg_per_step_by_heading'].items())
-            lines.append(f"- `{entry['path']}` ({entry['arch']}, d = p = {p}): test RMSE by "
-                         f'heading {cells}')
-            for key, value in entry.items():
-                if key.endswith('_by_heading') and not key.startswith('test'):
-                    cells = ', '.join(f'{h}: {np.mean(v):.4f}' for h, v in value.items())
-                    lines.append(f"  - {key.split('_')[0]} benchmark runs (never trained on): "
-                                 f'{cells}')
+            for kind, by_heading in entry['scores'].items():
+                for heading, row in by_heading.items():
+                    lines.append(f"| `{pathlib.Path(entry['path']).name}` ({entry['arch']}) | "
+                                 f'{kind} | {DATASET_NAMES.get(heading, heading)} | '
+                                 + ' | '.join(f'{np.mean(row[k]):.4f}'
+                                              for k in ('model', 'arx', 'persistence')) + ' |')
         lines.append('')
     lines += ['## Closing note: per heading, benchmark set, p = 20, 20-step mean RMSE (deg)', '',
               '| heading | ' + ' | '.join(NAMES[k] for k in per_heading['150']) + ' |',

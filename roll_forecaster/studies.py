@@ -288,10 +288,25 @@ def all_heading_models(datasets, settings, protocol, trainer):
     return table, chosen, shipped
 
 
-def score_on_windows(module, series_list, d, p, channels):
-    """Per-step RMSE (deg) of ``module`` over every window of each series (unseen runs)."""
-    scores = []
-    for series in series_list:
-        x, y = sliding_windows(series.select(channels), series.select(['roll'])[:, 0], d, p)
-        scores.append(training.rmse_deg_per_step(training.predict(module, x), y).tolist())
-    return scores
+def shipped_scores(module, splits, labels, extra):
+    """
+    Per-heading per-step RMSE (deg) of a shipped model, ARX and persistence.
+
+    On the benchmark test parts ('test') and on every window of each unseen run in ``extra``
+    ({kind: {heading: Series}}); ARX is fitted on the same pooled training windows as the model.
+    """
+    arx = ARX().fit(splits.fit.x, splits.fit.y)
+    forecasters = {'model': lambda x: training.predict(module, x), 'arx': arx.predict,
+                   'persistence': lambda x: persistence_forecast(x, splits.p)}
+    cases = {'test': {label: (splits.test.x[splits.test.group == g],
+                              splits.test.y[splits.test.group == g])
+                      for g, label in enumerate(labels)}}
+    for kind, runs in extra.items():
+        cases[kind] = {heading: sliding_windows(series.select(splits.channels),
+                                                series.select(['roll'])[:, 0], splits.d,
+                                                splits.p)
+                       for heading, series in runs.items()}
+    return {kind: {heading: {name: training.rmse_deg_per_step(forecast(x), y).tolist()
+                             for name, forecast in forecasters.items()}
+                   for heading, (x, y) in by_heading.items()}
+            for kind, by_heading in cases.items()}
