@@ -56,10 +56,10 @@ class HullForm:
     p_fore: float = 2.0  # sectional-area-curve exponents
     p_aft: float = 2.0
     dq: float = 1.4  # waterline exponent = SAC exponent + dq (waterline fuller than the SAC)
-    deck_fore: float = 3.5  # deck-line exponents (bow flare, wide stern above the waterline)
+    deck_fore: float = 6.0  # deck-line exponents (bow flare, wide stern above the waterline)
     deck_aft: float = 12.0
-    transom: float = 0.55  # deck half-breadth at the aft perpendicular / (B/2)
-    flare_power: float = 1.5  # side shape between waterline and deck: (z / freeboard)^flare_power
+    transom: float = 0.7  # deck half-breadth at the aft perpendicular / (B/2)
+    flare_power: float = 1.0  # side shape between waterline and deck: (z / freeboard)^flare_power
 
     def _xi(self, x):
         return np.clip(2.0 * np.asarray(x, dtype=float) / self.lpp, -1.0, 1.0)

@@ -82,7 +82,7 @@ class HullModel:
     """Mass, BEM hydrodynamics, damping and restoring of the ship for one KG."""
 
     def __init__(self, kg=0.25, speed=KCS_MODEL.speed, ship=KCS_MODEL, bem_path=DATA_FILE,
-                 kernel_duration=20.0, n_strips=31):
+                 kernel_duration=20.0, n_strips=21):
         self.ship = ship
         self.kg = float(kg)
         self.speed = float(speed)
@@ -295,7 +295,7 @@ class HullModel:
         k_n = 2 * np.pi * draft / lpp + kappa * (4.1 * beam / lpp - 0.045)
         l_o, l_r = 0.3 * draft, 0.5 * draft
         b_l = (0.5 * rho * lpp * draft * u * k_n * l_o * l_r
-               * (1.0 + 1.4 * og / l_r + 0.7 * og ** 2 / (l_o * l_r)))
+               * (1.0 - 1.4 * og / l_r + 0.7 * og ** 2 / (l_o * l_r)))
         b_w = float(np.interp(w, self.omega, self.damping[:, ROLL, ROLL]))
         self.ikeda = Ikeda(friction=float(b_f), lift=float(b_l), eddy_quadratic=float(b_q),
                            eddy_equivalent_10deg=float(8 / (3 * np.pi) * w * phi_a * b_q),
@@ -371,38 +371,46 @@ class RestoringStrips:
         self.upright_volume = float(volume)
         self._dh = self.h[1] - self.h[0]
         self._dphi = self.phi[1] - self.phi[0]
-        self._flat = moment.reshape(n_strips, -1)
-        self._rows = np.arange(n_strips)
+        self._n_phi = n_phi
+        self._flat_all = moment.ravel()
+        self._row_offsets = np.arange(n_strips) * (n_h * n_phi)
+        self._rho_g_w = WATER_DENSITY * GRAVITY * self.weights
 
     def calm_gz(self, phi):
         """GZ(phi) in calm water at constant displacement (m), from the tables."""
         phi = np.atleast_1d(np.asarray(phi, dtype=float))
-        out = []
-        for p in phi:
-            s0 = np.interp(abs(p), self.phi, self.sinkage)
-            out.append(-self.moment_at(np.full(len(self.x), s0), p) / (WATER_DENSITY * GRAVITY)
-                       / self.upright_volume)
-        return np.array(out)
+        zero = np.zeros(len(self.x))
+        return np.array([-self.moment_in_waves(zero, p) for p in phi]) / (
+            WATER_DENSITY * GRAVITY * self.upright_volume)
 
     def moment_at(self, h, phi):
         """Roll moment (N m) for water levels h [S] and heel phi (rad), bilinear in the tables."""
+        return self.moment_in_waves(h, phi, sinkage=False)
+
+    def moment_in_waves(self, h, phi, sinkage=True):
+        """
+        Roll moment (N m) at heel phi for local water levels h [S] (m, + deeper).
+
+        With ``sinkage`` the calm-water sinkage at this heel (constant displacement) is added.
+        Bilinear interpolation in the tables (the hot path of the time integration).
+        """
         sign = 1.0 if phi >= 0 else -1.0
-        p = min(abs(phi), self.phi[-1]) / self._dphi
-        j = min(int(p), len(self.phi) - 2)
+        p = abs(phi) / self._dphi
+        j = int(p)
+        if j > len(self.phi) - 2:
+            j, p = len(self.phi) - 2, float(len(self.phi) - 1)
         fp = p - j
-        q = (np.clip(h, self.h[0], self.h[-1]) - self.h[0]) / self._dh
-        i = np.minimum(q.astype(int), len(self.h) - 2)
+        if sinkage:
+            h = h + ((1.0 - fp) * self.sinkage[j] + fp * self.sinkage[j + 1])
+        q = (h - self.h[0]) / self._dh
+        np.clip(q, 0.0, len(self.h) - 1.000001, out=q)
+        i = q.astype(np.intp)
         fq = q - i
-        n_phi = len(self.phi)
-        base = i * n_phi + j
-        flat = self._flat
-        rows = self._rows
-        m00 = flat[rows, base]
-        m01 = flat[rows, base + 1]
-        m10 = flat[rows, base + n_phi]
-        m11 = flat[rows, base + n_phi + 1]
-        m = ((1 - fq) * ((1 - fp) * m00 + fp * m01) + fq * ((1 - fp) * m10 + fp * m11))
-        return sign * WATER_DENSITY * GRAVITY * float(self.weights @ m)
+        base = i * self._n_phi + (j + self._row_offsets)
+        flat = self._flat_all
+        lo = (1.0 - fp) * flat[base] + fp * flat[base + 1]
+        hi = (1.0 - fp) * flat[base + self._n_phi] + fp * flat[base + self._n_phi + 1]
+        return sign * float(self._rho_g_w @ (lo + fq * (hi - lo)))
 
     def sinkage_at(self, phi):
         """Calm-water sinkage (m, + deeper) at heel phi for constant displacement."""

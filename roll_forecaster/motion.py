@@ -77,6 +77,7 @@ class MotionOptions:
     parametric: bool = True  # wave profile, heave and pitch change the roll restoring
     memory: bool = True  # radiation memory (else constant damping at the roll natural frequency)
     smith: bool = True  # depth attenuation of the wave pressure in the restoring
+    sway_fixed: bool = False  # restrain sway (a towed model free in heave, roll and pitch only)
 
 
 def simulate_motion(model, field, duration, options=None, initial_roll=0.0, progress=None):
@@ -107,14 +108,17 @@ def simulate_motion(model, field, duration, options=None, initial_roll=0.0, prog
         ramp = 0.5 - 0.5 * np.cos(np.pi * ramp)
         ex = model.excitation_transfer(field.omega, field.mu)
         c = field.complex_amplitudes()
-        coeff = [c[:, None] * ex]
+        force = synthesize(t_half, field.omega_e, c[:, None] * ex) * ramp[:, None]
         if opt.parametric:
+            # wave levels along the hull at the step times; half steps interpolated
             phase = np.exp(1j * field.spatial_phase(strips.x, np.zeros(n_s))).T  # [N, S]
             att = np.exp(-field.k * model.ship.draft / 2.0) if opt.smith else np.ones_like(field.k)
-            coeff.append((c * att)[:, None] * phase)
-        inputs = synthesize(t_half, field.omega_e, np.concatenate(coeff, axis=1)) * ramp[:, None]
-        force = inputs[:, :4]
-        zeta = inputs[:, 4:] if opt.parametric else np.zeros((len(t_half), n_s))
+            zeta = np.empty((len(t_half), n_s))
+            zeta[::2] = synthesize(t_half[::2], field.omega_e, (c * att)[:, None] * phase)
+            zeta[1::2] = 0.5 * (zeta[:-1:2] + zeta[2::2])
+            zeta *= ramp[:, None]
+        else:
+            zeta = np.zeros((len(t_half), n_s))
     else:
         force = np.zeros((len(t_half), 4))
         zeta = np.zeros((len(t_half), n_s))
@@ -138,7 +142,11 @@ def simulate_motion(model, field, duration, options=None, initial_roll=0.0, prog
         kernel = np.zeros((2, 4, 4))
         inertia = model.mass + a_n
         damping = damping + b_n
-    inv_inertia = np.linalg.inv(inertia)
+    if opt.sway_fixed:
+        inv_inertia = np.zeros((4, 4))
+        inv_inertia[1:, 1:] = np.linalg.inv(inertia[1:, 1:])
+    else:
+        inv_inertia = np.linalg.inv(inertia)
     n_k = len(kernel)
     k0 = 0.5 * dt * kernel[0]
     # past part of the convolution: dt * sum_{l=1}^{L-1} K_l v_{n-l}, as one matrix product on a
@@ -150,10 +158,11 @@ def simulate_motion(model, field, duration, options=None, initial_roll=0.0, prog
         phi = q[ROLL]
         if not opt.nonlinear_restoring:
             return -linear_c44 * phi
-        h = strips.sinkage_at(phi) * np.ones(n_s)
         if opt.parametric:
-            h = h + zeta[k] - q[HEAVE] + xs_rel * q[PITCH]
-        return strips.moment_at(h, phi)
+            h = zeta[k] - q[HEAVE] + xs_rel * q[PITCH]
+        else:
+            h = np.zeros(n_s)
+        return strips.moment_in_waves(h, phi)
 
     def accel(k, q, v, past):
         f = force[k] - past - k0 @ v - stiffness @ q - damping @ v

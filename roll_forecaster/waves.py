@@ -119,16 +119,37 @@ class WaveField:
         return synthesize(t, self.omega, coeff, chunk=chunk)[:, 0]
 
 
-def synthesize(t, omega, coeff, chunk=4096):
-    """Re(sum_i coeff[i, :] exp(-i omega_i t)) for each t: [T, P] (chunked complex matmul)."""
+def synthesize(t, omega, coeff, chunk=2048):
+    """
+    Re(sum_i coeff[i, :] exp(-i omega_i t)) for each t: [T, P] (chunked complex matmul).
+
+    Only the real part is formed: cos(w t) Re(c) + sin(w t) Im(c). On a uniform time grid the
+    cosines and sines of a chunk come from those at its start and a table for the offsets
+    j h built once (angle addition), so there are no per-sample transcendental functions.
+    """
     t = np.asarray(t, dtype=float)
+    omega = np.asarray(omega, dtype=float)
     coeff = np.asarray(coeff, dtype=complex)
     if coeff.ndim == 1:
         coeff = coeff[:, None]
+    re, im = np.ascontiguousarray(coeff.real), np.ascontiguousarray(coeff.imag)
     out = np.empty((len(t), coeff.shape[1]))
+    step = t[1] - t[0] if len(t) > 1 else 0.0
+    uniform = len(t) > chunk and np.allclose(np.diff(t), step, rtol=0, atol=1e-9 * max(1.0, step))
+    if uniform:
+        offsets = np.outer(np.arange(chunk) * step, omega)
+        cos_table, sin_table = np.cos(offsets), np.sin(offsets)
     for start in range(0, len(t), chunk):
         tt = t[start:start + chunk]
-        out[start:start + chunk] = (np.exp(-1j * np.outer(tt, omega)) @ coeff).real
+        if uniform:
+            n = len(tt)
+            c0, s0 = np.cos(omega * tt[0]), np.sin(omega * tt[0])
+            cos = cos_table[:n] * c0 - sin_table[:n] * s0
+            sin = sin_table[:n] * c0 + cos_table[:n] * s0
+        else:
+            angle = np.outer(tt, omega)
+            cos, sin = np.cos(angle), np.sin(angle)
+        out[start:start + chunk] = cos @ re + sin @ im
     return out
 
 
