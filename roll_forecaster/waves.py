@@ -188,11 +188,19 @@ def make_field(hs, tp, heading_deg, speed, n_components=240, seed=0, band=BAND,
                      hs=float(hs), tp=float(tp), d_omega=float(d_omega))
 
 
-def periodogram_moments(t, zeta, kmax=2):
-    """Spectral moments m_0..m_kmax of a uniformly sampled record (one-sided periodogram)."""
+def periodogram_moments(t, zeta, kmax=2, taper=False):
+    """
+    Spectral moments m_0..m_kmax of a uniformly sampled record (one-sided periodogram).
+
+    ``taper``: Hann window (normalised to keep the variance) against leakage when the record
+    is not a whole number of periods of its components.
+    """
     zeta = np.asarray(zeta, dtype=float) - np.mean(zeta)
     n = len(zeta)
     dt = float(t[1] - t[0])
+    if taper:
+        window = np.hanning(n)
+        zeta = zeta * window / np.sqrt(np.mean(window ** 2))
     spec = np.fft.rfft(zeta)
     omega = 2.0 * np.pi * np.fft.rfftfreq(n, dt)
     # one-sided S(omega) d_omega: |Z|^2 * 2 / n^2 per bin (DC and Nyquist once)

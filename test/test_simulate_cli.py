@@ -1,0 +1,93 @@
+"""The simulate command: outputs in the contract's formats, determinism, one-line errors."""
+import json
+import os
+import pathlib
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from roll_forecaster import bagio, CHANNELS
+from roll_forecaster.dataset import load_series
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+
+
+def simulate(*args):
+    return subprocess.run([sys.executable, '-m', 'roll_forecaster.simulate', *map(str, args)],
+                          cwd=REPO, capture_output=True, text=True, timeout=600,
+                          env=dict(os.environ, PYTHONPATH=str(REPO)))
+
+
+@pytest.fixture(scope='module')
+def short_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp('sim')
+    result = simulate('--heading', 120, '--duration', 6, '--seed', 4, '--noise', 'sea',
+                      '--name', 'short', '--out', out, '--quiet')
+    assert result.returncode == 0, result.stderr
+    return out
+
+
+def test_series_file_follows_the_contract(short_run):
+    series = load_series(short_run / 'short.npz')
+    assert series.channels == CHANNELS
+    assert series.dt == pytest.approx(0.1)
+    assert len(series.time) == 61 and np.allclose(np.diff(series.time), 0.1)
+    assert series.scenario['heading_deg'] == 120.0 and series.scenario['seed'] == 4
+    assert series.scenario['noise']['roll_white_deg'] == pytest.approx(0.1)
+    assert 'stand-in' in series.scenario['stand_in_for']
+    truth = load_series(short_run / 'truth' / 'short.npz')
+    noise = series.values - truth.values
+    assert 0 < np.std(noise[:, 0]) < np.deg2rad(0.5)
+    assert 0 < np.std(noise[:, 1]) < 0.03
+    index = json.loads((short_run / 'scenarios.json').read_text())
+    assert index[0]['name'] == 'short'
+
+
+def test_bag_matches_the_series(short_run):
+    bag = bagio.read_bag(short_run / 'short')
+    series = load_series(short_run / 'short.npz')
+    t, roll = bag.channels['roll']
+    assert len(t) == 601 and len(bag.channels['wave_bow'][0]) == 121
+    origin = bag.scenario['stamp_origin']
+    np.testing.assert_allclose(np.interp(series.time, t - origin, roll), series.values[:, 0],
+                               atol=1e-6)
+    gt, gz = bag.channels['wave_starboard']
+    np.testing.assert_allclose(np.interp(series.time, gt - origin, gz), series.values[:, 3],
+                               atol=1e-6)
+
+
+def test_deterministic_by_seed(short_run, tmp_path):
+    result = simulate('--heading', 120, '--duration', 6, '--seed', 4, '--noise', 'sea',
+                      '--name', 'short', '--out', tmp_path, '--quiet', '--no-bags')
+    assert result.returncode == 0, result.stderr
+    a = load_series(short_run / 'short.npz').values
+    b = load_series(tmp_path / 'short.npz').values
+    np.testing.assert_array_equal(a, b)
+    assert not (tmp_path / 'short').exists()
+
+
+@pytest.mark.parametrize('args,needle', [
+    (['--heading', '400'], 'heading'),
+    (['--heading', 'north'], 'heading'),
+    (['--duration', '-1'], 'duration'),
+    (['--hs', '0'], 'hs'),
+])
+def test_bad_arguments_give_one_line_and_nonzero_exit(tmp_path, args, needle):
+    result = simulate(*args, '--out', tmp_path / 'o')
+    assert result.returncode != 0
+    lines = result.stderr.strip().splitlines()
+    assert needle in lines[-1]
+    assert 'Traceback' not in result.stderr
+    if 'north' not in args:
+        assert len(lines) == 1
+
+
+def test_unwritable_output_is_one_line(tmp_path):
+    blocker = tmp_path / 'file'
+    blocker.write_text('not a directory')
+    result = simulate('--duration', 2, '--out', blocker / 'sub')
+    assert result.returncode != 0
+    assert len(result.stderr.strip().splitlines()) == 1
+    assert 'not writable' in result.stderr
