@@ -269,6 +269,59 @@ def describe(hyperparameters):
     return '; '.join(parts)
 
 
+def stopping(settings):
+    """Describe the early-stopping limits of the paper-sized and benchmark runs."""
+    texts = []
+    for name, key in (('paper-sized', 'paper_protocol'), ('benchmark', 'benchmark_protocol')):
+        protocol = settings[key]
+        text = (f"{name} data at most {protocol['max_epochs']} epochs, patience "
+                f"{protocol['patience']}")
+        if protocol['max_fit_windows']:
+            text += (f", at most {protocol['max_fit_windows']} training windows per run "
+                     '(every k-th origin)')
+        texts.append(text)
+    return '; '.join(texts)
+
+
+def ratios(pairs):
+    """'#1 (150°) 1.23, ...' for {heading: (numerator, denominator)}."""
+    return ', '.join(f'{DATASET_NAMES[h]} {a / b:.2f}' for h, (a, b) in pairs.items())
+
+
+def findings(results):
+    """Statements read off the tables (computed, so they always match the numbers)."""
+    lines = ['## What the numbers say', '']
+    paper_archs = ('cnn', 'lstm', 'convlstmpnet')
+    for name in results['study1']:
+        study1, study2 = results['study1'][name], results['study2'][name]
+        cases = [(h, p) for h in study1 for p in study1[h]]
+        both_best = [(h, p) for h, p in cases
+                     if min(study1[h][p], key=lambda f: study1[h][p][f]['lstm']['mean'])
+                     == 'roll+waves']
+        lines.append(f'- {name} data, Study I: LSTM with roll + waves is the best feature space '
+                     f'in {len(both_best)} of {len(cases)} cases (paper: 6 of 6).')
+        best_net = [h for h in study2 if min(paper_archs, key=lambda a: study2[h][a]['mean'])
+                    == 'convlstmpnet']
+        lines.append(f'- {name} data, Study II: ConvLSTMPNet is the best of CNN/LSTM/'
+                     f'ConvLSTMPNet in {len(best_net)} of {len(study2)} headings (paper: 2 of 2).')
+        best = {h: min(study2[h][a]['mean'] for a in paper_archs) for h in study2}
+        lines.append(f"- {name} data: best paper network's RMSE / ARX's: "
+                     + ratios({h: (best[h], study2[h]['arx']['mean']) for h in study2})
+                     + ' (> 1: ARX is better).')
+        lines.append(f'- {name} data: ConvLSTMPNet+highway RMSE / ARX: ' + ratios(
+            {h: (study2[h]['convlstmpnet_highway']['mean'], study2[h]['arx']['mean'])
+             for h in study2}) + '.')
+    table = results['all_headings']
+    plain, unbalanced = table.get('convlstmpnet'), table.get('convlstmpnet (unbalanced loss)')
+    if plain and unbalanced:
+        scores = {h: (np.mean(unbalanced['test_rmse_deg_per_step_by_heading'][h]),
+                      np.mean(values))
+                  for h, values in plain['test_rmse_deg_per_step_by_heading'].items()}
+        lines.append('- One model for all headings: unbalanced / balanced loss RMSE per '
+                     f'heading: {ratios(scores)}.')
+    return lines + ['']
+
+
 def markdown(results):
     """docs/results.md from the results dict."""
     lines = ["# Results: the paper's studies on our simulated data", '',
@@ -284,9 +337,10 @@ def markdown(results):
              'Protocol: chronological 8:2 train/test split per run; validation slice for early '
              'stopping = last 20 % of the training part; min-max scaling to (0, 1) fitted on the '
              'training part; d = p; Adam (lr 1e-3), batch 50, MSE. Networks: mean ± std over '
-             f"seeds {results['settings']['seeds']}. ARX (least squares on the same window) and "
-             'persistence (last roll held) are fitted/evaluated on the same splits and windows. '
-             'RMSE in degrees, averaged over the horizon unless per step.', '']
+             f"seeds {', '.join(str(s) for s in results['settings']['seeds'])}. ARX (least "
+             'squares on the same window) and persistence (last roll held) are fitted/evaluated '
+             'on the same splits and windows. RMSE in degrees, averaged over the horizon unless '
+             'per step. Early stopping: ' + stopping(results['settings']) + '.', '']
     lines += ['## Table 4: rolling-origin cross-validation (paper-sized data, roll + waves, '
               'd = p = 20)', '',
               f"Training part cut into {results['settings']['cv_blocks']} blocks; round k trains "
@@ -375,6 +429,7 @@ def markdown(results):
                                  + ' | '.join(f'{np.mean(row[k]):.4f}'
                                               for k in ('model', 'arx', 'persistence')) + ' |')
         lines.append('')
+    lines += findings(results)
     lines += ['## Closing note: per heading, benchmark set, p = 20, 20-step mean RMSE (deg)', '',
               '| heading | ' + ' | '.join(NAMES[k] for k in per_heading['150']) + ' |',
               '| --- ' * (len(per_heading['150']) + 1) + '|']
@@ -404,6 +459,14 @@ def studies_command(args):
     write_figures(out, figures, results, dt)
     (out / 'results.json').write_text(json.dumps(results, indent=1))
     (out / 'results.md').write_text(markdown(results))
+    for line in closing_lines(results):
+        print(line)
+
+
+def report_command(args):
+    """Write results.md again from results.json (no training)."""
+    results = json.loads(pathlib.Path(args.results).read_text())
+    pathlib.Path(args.out).write_text(markdown(results))
     for line in closing_lines(results):
         print(line)
 
@@ -446,6 +509,10 @@ def main(argv=None):
     run.add_argument('--quick', action='store_true', help='one seed, two epochs (tests)')
     run.add_argument('--jobs', type=int, default=1,
                      help='worker processes (one thread each); results do not depend on it')
+    report = commands.add_parser('report', help='write results.md again from results.json',
+                                 formatter_class=parser.formatter_class)
+    report.add_argument('--results', default='docs/results.json')
+    report.add_argument('--out', default='docs/results.md')
     bag = commands.add_parser('bag', help='score a model over every window of a bag')
     bag.add_argument('bag', help='rosbag2 bag with the model inputs')
     bag.add_argument('--model', default=str(SOURCE_MODELS / DEFAULT_MODELS[20]))
@@ -456,7 +523,8 @@ def main(argv=None):
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     args.command_line = 'evaluate ' + ' '.join(sys.argv[1:] if argv is None else argv)
-    {'studies': studies_command, 'bag': bag_command, 'live': live_command}[args.command](args)
+    {'studies': studies_command, 'report': report_command, 'bag': bag_command,
+     'live': live_command}[args.command](args)
 
 
 if __name__ == '__main__':
