@@ -6,6 +6,7 @@ Data come from the simulator's grid arrays (``--data``) or from rosbag2 bags of 
 is split chronologically like a simulated run.
 """
 
+import json
 import pathlib
 import sys
 
@@ -15,6 +16,7 @@ from roll_forecaster.artifact import save
 from roll_forecaster.baselines import ARX, persistence_forecast
 from roll_forecaster.dataset import load_series
 from roll_forecaster.export import save_checkpoint
+from roll_forecaster.grid import segments_from_bag
 from roll_forecaster.models import ARCHS, hyperparameters_of, make_config
 import torch
 from tqdm import tqdm
@@ -37,7 +39,6 @@ def read_data(data_paths, bag_paths, dt, channels):
         series.append(one)
         labels.append(training.series_label(one, pathlib.Path(path).stem))
     for path in bag_paths:
-        from roll_forecaster.grid import segments_from_bag
         segments = segments_from_bag(path, dt, list(dict.fromkeys(['roll'] + channels)))
         for k, one in enumerate(segments):
             series.append(one)
@@ -72,6 +73,8 @@ def main(argv=None):
     source.add_argument('--data', nargs='+', default=[], help='grid-array .npz files (simulate)')
     source.add_argument('--bag', nargs='+', default=[], help='rosbag2 bags to train on')
     parser.add_argument('--arch', choices=sorted(ARCHS), default='convlstmpnet')
+    parser.add_argument('--hyperparameters', default='{}',
+                        help='JSON overrides of the paper\'s sizes, e.g. \'{"lstm_units": 32}\'')
     parser.add_argument('--channels', default=','.join(CHANNELS), help='input channel subset')
     parser.add_argument('-d', '--lookback', type=int, default=20, help='look-back steps d')
     parser.add_argument('-p', '--horizon', type=int, default=20, help='forecast steps p')
@@ -92,6 +95,11 @@ def main(argv=None):
     if args.lookback < 1 or args.horizon < 1:
         raise cli.UserError('d and p must be positive')
     torch.set_num_threads(1)
+    try:
+        config = make_config(args.arch, **json.loads(args.hyperparameters))
+    except (ValueError, TypeError) as error:
+        raise cli.UserError(f'bad --hyperparameters: {error}') from None
+    hyperparameters = hyperparameters_of(config)
     channels = parse_channels(args.channels)
     dt = args.dt if args.dt is not None else (0.1 if args.bag and not args.data else None)
     series, labels = read_data(args.data, args.bag, dt, channels)
@@ -105,7 +113,7 @@ def main(argv=None):
             bar.set_postfix(val_loss=f'{loss:.3g}')
         try:
             module, history = training.train(args.arch, splits, args.seed, protocol,
-                                             progress=progress)
+                                             hyperparameters, progress=progress)
         except ValueError as error:
             raise cli.UserError(str(error)) from None
     validation = training.rmse_deg_per_step(training.predict(module, splits.validation.x),
@@ -114,8 +122,7 @@ def main(argv=None):
     info = {'data': [str(p) for p in args.data + args.bag], 'labels': labels,
             'seed': args.seed, 'epochs_run': history['epochs_run'],
             'best_epoch': history['best_epoch'], 'protocol': history['protocol']}
-    meta = training.model_meta(args.arch, hyperparameters_of(make_config(args.arch)), splits,
-                               series[0].dt, info)
+    meta = training.model_meta(args.arch, hyperparameters, splits, series[0].dt, info)
     meta['validation_rmse_deg_per_step'] = validation.tolist()
     meta['test_rmse_deg_per_step_by_heading'] = by_heading
     meta['baseline_test_rmse_deg_per_step_by_heading'] = baseline_rmse(splits, labels)

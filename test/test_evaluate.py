@@ -67,6 +67,14 @@ def test_quick_studies_write_tables_figures_json_and_models(study_run):
     assert artifact.load(root / 'models' / 'convlstmpnet_d10_p10.pt')[1]['p'] == 10
 
 
+def test_report_rewrites_the_same_markdown_from_the_json(study_run, tmp_path):
+    root, _ = study_run
+    result = run_tool('report', '--results', str(root / 'docs' / 'results.json'), '--out',
+                      str(tmp_path / 'again.md'))
+    assert result.returncode == 0, result.stderr
+    assert (tmp_path / 'again.md').read_text() == (root / 'docs' / 'results.md').read_text()
+
+
 def test_evaluate_bag_scores_every_window(tmp_path):
     series = oscillator_series(400)
     splits = training.make_splits([series], CHANNELS, 10, 10, training.Protocol(max_epochs=1))

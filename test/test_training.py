@@ -104,6 +104,7 @@ def test_train_cli_writes_an_artifact_with_full_metadata(tmp_path):
     out = tmp_path / 'model.pt'
     result = run_tool('roll_forecaster.train', '--data', *map(str, paths), '--arch',
                       'convlstmpnet_highway', '-d', '10', '-p', '10', '--balance', '--quick',
+                      '--hyperparameters', '{"lstm_units": 16, "filters": [8, 16]}',
                       '--out', str(out), '--checkpoint', str(tmp_path / 'model.ckpt'))
     assert result.returncode == 0, result.stderr
     assert 'arx' in result.stdout and 'persistence' in result.stdout
@@ -112,6 +113,8 @@ def test_train_cli_writes_an_artifact_with_full_metadata(tmp_path):
                 'training', 'validation_rmse_deg_per_step', 'test_rmse_deg_per_step_by_heading'):
         assert key in meta
     assert meta['arch'] == 'convlstmpnet_highway' and meta['d'] == 10 and meta['p'] == 10
+    assert meta['hyperparameters']['lstm_units'] == 16
+    assert meta['hyperparameters']['filters'] == [8, 16] and meta['hyperparameters']['highway']
     assert sorted(meta['test_rmse_deg_per_step_by_heading']) == ['150', '90']
     assert len(meta['validation_rmse_deg_per_step']) == 10
     assert meta['training']['protocol']['balance'] is True
@@ -142,6 +145,8 @@ def test_train_cli_reads_a_bag_with_some_gauges(tmp_path):
     (['--data', 'missing.npz', '--out', 'x.pt'], 'missing.npz'),
     (['--data', 'x.npz', '--channels', 'pitch', '--out', 'x.pt'], 'pitch'),
     (['--out', 'x.pt'], '--data'),
+    (['--data', 'x.npz', '--hyperparameters', '{"units": 8}', '--out', 'x.pt'],
+     'bad --hyperparameters'),
 ])
 def test_train_cli_fails_with_one_line(args, message):
     result = run_tool('roll_forecaster.train', *args)
