@@ -304,6 +304,8 @@ def build_parser():
                    help='print the validation report (moments, roll decay, dt convergence)')
     p.add_argument('--report', type=pathlib.Path, default=None,
                    help='write the validation report (markdown) to this file')
+    p.add_argument('--spread-seeds', type=int, default=10,
+                   help='validation: further seeds per heading for the roll-range spread')
     p.add_argument('--quiet', action='store_true', help='no progress output')
     return p
 
@@ -396,7 +398,7 @@ def main(argv=None):
     if args.validate or args.figures or args.report:
         from roll_forecaster import validation
         validation.main_report(done, figures=args.figures, report=args.report, kg=args.kg,
-                               quiet=args.quiet)
+                               quiet=args.quiet, n_spread_seeds=max(0, args.spread_seeds))
     return 0
 
 

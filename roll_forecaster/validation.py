@@ -152,8 +152,9 @@ def build_report(done, kg, n_spread_seeds=10, quiet=False):
         if not quiet:
             print(f'validation: {msg}', flush=True)
 
+    done = [(s, run) for s, run in done if s['name'].startswith('paper_')]
     if not done:
-        say('running the paper preset (no datasets were produced in this call)')
+        say('running the paper preset (no paper datasets were produced in this call)')
 
         class _Args:
             pass
