@@ -2,7 +2,7 @@
 import numpy as np
 from hypothesis import given, settings, strategies as st
 
-from roll_forecaster import grid
+from roll_forecaster import bagio, grid
 
 DT = 0.1
 D = 20
@@ -101,3 +101,17 @@ def test_buffers_stay_bounded_by_the_window_history():
     assert len(buffer) <= buffer.capacity
     assert buffer.newest - buffer.oldest <= assembler.history + 0.001
     assert assembler.history == D * DT + grid.BUFFER_MARGIN
+
+
+def test_segments_from_bag_put_a_recorded_bag_on_the_grid(tmp_path):
+    t = np.arange(0, 5.0, 0.01)
+    t_gauge = np.arange(0, 5.0, 0.05)
+    bagio.write_bag(tmp_path / 'bag', t, 0.1 * np.sin(t), None,
+                    {'bow': (t_gauge, 0.05 * np.cos(t_gauge))}, {'name': 'grid-test'})
+    (segment,) = grid.segments_from_bag(tmp_path / 'bag', DT, CHANNELS)
+    assert segment.channels == CHANNELS and segment.scenario['name'] == 'grid-test'
+    ticks = segment.time / DT
+    np.testing.assert_allclose(ticks, np.round(ticks), atol=1e-6)
+    assert len(segment.time) == 50  # 0.0 .. 4.9 s: the gauges end at 4.95 s
+    np.testing.assert_allclose(segment.values[:, 0],
+                               0.1 * np.sin(segment.time - bagio.STAMP_ORIGIN), atol=1e-4)
