@@ -226,8 +226,8 @@ class HullModel:
         omega_e = np.asarray(omega_e, dtype=float)
         w = np.abs(omega_e)
         neg = omega_e < 0
-        a = _interp_matrix(w, self.omega, self.added_mass)
-        b = _interp_matrix(w, self.omega, self.damping)
+        a = interp_matrix(w, self.omega, self.added_mass)
+        b = interp_matrix(w, self.omega, self.damping)
         if roll_damping is None:
             roll_damping = self.roll_damping_equivalent(np.deg2rad(5.0))
         b = b.copy()
@@ -320,7 +320,7 @@ class HullModel:
         return 2 * np.sqrt(self.stiffness[ROLL, ROLL] * (self.mass[ROLL, ROLL] + a44))
 
 
-def _interp_matrix(w, grid, values):
+def interp_matrix(w, grid, values):
     """Interpolate ``values[len(grid), 4, 4]`` at frequencies ``w``: [len(w), 4, 4]."""
     out = np.empty((len(w), 4, 4))
     for i in range(4):

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from roll_forecaster.hydro import HEAVE, PITCH, ROLL, SWAY
+from roll_forecaster.hydro import HEAVE, interp_matrix, PITCH, ROLL, SWAY
 from roll_forecaster.ship import GRAVITY
 from roll_forecaster.waves import synthesize
 
@@ -134,14 +134,10 @@ def simulate_motion(model, field, duration, options=None, initial_roll=0.0, prog
         kernel = model.retardation_kernel(dt)
         inertia = model.mass + model.added_mass_inf
     else:
-        w_n = 2 * np.pi / model.linear_roll_period()
-        a_n = np.stack([[np.interp(w_n, model.omega, model.added_mass[:, i, j]) for j in range(4)]
-                        for i in range(4)])
-        b_n = np.stack([[np.interp(w_n, model.omega, model.damping[:, i, j]) for j in range(4)]
-                        for i in range(4)])
+        w_n = np.array([2 * np.pi / model.linear_roll_period()])
         kernel = np.zeros((2, 4, 4))
-        inertia = model.mass + a_n
-        damping = damping + b_n
+        inertia = model.mass + interp_matrix(w_n, model.omega, model.added_mass)[0]
+        damping = damping + interp_matrix(w_n, model.omega, model.damping)[0]
     if opt.sway_fixed:
         inv_inertia = np.zeros((4, 4))
         inv_inertia[1:, 1:] = np.linalg.inv(inertia[1:, 1:])
