@@ -1,6 +1,7 @@
 """Shared command-line behaviour: one-line errors and a non-zero exit instead of a traceback."""
 import argparse
 import functools
+import pathlib
 import sys
 
 
@@ -8,11 +9,23 @@ class UserError(Exception):
     """A problem with the user's arguments or files, reported as one line."""
 
 
+TOOLS = ('node', 'replay', 'simulate', 'train', 'evaluate', 'export', 'bench', 'demo', 'bem')
+
+
+def tool_name(module=None):
+    """Name the running tool (``simulate``, ``node``...) as a script, with -m, or in-process."""
+    name = (module or '').rsplit('.', 1)[-1]
+    if name in TOOLS:
+        return name
+    stem = pathlib.Path(sys.argv[0]).stem if sys.argv and sys.argv[0] else ''
+    return stem if stem in TOOLS else 'roll_forecaster'
+
+
 def run_main(main_function):
     """Wrap a tool's main(): UserError and unreadable files become one line on stderr, exit 2."""
     @functools.wraps(main_function)
     def wrapper(argv=None):
-        prog = main_function.__module__.rsplit('.', 1)[-1]
+        prog = tool_name(main_function.__module__)
         try:
             return main_function(argv) or 0
         except UserError as error:
@@ -26,7 +39,16 @@ def run_main(main_function):
     return wrapper
 
 
-def parser(description):
-    """Make an ArgumentParser that shows the defaults in --help."""
-    return argparse.ArgumentParser(
-        description=description, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+class OneLineErrorParser(argparse.ArgumentParser):
+    """An ArgumentParser whose errors are one line (the reason), not usage plus reason."""
+
+    def error(self, message):
+        """Print ``prog: error: message`` and exit 2."""
+        self.exit(2, f'{self.prog}: error: {message} (see --help)\n')
+
+
+def parser(description, prog=None):
+    """Make an ArgumentParser that shows the defaults in --help and errs in one line."""
+    return OneLineErrorParser(
+        prog=prog or tool_name(), description=description,
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
