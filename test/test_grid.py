@@ -1,6 +1,6 @@
 """The grid core: the live window assembler gives exactly the offline windows of the same data."""
-import numpy as np
 from hypothesis import given, settings, strategies as st
+import numpy as np
 
 from roll_forecaster import bagio, grid
 
