@@ -13,7 +13,7 @@ import time
 
 from matplotlib.figure import Figure
 import numpy as np
-from roll_forecaster import artifact, cli, studies, training
+from roll_forecaster import artifact, cli, export, studies, training
 from roll_forecaster.dataset import load_series
 from roll_forecaster.models import hyperparameters_of, make_config
 import torch
@@ -37,6 +37,7 @@ NAMES = {'cnn': 'CNN', 'lstm': 'LSTM', 'convlstmpnet': 'ConvLSTMPNet',
          'convlstmpnet_highway': 'ConvLSTMPNet+highway', 'arx': 'ARX',
          'persistence': 'persistence'}
 DEFAULT_MODELS = {20: 'convlstmpnet_d20_p20.pt', 10: 'convlstmpnet_d10_p10.pt'}
+TRACE_SECONDS = 60.0  # Fig. 14 shows at most this much of the test part
 SOURCE_MODELS = pathlib.Path(__file__).resolve().parents[1] / 'models'
 
 
@@ -90,7 +91,7 @@ def plot_traces(path, panels, title, dt):
     axes = figure.subplots(len(panels), 1, squeeze=False)
     for axis, (heading, (forecasts, actual)) in zip(axes[:, 0], panels.items()):
         p = actual.shape[1]
-        starts = np.arange(0, len(actual), p)
+        starts = np.arange(0, min(len(actual), int(round(TRACE_SECONDS / dt))), p)
         time_axis = (np.arange(len(starts) * p)) * dt
         axis.plot(time_axis, np.degrees(actual[starts].ravel()), 'k', label='actual')
         for label, forecast in forecasts.items():
@@ -177,6 +178,39 @@ def ship(benchmark, extra, chosen, shipped, models_dir, settings, data_files):
     return written
 
 
+def ship_per_heading(benchmark, extra, per_heading, models_dir, benchmark_dir, seed):
+    """
+    Write the per-heading highway models of Study II (first seed), for a known wave direction.
+
+    ``export.model_for_heading`` selects among them; each is scored beside ARX and persistence
+    on its own heading's test part and unseen runs.
+    """
+    written = {}
+    for heading, (module, history, splits) in per_heading.items():
+        labels = [heading]
+        info = {'data': [str(pathlib.Path(benchmark_dir) / f'bench_{heading}.npz')],
+                'labels': labels, 'seed': seed,
+                'epochs_run': history['epochs_run'], 'best_epoch': history['best_epoch'],
+                'protocol': history['protocol'],
+                'selection': 'per-heading model of Study II; select with '
+                             'export.model_for_heading(relative wave direction)'}
+        arch = 'convlstmpnet_highway'
+        meta = training.model_meta(arch, hyperparameters_of(make_config(arch)), splits,
+                                   benchmark[heading].dt, info)
+        meta['heading_deg'] = float(heading)
+        meta['validation_rmse_deg_per_step'] = training.rmse_deg_per_step(
+            training.predict(module, splits.validation.x), splits.validation.y).tolist()
+        own = {kind: {heading: runs[heading]} for kind, runs in extra.items()}
+        scores = studies.shipped_scores(module, splits, labels, own)
+        for kind, by_heading in scores.items():
+            meta[f'{kind}_rmse_deg_per_step_by_heading'] = {
+                h: entry['model'] for h, entry in by_heading.items()}
+        path = pathlib.Path(models_dir) / export.PER_HEADING_MODELS[float(heading)]
+        artifact.save(module, meta, path)
+        written[heading] = {'path': str(path), 'arch': arch, 'scores': scores}
+    return written
+
+
 def run_studies(args):
     """Run all studies; return the results dict (JSON-ready) and the figure inputs."""
     settings = studies.Settings.quick() if args.quick else studies.Settings()
@@ -199,7 +233,7 @@ def run_studies(args):
             results.setdefault('study1', {})[name], traces1 = studies.study_one(
                 data, settings, protocol, trainer)
             bar.set_postfix(stage=f'Study II {name}')
-            results.setdefault('study2', {})[name], traces2 = studies.study_two(
+            results.setdefault('study2', {})[name], traces2, per_heading = studies.study_two(
                 data, settings, protocol, trainer, (results['study1'][name], traces1))
             figures[name] = (traces1, traces2)
         bar.set_postfix(stage='all-heading models')
@@ -211,6 +245,9 @@ def run_studies(args):
                       for h in studies.HEADINGS]
         results['shipped'] = ship(sets['benchmark'], extra, chosen, shipped, args.models_dir,
                                   settings, data_files)
+        results['shipped_per_heading'] = ship_per_heading(
+            sets['benchmark'], extra, per_heading, args.models_dir, args.benchmark_dir,
+            settings.seeds[0])
     results['wall_time_s'] = time.perf_counter() - start
     return results, figures, sets['benchmark']['150'].dt
 
@@ -238,7 +275,7 @@ def write_figures(out_dir, figures, results, dt):
         if trace_panels:
             path = folder / f'res_fig14_{name}.png'
             plot_traces(path, trace_panels, f'Fig. 14 on our {name} data: consecutive 20-step '
-                        'forecasts (seed 0) vs actual roll over the test part', dt)
+                        'forecasts (seed 0) vs actual roll, start of the test part', dt)
             written.append(path)
         study2 = results['study2'][name]
         panels = {h: {NAMES[k]: v for k, v in study2[h].items()} for h in study2}
@@ -421,7 +458,9 @@ def markdown(results):
                   'the benchmark test parts; "fresh": unseen runs with fresh seeds; "short": '
                   'short-crested runs (never trained on).', '',
                   '| model | data | heading | model | ARX | persistence |', '| --- ' * 6 + '|']
-        for p, entry in results['shipped'].items():
+        entries = list(results['shipped'].values()) + list(
+            results.get('shipped_per_heading', {}).values())
+        for entry in entries:
             for kind, by_heading in entry['scores'].items():
                 for heading, row in by_heading.items():
                     lines.append(f"| `{pathlib.Path(entry['path']).name}` ({entry['arch']}) | "
@@ -429,6 +468,13 @@ def markdown(results):
                                  + ' | '.join(f'{np.mean(row[k]):.4f}'
                                               for k in ('model', 'arx', 'persistence')) + ' |')
         lines.append('')
+        if 'shipped_per_heading' in results:
+            lines += ['Default: `convlstmpnet_d20_p20.pt` (any heading, nothing to set). Where '
+                      'the relative wave direction is known (wave radar, hindcast), the '
+                      'per-heading models `convlstmpnet_d20_p20_h{150,120,090}.pt` are better '
+                      '(table above); `roll_forecaster.export.model_for_heading(heading_deg)` '
+                      'picks the nearest trained heading for waves from port (0-180°); pass it '
+                      "as the node's `model_path`.", '']
     lines += findings(results)
     lines += ['## Closing note: per heading, benchmark set, p = 20, 20-step mean RMSE (deg)', '',
               '| heading | ' + ' | '.join(NAMES[k] for k in per_heading['150']) + ' |',

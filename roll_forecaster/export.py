@@ -13,6 +13,25 @@ from roll_forecaster.models import make_model, ScaledForecaster
 import torch
 
 CHECKPOINT_KEYS = ('meta', 'state_dict')
+# Per-heading d = p = 20 models shipped beside the all-heading default, by relative wave
+# direction in degrees (180 head seas, 90 beam seas from port).
+PER_HEADING_MODELS = {150.0: 'convlstmpnet_d20_p20_h150.pt', 120.0: 'convlstmpnet_d20_p20_h120.pt',
+                      90.0: 'convlstmpnet_d20_p20_h090.pt'}
+
+
+def model_for_heading(heading_deg):
+    """
+    Select the per-heading model file for a known relative wave direction (degrees).
+
+    The nearest trained heading wins. The models were trained on waves from port (0-180 deg);
+    waves from starboard swap the side gauges and the sign of roll, so they are refused. Set
+    the node's ``model_path`` to the result (the file name under ``models/``).
+    """
+    heading = float(heading_deg)
+    if not 0.0 <= heading <= 180.0:
+        raise cli.UserError(f'heading {heading_deg} deg is outside 0-180 (waves from port), '
+                            'the range the per-heading models were trained for')
+    return PER_HEADING_MODELS[min(PER_HEADING_MODELS, key=lambda h: abs(h - heading))]
 
 
 def save_checkpoint(module, meta, path):

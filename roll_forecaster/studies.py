@@ -159,15 +159,19 @@ def study_two(datasets, settings, protocol, trainer, study1):
 
     The LSTM on roll+waves at p = 20 is the same run as in Study I (same splits, seeds and
     protocol, so the same result): ``study1`` = (results, traces) of study_one is reused.
+    Also returns, per heading, the first seed's highway run (module, history, splits): the
+    per-heading models that can be shipped.
     """
     cases = {heading: training.make_splits([series], list(CHANNELS), 20, 20, protocol)
              for heading, series in datasets.items()}
     n, archs = len(settings.seeds), [a for a in STUDY2_ARCHS if a != 'lstm']
     fits = trainer.run([(arch, splits, seed, protocol, None) for splits in cases.values()
                         for arch in archs for seed in settings.seeds])
-    results, traces = {}, {}
+    results, traces, per_heading = {}, {}, {}
     for k, (heading, splits) in enumerate(cases.items()):
         row, forecasts = {}, {}
+        start = (k * len(archs) + archs.index('convlstmpnet_highway')) * n
+        per_heading[heading] = (*fits[start], splits)
         for arch in STUDY2_ARCHS:
             if arch == 'lstm':
                 row[arch] = study1[0][heading]['20']['roll+waves']['lstm']
@@ -179,7 +183,7 @@ def study_two(datasets, settings, protocol, trainer, study1):
             row[name], forecasts[name] = stats, forecast
         results[heading] = row
         traces[heading] = (forecasts, splits.test.y)
-    return results, traces
+    return results, traces, per_heading
 
 
 def cv_candidates(settings):

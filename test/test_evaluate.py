@@ -65,6 +65,11 @@ def test_quick_studies_write_tables_figures_json_and_models(study_run):
     assert sorted(meta['test_rmse_deg_per_step_by_heading']) == sorted(HEADINGS)
     assert sorted(meta['fresh_rmse_deg_per_step_by_heading']) == sorted(HEADINGS)
     assert artifact.load(root / 'models' / 'convlstmpnet_d10_p10.pt')[1]['p'] == 10
+    for heading in HEADINGS:
+        _, meta = artifact.load(root / 'models' / f'convlstmpnet_d20_p20_h{heading}.pt')
+        assert meta['heading_deg'] == float(heading)
+        assert list(meta['test_rmse_deg_per_step_by_heading']) == [heading]
+    assert 'model_for_heading' in text
 
 
 def test_report_rewrites_the_same_markdown_from_the_json(study_run, tmp_path):

@@ -9,7 +9,9 @@ import zipfile
 import numpy as np
 import pytest
 from roll_forecaster import artifact, CHANNELS, training
-from roll_forecaster.export import load_checkpoint, save_checkpoint
+from roll_forecaster.cli import UserError
+from roll_forecaster.export import (load_checkpoint, model_for_heading, PER_HEADING_MODELS,
+                                    save_checkpoint)
 from roll_forecaster.models import ARCHS
 from synthetic import oscillator_series
 import torch
@@ -100,7 +102,18 @@ def test_missing_or_inconsistent_metadata_is_refused_clearly(splits, tmp_path, c
         artifact.load(tmp_path / 'bad.pt')
 
 
+def test_heading_selector_picks_the_nearest_trained_heading():
+    assert model_for_heading(180) == 'convlstmpnet_d20_p20_h150.pt'
+    assert model_for_heading(134) == 'convlstmpnet_d20_p20_h120.pt'
+    assert model_for_heading(0) == 'convlstmpnet_d20_p20_h090.pt'
+    with pytest.raises(UserError, match='outside 0-180'):
+        model_for_heading(270)
+
+
 def test_shipped_models_load_with_their_metadata():
+    for heading, name in PER_HEADING_MODELS.items():
+        _, meta = artifact.load(REPO / 'models' / name)
+        assert meta['heading_deg'] == heading and meta['d'] == meta['p'] == 20
     for name, p in (('convlstmpnet_d20_p20.pt', 20), ('convlstmpnet_d10_p10.pt', 10)):
         module, meta = artifact.load(REPO / 'models' / name)
         assert meta['d'] == meta['p'] == p and meta['channels'] == list(CHANNELS)
