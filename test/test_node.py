@@ -129,11 +129,13 @@ def test_live_forecasts_equal_the_offline_model_on_the_same_windows(
     diagnostics = collect(probe, DiagnosticArray, '/diagnostics')
     wait_for(lambda: probe.count_publishers('/roll_forecast/trajectory') > 0, node)
     record = data['dir'] / 'live'
-    replay(colcon_install, data['bag'], '--clock', '--rate', '2', '--record', record)
-    stop(node)
-
     module, meta = artifact.load(data['model'])
     offline = scoring.offline_forecasts(module, meta, data['bag'])
+    replay(colcon_install, data['bag'], '--clock', '--rate', '2', '--record', record,
+           '--linger', '2')
+    wait_for(lambda: len(trajectories) >= 0.98 * len(offline), node)
+    stop(node)
+
     live = {tick_of(t): np.array([point.positions[0] for point in t.points])
             for t in trajectories}
     eligible = sorted(offline)
@@ -175,15 +177,14 @@ def test_namespace_remap_params_file_and_a_roll_only_model(colcon_install, data,
         '--params-file', str(REPO / 'config' / 'roll_forecaster.yaml'),
         '--params-file', str(overrides))
     wait_for(lambda: probe.count_publishers('/ship/roll_ahead') > 0, node)
-    assert probe.count_subscribers('/ship/sensors/imu') == 1
+    wait_for(lambda: probe.count_subscribers('/ship/sensors/imu') == 1, node)
     assert probe.count_subscribers('/ship/wave_height/bow') == 0  # roll-only: no gauges
-    replay(colcon_install, data['bag'], '--rate', '4', '--topics', '/imu',
-           '--remap', '/imu:=/ship/sensors/imu')
-    wait_for(lambda: len(arrays) == len(trajectories) > 0)
-    stop(node, signal.SIGTERM)
     module, meta = artifact.load(data['roll_model'])
     offline = scoring.offline_forecasts(module, meta, data['bag'])
-    assert len(trajectories) >= 0.98 * len(offline)
+    replay(colcon_install, data['bag'], '--rate', '4', '--topics', '/imu',
+           '--remap', '/imu:=/ship/sensors/imu')
+    wait_for(lambda: len(arrays) == len(trajectories) >= 0.98 * len(offline), node)
+    stop(node, signal.SIGTERM)
     for trajectory in trajectories:
         live = [point.positions[0] for point in trajectory.points]
         np.testing.assert_allclose(live, offline[tick_of(trajectory)], atol=1e-5, rtol=0)
