@@ -5,7 +5,8 @@ The live node and the offline tools (``train --bag``, ``evaluate bag``) build th
 the same functions here, so the node feeds the model exactly the window that offline code
 computes from the same bag. Each grid value is the linear interpolation between the two samples
 (by header stamp) either side of t_k; a grid time whose neighbouring samples are further apart
-than ``max_gap`` is not used (a dropout is never bridged by a straight line).
+than ``max_gap`` (default: one grid step) is not used (a dropout is never bridged by a straight
+line). A rejected sample is kept as NaN: no window whose span holds one is ever built.
 """
 
 import math
@@ -16,7 +17,7 @@ from roll_forecaster import bagio
 from roll_forecaster.cli import UserError
 from roll_forecaster.dataset import Series
 
-DEFAULT_MAX_GAP = 0.5  # s: longest dropout between two samples that is still interpolated
+DEFAULT_MAX_GAP = 0.5  # s: the node's default input staleness limit (never above one grid step)
 BUFFER_MARGIN = 1.0  # s kept beyond the d*dt window, for the bracketing samples and late ticks
 MAX_SAMPLE_RATE = 1000.0  # Hz: sizes the ring buffers; faster inputs keep a shorter history
 
@@ -46,16 +47,23 @@ def tick_times(k_first, k_last, dt):
     return np.arange(k_first, k_last + 1) * dt
 
 
-def bracket_gaps(stamps, times):
+def bracket_indices(stamps, times):
     """
-    Return the spacing of the two samples around each time (0 where a sample lies on it).
+    Return (left, right): the indices of the samples interpolated between at each time.
 
-    ``stamps`` must be increasing and cover ``times``.
+    Both are the sample's index where one lies on the time. ``stamps`` must be increasing and
+    cover ``times``.
     """
-    right = np.searchsorted(stamps, times, side='left')
-    on_sample = stamps[np.minimum(right, len(stamps) - 1)] == times
-    left = np.maximum(right - 1, 0)
-    return np.where(on_sample, 0.0, stamps[np.minimum(right, len(stamps) - 1)] - stamps[left])
+    right = np.minimum(np.searchsorted(stamps, times, side='left'), len(stamps) - 1)
+    on_sample = stamps[right] == times
+    left = np.where(on_sample, right, np.maximum(right - 1, 0))
+    return left, right
+
+
+def bracket_gaps(stamps, times):
+    """Return the spacing of the two samples around each time (0 where a sample lies on it)."""
+    left, right = bracket_indices(stamps, times)
+    return stamps[right] - stamps[left]
 
 
 def place(stamps, values, times, out=None):
@@ -69,58 +77,66 @@ def place(stamps, values, times, out=None):
 
 class ChannelBuffer:
     """
-    Ring buffer of (stamp, value) samples of one channel, in stamp order.
+    Buffer of (stamp, value) samples of one channel, in stamp order.
 
     It holds at most ``capacity`` samples and drops those older than ``history`` seconds
-    before the newest (keeping one beyond, so the oldest window edge stays bracketed).
+    before the newest (keeping one beyond, so the oldest window edge stays bracketed). The
+    samples sit contiguously in storage twice the capacity, moved to the front when the end is
+    reached, so ``arrays`` hands out views and a push costs O(1) amortised.
     """
 
     def __init__(self, capacity, history):
         self.capacity = int(capacity)
         self.history = float(history)
-        self._stamps = np.empty(self.capacity)
-        self._values = np.empty(self.capacity)
-        self._count = 0
-        self._next = 0
+        self._stamps = np.empty(2 * self.capacity)
+        self._values = np.empty(2 * self.capacity)
+        self._start = 0
+        self._end = 0
 
     def __len__(self):
-        return self._count
+        return self._end - self._start
 
     def clear(self):
         """Forget every sample."""
-        self._count = 0
-        self._next = 0
+        self._start = self._end = 0
 
     @property
     def newest(self):
         """Stamp of the newest sample, or None."""
-        return self._stamps[self._next - 1] if self._count else None
+        return self._stamps[self._end - 1] if self._end > self._start else None
 
     @property
     def oldest(self):
         """Stamp of the oldest sample still held, or None."""
-        return self._stamp_at(0) if self._count else None
-
-    def _stamp_at(self, index):
-        return self._stamps[(self._next - self._count + index) % self.capacity]
+        return self._stamps[self._start] if self._end > self._start else None
 
     def push(self, stamp, value):
         """Append a sample; return False (and keep nothing) unless it is newer than the newest."""
-        if self._count and stamp <= self.newest:
+        if self._end > self._start and stamp <= self._stamps[self._end - 1]:
             return False
-        self._stamps[self._next] = stamp
-        self._values[self._next] = value
-        self._next = (self._next + 1) % self.capacity
-        self._count = min(self._count + 1, self.capacity)
+        if self._end == len(self._stamps):
+            count = self._end - self._start
+            self._stamps[:count] = self._stamps[self._start:self._end]
+            self._values[:count] = self._values[self._start:self._end]
+            self._start, self._end = 0, count
+        self._stamps[self._end] = stamp
+        self._values[self._end] = value
+        self._end += 1
+        if self._end - self._start > self.capacity:
+            self._start += 1
         horizon = stamp - self.history
-        while self._count > 2 and self._stamp_at(1) <= horizon:
-            self._count -= 1
+        while self._end - self._start > 2 and self._stamps[self._start + 1] <= horizon:
+            self._start += 1
         return True
 
+    def invalidate_since(self, stamp):
+        """Mark the held samples stamped at or after ``stamp`` as rejected (NaN)."""
+        first = self._start + np.searchsorted(self._stamps[self._start:self._end], stamp)
+        self._values[first:self._end] = np.nan
+
     def arrays(self):
-        """Return (stamps, values) of the held samples, oldest first."""
-        order = (np.arange(self._count) + self._next - self._count) % self.capacity
-        return self._stamps[order], self._values[order]
+        """Return (stamps, values) of the held samples, oldest first: views until the next push."""
+        return self._stamps[self._start:self._end], self._values[self._start:self._end]
 
 
 class WindowAssembler:
@@ -128,16 +144,18 @@ class WindowAssembler:
     Collect samples of several channels and hand out model windows tick by tick.
 
     The window of tick k is the grid times (k-d+1..k)*dt; tick k is ready once every channel
-    has a sample at or after k*dt. A stamp that goes back in time by more than the buffered
-    history (a looping bag, a clock reset) restarts every channel.
+    has a sample at or after k*dt. Its window is built only if no two samples it interpolates
+    between are more than ``max_gap`` apart (default one grid step) and no sample in its span is
+    NaN (a rejected sample). A stamp not newer than its channel's newest is dropped; one that
+    goes back by more than ``max_gap`` (a looping bag, a clock reset) restarts every channel.
     """
 
-    def __init__(self, channels, d, dt, max_gap=DEFAULT_MAX_GAP, margin=BUFFER_MARGIN,
+    def __init__(self, channels, d, dt, max_gap=None, margin=BUFFER_MARGIN,
                  max_rate=MAX_SAMPLE_RATE):
         self.channels = tuple(channels)
         self.d = int(d)
         self.dt = float(dt)
-        self.max_gap = float(max_gap)
+        self.max_gap = self.dt if max_gap is None else float(max_gap)
         self.history = self.d * self.dt + margin
         capacity = math.ceil(self.history * max_rate) + 2
         self.buffers = {c: ChannelBuffer(capacity, self.history) for c in self.channels}
@@ -147,9 +165,9 @@ class WindowAssembler:
         self.skipped_ticks = 0
 
     def push(self, channel, stamp, value):
-        """Add one sample; return False if it was dropped as out of order."""
+        """Add one sample (NaN: a rejected one); return False if it was dropped as out of order."""
         buffer = self.buffers[channel]
-        if buffer.newest is not None and stamp < buffer.newest - self.history:
+        if buffer.newest is not None and stamp < buffer.newest - self.max_gap:
             self.restart()
         if buffer.push(stamp, value):
             return True
@@ -207,20 +225,25 @@ class WindowAssembler:
     def _assemble(self, times, out):
         for column, channel in enumerate(self.channels):
             stamps, values = self.buffers[channel].arrays()
-            if bracket_gaps(stamps, times).max() > self.max_gap:
+            first = np.searchsorted(stamps, times[0], side='right') - 1
+            last = np.searchsorted(stamps, times[-1], side='left')
+            stamps, values = stamps[first:last + 1], values[first:last + 1]
+            if bracket_gaps(stamps, times).max() > self.max_gap or not np.isfinite(values).all():
                 return False
             place(stamps, values, times, out[:, column])
         return True
 
 
-def segments_from_channels(samples, dt, channels, max_gap=DEFAULT_MAX_GAP, scenario=None):
+def segments_from_channels(samples, dt, channels, max_gap=None, scenario=None):
     """
-    Put whole recorded channels on the grid: a list of gap-free Series.
+    Put whole recorded channels on the grid: a list of gap-free, finite Series.
 
     ``samples`` maps channel name to (stamps_s, values). Every channel is placed on the grid
     times both ends of which every channel covers; the grid is cut wherever a channel has a
-    dropout longer than ``max_gap``. Segments shorter than two ticks are left out.
+    dropout longer than ``max_gap`` (default one grid step) or a NaN sample, exactly where the
+    live ``WindowAssembler`` refuses windows. Segments shorter than two ticks are left out.
     """
+    max_gap = dt if max_gap is None else max_gap
     channels = tuple(channels)
     missing = [c for c in channels if c not in samples or len(samples[c][0]) == 0]
     if missing:
@@ -234,6 +257,7 @@ def segments_from_channels(samples, dt, channels, max_gap=DEFAULT_MAX_GAP, scena
     times = tick_times(k_first, k_last, dt)
     grid = np.empty((len(times), len(channels)))
     usable = np.ones(len(times), bool)
+    cut_before = np.zeros(len(times), bool)  # a rejected sample strictly between t_{i-1} and t_i
     for column, channel in enumerate(channels):
         stamps, values = arrays[channel]
         if np.any(np.diff(stamps) <= 0):
@@ -241,16 +265,25 @@ def segments_from_channels(samples, dt, channels, max_gap=DEFAULT_MAX_GAP, scena
             stamps, values = stamps[keep], values[keep]
         usable &= bracket_gaps(stamps, times) <= max_gap
         place(stamps, values, times, grid[:, column])
+        left, right = bracket_indices(stamps, times)
+        usable &= np.isfinite(values[left]) & np.isfinite(values[right])
+        rejected = stamps[~np.isfinite(values)]
+        after = np.searchsorted(times, rejected, side='left')
+        between = (after > 0) & (after < len(times))
+        between[between] &= times[after[between]] != rejected[between]
+        cut_before[after[between]] = True
     segments = []
-    edges = np.flatnonzero(np.diff(np.concatenate([[0], usable.astype(int), [0]])))
-    for start, stop in zip(edges[::2], edges[1::2]):
+    ends = np.flatnonzero(~usable | cut_before)
+    for start in np.flatnonzero(usable & ~np.concatenate([[False], usable[:-1] & ~cut_before[1:]])):
+        following = ends[np.searchsorted(ends, start, side='right'):]
+        stop = following[0] if len(following) else len(times)
         if stop - start >= 2:
             segments.append(Series(time=times[start:stop], values=grid[start:stop],
                                    channels=channels, dt=dt, scenario=dict(scenario or {})))
     return segments
 
 
-def segments_from_bag(path, dt, channels, max_gap=DEFAULT_MAX_GAP):
+def segments_from_bag(path, dt, channels, max_gap=None):
     """Read a rosbag2 bag (``bagio.read_bag``) and put it on the grid: list of Series."""
     recording = bagio.read_bag(path)
     return segments_from_channels(recording.channels, dt, channels, max_gap,
