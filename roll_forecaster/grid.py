@@ -274,7 +274,8 @@ def segments_from_channels(samples, dt, channels, max_gap=None, scenario=None):
         cut_before[after[between]] = True
     segments = []
     ends = np.flatnonzero(~usable | cut_before)
-    for start in np.flatnonzero(usable & ~np.concatenate([[False], usable[:-1] & ~cut_before[1:]])):
+    continues = np.concatenate([[False], usable[:-1] & ~cut_before[1:]])
+    for start in np.flatnonzero(usable & ~continues):
         following = ends[np.searchsorted(ends, start, side='right'):]
         stop = following[0] if len(following) else len(times)
         if stop - start >= 2:
