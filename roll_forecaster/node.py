@@ -5,9 +5,11 @@ It subscribes to ``imu`` and ``wave_height/<gauge>`` (sensor-data QoS, overridab
 standard ``qos_overrides`` parameters), places the channels on the model grid by header stamps
 (``roll_forecaster.grid``, the same code the offline tools use) and at every grid tick whose
 window all channels cover publishes ``roll_forecast`` and ``roll_forecast/trajectory``
-(reliable, depth 10). d, p, dt and the channel order come from the model's metadata only.
-Inference runs on one thread, without autograd, into a preallocated input tensor, at most one
-model call per message callback.
+(reliable, depth 10), and ``roll_forecast/interval`` when the model carries calibrated
+intervals. d, p, dt and the channel order come from the model's metadata only. Inference runs on
+one thread, without autograd, into a preallocated input tensor, at most one model call per
+message callback. Invalid samples (``roll_forecaster.input_checks``) are kept as NaN, so no
+forecast is ever made from a window that holds one; ``/diagnostics`` says what was rejected.
 """
 
 import math
@@ -28,8 +30,7 @@ from rclpy.qos import qos_profile_sensor_data, QoSProfile, ReliabilityPolicy
 from rclpy.qos_overriding_options import QoSOverridingOptions
 from rclpy.utilities import remove_ros_args
 from rclpy.validate_topic_name import validate_topic_name
-from roll_forecaster import artifact, cli, grid
-from roll_forecaster.bagio import roll_from_quaternion
+from roll_forecaster import artifact, cli, conformal, grid, input_checks
 from roll_forecaster.ship import GAUGES
 from sensor_msgs.msg import Imu
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
@@ -38,6 +39,7 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 DEFAULT_MODEL = 'convlstmpnet_d20_p20.pt'
 OUTPUT_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+WARN_THROTTLE = 5.0  # s between repeated log lines about the same kind of bad input
 
 
 def default_model_path():
@@ -61,15 +63,27 @@ def _descriptor(description, read_only=True, low=None, high=None):
 PARAMETERS = {
     'model_path': ('', _descriptor(
         'TorchScript model artifact; empty: the shipped ' + DEFAULT_MODEL)),
-    'imu_topic': ('imu', _descriptor('sensor_msgs/Imu input; roll from the orientation')),
+    'imu_topic': ('imu', _descriptor(
+        'sensor_msgs/Imu input; roll from the orientation', read_only=False)),
     'wave_height_topic': ('wave_height', _descriptor(
-        'prefix of the PointStamped gauge inputs <prefix>/<gauge>, elevation in point.z')),
+        'prefix of the PointStamped gauge inputs <prefix>/<gauge>, elevation in point.z',
+        read_only=False)),
     'gauge_names': (list(GAUGES), _descriptor('wave gauges to subscribe to')),
     'forecast_topic': ('roll_forecast', _descriptor(
         'Float64MultiArray output; the JointTrajectory goes to <forecast_topic>/trajectory')),
     'max_input_staleness': (grid.DEFAULT_MAX_GAP, _descriptor(
-        's: longest input dropout interpolated over, and the age at which /diagnostics calls '
-        'an input stale', read_only=False, low=0.01, high=10.0)),
+        's: longest input dropout interpolated over (never more than one grid step), and the '
+        'age at which /diagnostics calls an input dropped out', read_only=False,
+        low=0.01, high=10.0)),
+    'max_roll': (input_checks.DEFAULT_MAX_ROLL, _descriptor(
+        'rad: an IMU roll beyond this is rejected as physically impossible', read_only=False,
+        low=0.1, high=math.pi)),
+    'gauge_frozen_after': (input_checks.DEFAULT_FROZEN_AFTER, _descriptor(
+        's: a gauge repeating one value this long is frozen; its samples are rejected',
+        read_only=False, low=0.05, high=60.0)),
+    'interval_level': (0.9, _descriptor(
+        'coverage of the interval published on <forecast_topic>/interval; must be a level '
+        'the model was calibrated for', read_only=False, low=0.01, high=0.99)),
     'publish_trajectory': (True, _descriptor(
         'also publish the stamped JointTrajectory', read_only=False)),
     'diagnostics_period': (1.0, _descriptor(
@@ -77,7 +91,7 @@ PARAMETERS = {
 }
 
 
-def check_parameter(name, value):
+def check_parameter(name, value, meta=None):
     """Return why ``value`` is not acceptable for parameter ``name``, or None."""
     if name in ('imu_topic', 'wave_height_topic', 'forecast_topic'):
         try:
@@ -90,6 +104,10 @@ def check_parameter(name, value):
             return f'gauge_names {list(value)} must be distinct names from {list(GAUGES)}'
     if name == 'model_path' and value and not pathlib.Path(value).is_file():
         return f'model_path {value!r} is not a file'
+    if name == 'interval_level' and meta is not None and 'intervals' in meta:
+        levels = sorted(meta['intervals']['levels'])
+        if f'{value:g}' not in levels:
+            return f'interval_level {value:g}: the model is calibrated for levels {levels} only'
     return None
 
 
@@ -99,6 +117,7 @@ class RollForecaster(Node):
     def __init__(self):
         super().__init__('roll_forecaster')
         self.assembler = None  # until the parameters are declared and the model is loaded
+        self.meta = None
         self.add_on_set_parameters_callback(self._on_set_parameters)
         try:
             for name, (default, descriptor) in PARAMETERS.items():
@@ -111,63 +130,113 @@ class RollForecaster(Node):
         self.channels = tuple(self.meta['channels'])
         self.d, self.p, self.dt = self.meta['d'], self.meta['p'], float(self.meta['dt'])
         self.dt_ns = round(self.dt * 1e9)
-        gauges = [c[len('wave_'):] for c in self.channels if c != 'roll']
+        self.gauges = [c[len('wave_'):] for c in self.channels if c != 'roll']
         if 'roll' not in self.channels:
             raise cli.UserError(
                 f'{self.model_path}: model channels {list(self.channels)} lack roll')
-        missing = [g for g in gauges if g not in value['gauge_names']]
+        missing = [g for g in self.gauges if g not in value['gauge_names']]
         if missing:
             raise cli.UserError(
                 f'{self.model_path}: model needs gauge(s) {missing} but gauge_names is '
                 f"{list(value['gauge_names'])}")
+        self.intervals = self.meta.get('intervals')
+        reason = check_parameter('interval_level', value['interval_level'], self.meta)
+        if reason:
+            raise cli.UserError(f'{self.model_path}: {reason}')
+        self.interval_level = value['interval_level']
+        self.max_roll = value['max_roll']
         self.assembler = grid.WindowAssembler(
-            self.channels, self.d, self.dt, max_gap=value['max_input_staleness'])
+            self.channels, self.d, self.dt, max_gap=min(value['max_input_staleness'], self.dt))
         self.window = torch.zeros(1, self.d, len(self.channels))
         self.window_array = self.window.numpy()[0]
+        self.roll_column = self.channels.index('roll')
         with torch.inference_mode():
             self.model(self.window)  # warm-up: the first call is the slow one
         self.publish_trajectory = value['publish_trajectory']
         self.received = dict.fromkeys(self.channels, 0)
+        self.rejected = dict.fromkeys(self.channels, 0)
+        self.rejected_total = dict.fromkeys(self.channels, 0)
+        self.rejected_reason = dict.fromkeys(self.channels, '')
+        self.frozen = {f'wave_{g}': input_checks.FrozenDetector(value['gauge_frozen_after'])
+                       for g in self.gauges}
+        self.frozen_since = dict.fromkeys(self.frozen)
         self.latencies = []
         self.forecasts = 0
+        self.rejected_forecasts = 0
         self.rate_since = time.monotonic()
 
-        self.topics = {'roll': value['imu_topic']}
-        qos_options = QoSOverridingOptions.with_default_policies()
-        self.create_subscription(Imu, value['imu_topic'], self._on_imu,
-                                 qos_profile_sensor_data, qos_overriding_options=qos_options)
-        for gauge in gauges:
-            topic = f"{value['wave_height_topic']}/{gauge}"
-            self.topics[f'wave_{gauge}'] = topic
-            self.create_subscription(
-                PointStamped, topic, self._gauge_callback(f'wave_{gauge}'),
-                qos_profile_sensor_data, qos_overriding_options=qos_options)
+        self.topics = {}
+        self.subscriptions_by_channel = {}
+        self._subscribe(value['imu_topic'], value['wave_height_topic'])
         self.forecast_pub = self.create_publisher(
             Float64MultiArray, value['forecast_topic'], OUTPUT_QOS)
         self.trajectory_pub = self.create_publisher(
             JointTrajectory, value['forecast_topic'] + '/trajectory', OUTPUT_QOS)
+        self.interval_pub = None
+        if self.intervals is not None:
+            self.interval_pub = self.create_publisher(
+                Float64MultiArray, value['forecast_topic'] + '/interval', OUTPUT_QOS)
+        self.interval_layout = [
+            MultiArrayDimension(label='bound', size=2, stride=2 * self.p),
+            MultiArrayDimension(label='horizon', size=self.p, stride=self.p)]
         self.diagnostics_pub = self.create_publisher(DiagnosticArray, '/diagnostics', OUTPUT_QOS)
         self.diagnostics_timer = self.create_timer(value['diagnostics_period'], self._diagnose)
         self.get_logger().info(
             f"model {self.meta['arch']} d={self.d} p={self.p} dt={self.dt} channels="
-            f'{list(self.channels)} from {self.model_path}; inputs {self.topics}')
+            f'{list(self.channels)} from {self.model_path}; inputs {self.topics}; intervals: '
+            f'{self._interval_summary()}')
+
+    def _subscribe(self, imu_topic, wave_height_topic):
+        """(Re-)subscribe to the inputs; a new source never shares a window with the old one."""
+        for subscription in self.subscriptions_by_channel.values():
+            self.destroy_subscription(subscription)
+        qos_options = QoSOverridingOptions.with_default_policies()
+        topics = {'roll': imu_topic}
+        topics.update({f'wave_{g}': f'{wave_height_topic}/{g}' for g in self.gauges})
+        self.subscriptions_by_channel = {'roll': self.create_subscription(
+            Imu, imu_topic, self._on_imu, qos_profile_sensor_data,
+            qos_overriding_options=qos_options)}
+        for gauge in self.gauges:
+            channel = f'wave_{gauge}'
+            self.subscriptions_by_channel[channel] = self.create_subscription(
+                PointStamped, topics[channel], self._gauge_callback(channel),
+                qos_profile_sensor_data, qos_overriding_options=qos_options)
+        if self.topics:
+            self._restart()
+        self.topics = topics
+
+    def _restart(self):
+        self.assembler.restart()
+        for detector in self.frozen.values():
+            detector.reset()
 
     def _on_set_parameters(self, parameters):
         for parameter in parameters:
-            reason = check_parameter(parameter.name, parameter.value)
+            reason = check_parameter(parameter.name, parameter.value, self.meta)
             if reason:
                 return SetParametersResult(successful=False, reason=reason)
         for parameter in parameters:
             if self.assembler is None:
                 break  # still declaring: __init__ reads the values itself
             if parameter.name == 'max_input_staleness':
-                self.assembler.max_gap = parameter.value
+                self.assembler.max_gap = min(parameter.value, self.dt)
             elif parameter.name == 'publish_trajectory':
                 self.publish_trajectory = parameter.value
             elif parameter.name == 'diagnostics_period':
                 self.diagnostics_timer.cancel()
                 self.destroy_timer(self.diagnostics_timer)
                 self.diagnostics_timer = self.create_timer(parameter.value, self._diagnose)
+            elif parameter.name == 'max_roll':
+                self.max_roll = parameter.value
+            elif parameter.name == 'gauge_frozen_after':
+                for detector in self.frozen.values():
+                    detector.frozen_after = parameter.value
+            elif parameter.name == 'interval_level':
+                self.interval_level = parameter.value
+            elif parameter.name == 'imu_topic':
+                self._subscribe(parameter.value, self.get_parameter('wave_height_topic').value)
+            elif parameter.name == 'wave_height_topic':
+                self._subscribe(self.get_parameter('imu_topic').value, parameter.value)
         return SetParametersResult(successful=True)
 
     @staticmethod
@@ -178,16 +247,46 @@ class RollForecaster(Node):
         if msg.orientation_covariance[0] == -1.0:
             return  # REP-145: this IMU gives no orientation
         q = msg.orientation
-        self._add('roll', self._stamp(msg.header), float(roll_from_quaternion(q.x, q.y, q.z, q.w)))
+        roll, reason = input_checks.imu_roll(q.x, q.y, q.z, q.w, self.max_roll)
+        if reason:
+            self._reject('roll', reason)
+        self._add('roll', self._stamp(msg.header), roll)
 
     def _gauge_callback(self, channel):
+        detector = self.frozen[channel]
+
         def on_gauge(msg):
-            self._add(channel, self._stamp(msg.header), msg.point.z)
+            stamp, elevation = self._stamp(msg.header), msg.point.z
+            reason = input_checks.gauge_fault(elevation)
+            since = None if reason else detector.update(stamp, elevation)
+            if since is not None:
+                if self.frozen_since[channel] is None:
+                    self.assembler.buffers[channel].invalidate_since(since)
+                reason = f'frozen at {elevation:.6g} m since {since:.3f} s'
+            self.frozen_since[channel] = since
+            if reason:
+                self._reject(channel, reason)
+                elevation = math.nan
+            self._add(channel, stamp, elevation)
         return on_gauge
+
+    def _reject(self, channel, reason):
+        self.rejected[channel] += 1
+        self.rejected_total[channel] += 1
+        self.rejected_reason[channel] = reason
+        self.get_logger().warning(f'{self.topics[channel]}: sample rejected: {reason}',
+                                  throttle_duration_sec=WARN_THROTTLE)
 
     def _add(self, channel, stamp, value):
         self.received[channel] += 1
+        restarts = self.assembler.restarts
         self.assembler.push(channel, stamp, value)
+        if self.assembler.restarts != restarts:
+            for detector in self.frozen.values():
+                detector.reset()
+            self.get_logger().warning(
+                f'{self.topics[channel]}: stamp {stamp:.3f} s went back in time; buffers reset',
+                throttle_duration_sec=WARN_THROTTLE)
         tick = self.assembler.next_window(self.window_array)
         if tick is not None:
             self._forecast(tick)
@@ -195,12 +294,23 @@ class RollForecaster(Node):
     def _forecast(self, tick):
         start = time.perf_counter()
         with torch.inference_mode():
-            roll = self.model(self.window)[0].tolist()
+            forecast = self.model(self.window)[0]
+        roll = forecast.tolist()
         self.latencies.append(time.perf_counter() - start)
+        if not all(map(math.isfinite, roll)):
+            self._reject_output()
+            return
         self.forecasts += 1
         message = Float64MultiArray(data=roll)
         message.layout.dim = [MultiArrayDimension(label='horizon', size=self.p, stride=self.p)]
         self.forecast_pub.publish(message)
+        if self.interval_pub is not None:
+            lower, upper = conformal.bounds(
+                forecast.numpy()[None], self.window_array[None, :, self.roll_column],
+                self.intervals, self.interval_level)
+            interval = Float64MultiArray(data=[*lower[0].tolist(), *upper[0].tolist()])
+            interval.layout.dim = self.interval_layout
+            self.interval_pub.publish(interval)
         if self.publish_trajectory:
             t0_ns = tick * self.dt_ns
             trajectory = JointTrajectory(joint_names=['roll'])
@@ -212,6 +322,31 @@ class RollForecaster(Node):
                     positions=[value],
                     time_from_start=Duration(sec=ahead // 10**9, nanosec=ahead % 10**9)))
             self.trajectory_pub.publish(trajectory)
+
+    def _reject_output(self):
+        self.rejected_forecasts += 1
+        self.get_logger().error('the model returned a non-finite forecast; not published',
+                                throttle_duration_sec=WARN_THROTTLE)
+
+    def _interval_summary(self):
+        if self.intervals is None:
+            return 'none: the model carries no calibration, nothing is published on .../interval'
+        return (f"{self.intervals['method']} scale={self.intervals['scale']} "
+                f'level={self.interval_level:g}')
+
+    def _input_status(self, channel, stale, staleness_limit):
+        """Return (level, message) for one input over the last diagnostics period."""
+        source = 'IMU' if channel == 'roll' else f"gauge {channel[len('wave_'):]}"
+        if stale > staleness_limit:
+            age = 'no message yet' if math.isinf(stale) else f'no message for {stale:.3g} s'
+            return DiagnosticStatus.ERROR, f'{source} dropped out ({age}): no forecasts'
+        if channel != 'roll' and self.frozen_since[channel] is not None:
+            return DiagnosticStatus.ERROR, f'{source} frozen: {self.rejected_reason[channel]}'
+        if self.rejected[channel]:
+            level = DiagnosticStatus.WARN if channel == 'roll' else DiagnosticStatus.ERROR
+            return level, (f'{source}: {self.rejected[channel]} samples rejected '
+                           f'({self.rejected_reason[channel]}); no forecast over them')
+        return DiagnosticStatus.OK, 'ok'
 
     def _diagnose(self):
         now = self.get_clock().now().nanoseconds * 1e-9
@@ -225,13 +360,14 @@ class RollForecaster(Node):
             newest = self.assembler.buffers[channel].newest
             stale = math.inf if newest is None else now - newest
             status = DiagnosticStatus(name=f'{name}: input {channel}', hardware_id=name)
-            ok = stale <= staleness_limit
-            status.level = DiagnosticStatus.OK if ok else DiagnosticStatus.WARN
-            status.message = 'ok' if ok else 'stale'
+            status.level, status.message = self._input_status(channel, stale, staleness_limit)
             status.values = _key_values(
                 topic=self.topics[channel], rate_hz=self.received[channel] / elapsed,
-                staleness_s=stale, buffer_fill=self.assembler.fill(channel))
+                staleness_s=stale, buffer_fill=self.assembler.fill(channel),
+                rejected_samples=self.rejected_total[channel],
+                rejected_last_period=self.rejected[channel])
             self.received[channel] = 0
+            self.rejected[channel] = 0
             array.status.append(status)
         latencies, self.latencies = self.latencies, []
         model = DiagnosticStatus(name=f'{name}: model', hardware_id=name,
@@ -241,8 +377,14 @@ class RollForecaster(Node):
             channels=','.join(self.channels), path=self.model_path,
             inference_latency_mean_ms=1e3 * sum(latencies) / len(latencies) if latencies else 0.0,
             inference_latency_max_ms=1e3 * max(latencies, default=0.0),
-            forecasts_published=self.forecasts, ticks_skipped=self.assembler.skipped_ticks,
-            samples_out_of_order=self.assembler.out_of_order, restarts=self.assembler.restarts)
+            forecasts_published=self.forecasts, forecasts_not_finite=self.rejected_forecasts,
+            ticks_skipped=self.assembler.skipped_ticks,
+            samples_out_of_order=self.assembler.out_of_order, restarts=self.assembler.restarts,
+            interval_level=self.interval_level if self.intervals is not None else 'none',
+            intervals=self._interval_summary())
+        if self.rejected_forecasts:
+            model.level = DiagnosticStatus.ERROR
+            model.message = f'{self.rejected_forecasts} non-finite forecasts withheld'
         array.status.append(model)
         self.diagnostics_pub.publish(array)
 
