@@ -115,14 +115,31 @@ class Recorder:
             writer.close()
 
 
+def _reason(error):
+    text = str(error).strip()
+    return text.splitlines()[0] if text else type(error).__name__
+
+
 def _open_bag(path):
     try:
         reader = Reader(path)
         reader.open()
     except Exception as error:
-        reason = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
-        raise cli.UserError(f'{path}: cannot read bag ({reason})') from None
+        raise cli.UserError(f'{path}: cannot read bag ({_reason(error)})') from None
     return reader
+
+
+def _messages(reader, connections, start):
+    """Yield the bag's messages; a truncated or corrupt file ends in one UserError line."""
+    messages = reader.messages(connections=connections, start=start)
+    while True:
+        try:
+            message = next(messages)
+        except StopIteration:
+            return
+        except Exception as error:  # rosbags and mcap raise their own errors for bad bytes
+            raise cli.UserError(f'{reader.path}: cannot read bag ({_reason(error)})') from None
+        yield message
 
 
 def _wait(seconds, interval=0.05):
@@ -144,7 +161,7 @@ def play(node, reader, connections, publishers, args, recorder, clock_pub):
     next_look = time.monotonic()
     with tqdm(total=total, unit='msg', file=sys.stderr, mininterval=1.0,
               desc='replay') as progress:
-        for connection, stamp, data in reader.messages(connections=connections, start=begin):
+        for connection, stamp, data in _messages(reader, connections, begin):
             if wall_start is None:
                 wall_start, bag_start = time.monotonic(), stamp
             if args.rate > 0:
@@ -207,6 +224,15 @@ def main(argv=None):
             if unknown:
                 raise cli.UserError(f'{args.bag}: bag has no topic(s) {sorted(unknown)}')
             connections = [c for c in connections if c.topic in wanted]
+        if not sum(c.msgcount for c in connections):
+            raise cli.UserError(f'{args.bag}: bag holds no messages'
+                                + (' on the selected topics' if args.topics else ''))
+        for connection in connections:
+            try:
+                message_class(connection.msgtype)
+            except cli.UserError as error:
+                raise cli.UserError(f'{args.bag}: topic {connection.topic}: {error} (leave it '
+                                    'out with --topics)') from None
         return _run([argv[0], *argv[ros_start:]], args, reader, connections, remaps)
     finally:
         reader.close()
