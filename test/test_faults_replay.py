@@ -52,6 +52,16 @@ def corrupt_records(bag, path):
     return path
 
 
+def corrupt_chunk(bag, path):
+    """Overwrite bytes in the middle of the data, leaving the header and the summary whole."""
+    mcap = mcap_of(copy_of(bag, path))
+    data = bytearray(mcap.read_bytes())
+    third = len(data) // 3
+    data[third:2 * third] = np.random.default_rng(2).bytes(third)
+    mcap.write_bytes(bytes(data))
+    return path
+
+
 def corrupt_metadata(bag, path):
     copy_of(bag, path)
     (path / 'metadata.yaml').write_text('rosbag2_bagfile_information: [unclosed')
@@ -104,6 +114,7 @@ BAD_BAGS = {
     'missing': (lambda bag, path: path, 'cannot read bag'),
     'truncated': (truncated, 'cannot read bag'),
     'corrupt records': (corrupt_records, 'cannot read bag'),
+    'corrupt chunk': (corrupt_chunk, 'cannot read bag'),
     'corrupt metadata': (corrupt_metadata, 'cannot read bag'),
     'empty': (empty, 'bag holds no messages'),
     'unknown message type': (unknown_type, 'ship_sensors/msg/Tank is not installed'),
