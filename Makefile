@@ -26,8 +26,12 @@ build: $(STAMP)
 test: setup
 	$(PY) -m pytest test
 
+# The main job: regenerate the paper's three sea-state-7 datasets and bags with their validation
+# table and figures, then replay a shipped bag through the installed node and score it live.
 demo: setup
-	$(PY) -m roll_forecaster.demo
+	$(PY) -m roll_forecaster.simulate --preset paper --out out/demo/datasets --figures out/demo/figures \
+		--validate --spread-seeds 0 --report out/demo/simulator_validation.md
+	$(PY) -m roll_forecaster.demo --rate 2 --out out/demo
 
 clean:
 	rm -rf build install log
