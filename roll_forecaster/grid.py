@@ -147,7 +147,8 @@ class WindowAssembler:
     has a sample at or after k*dt. Its window is built only if no two samples it interpolates
     between are more than ``max_gap`` apart (default one grid step) and no sample in its span is
     NaN (a rejected sample). A stamp not newer than its channel's newest is dropped; one that
-    goes back by more than ``max_gap`` (a looping bag, a clock reset) restarts every channel.
+    goes back by more than ``max_gap`` (a looping bag, a clock reset) restarts every channel, and
+    so does a channel's first sample if it is that far behind the others.
     """
 
     def __init__(self, channels, d, dt, max_gap=None, margin=BUFFER_MARGIN,
@@ -167,7 +168,10 @@ class WindowAssembler:
     def push(self, channel, stamp, value):
         """Add one sample (NaN: a rejected one); return False if it was dropped as out of order."""
         buffer = self.buffers[channel]
-        if buffer.newest is not None and stamp < buffer.newest - self.max_gap:
+        newest = buffer.newest
+        if newest is None:  # a channel's first sample: compare it with the other channels
+            newest = max((b.newest for b in self.buffers.values() if len(b)), default=None)
+        if newest is not None and stamp < newest - self.max_gap:
             self.restart()
         if buffer.push(stamp, value):
             return True

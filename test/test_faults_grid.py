@@ -13,30 +13,54 @@ from roll_forecaster import grid
 DT = 0.1
 D = 5
 CHANNELS = ('roll', 'wave_bow')
-
-step = st.one_of(
-    st.floats(0.005, 0.06),                 # ordinary spacing
-    st.floats(0.1, 0.6),                    # a gap longer than one grid step
-    st.just(0.0),                           # a duplicate stamp
-    st.floats(-0.05, -0.001),               # slightly out of order
-    st.floats(-30.0, -0.2))                 # the clock jumps back (loop, sim-time reset)
-value = st.one_of(st.floats(-1.0, 1.0), st.just(float('nan')))
-events = st.lists(st.tuples(st.sampled_from(CHANNELS), step, value), min_size=1, max_size=400)
+JUMP = -0.2  # s: a step back this large is the clock jumping, on every channel at once
 
 
-def feed(assembler, stream, start=1000.0):
-    """Push the stream as a node would; return the windows and the accepted samples per epoch."""
+FAULTS = {  # what a fault does to the stream at one event: (step, value) -> (step, value)
+    'gap': lambda rng, step, value: (rng.uniform(0.1, 0.6), value),  # longer than a grid step
+    'duplicate': lambda rng, step, value: (0.0, value),
+    'out_of_order': lambda rng, step, value: (-rng.uniform(0.001, 0.05), value),
+    'jump': lambda rng, step, value: (rng.uniform(-30.0, JUMP), value),  # loop, sim-time reset
+    'nan': lambda rng, step, value: (step, float('nan')),  # a rejected sample
+}
+
+
+@st.composite
+def streams(draw, kinds=tuple(FAULTS), length=400):
+    """Jittered samples of both channels (~30 ms apart each) with a few faults put in."""
+    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
+    stream = [[rng.choice(CHANNELS), rng.uniform(0.005, 0.06), rng.uniform(-1.0, 1.0)]
+              for _ in range(length)]
+    for index, kind in draw(st.lists(st.tuples(st.integers(0, length - 1),
+                                               st.sampled_from(kinds)), max_size=12)):
+        stream[index][1:] = FAULTS[kind](rng, *stream[index][1:])
+    return [tuple(event) for event in stream]
+
+
+def stamped(stream, start=1000.0):
+    """Turn (channel, step, value) into (channel, stamp, value, jumped); a jump hits all clocks."""
     clock = dict.fromkeys(CHANNELS, start)
+    events = []
+    for channel, delta, sample in stream:
+        for jumped in (CHANNELS if delta < JUMP else [channel]):
+            clock[jumped] += delta
+        events.append((channel, clock[channel], sample, delta < JUMP))
+    return events
+
+
+def feed(assembler, events):
+    """Push stamped events as a node would; return each window with the samples it came from."""
     accepted = {c: [] for c in CHANNELS}
     windows = []
     out = np.empty((D, len(CHANNELS)))
-    for channel, delta, sample in stream:
-        clock[channel] += delta
+    for channel, stamp, sample, jumped in events:
         restarts = assembler.restarts
-        if assembler.push(channel, clock[channel], sample):
+        if jumped:  # no window may hold samples from before the jump
+            accepted = {c: [] for c in CHANNELS}
+        if assembler.push(channel, stamp, sample):
             if assembler.restarts != restarts:
                 accepted = {c: [] for c in CHANNELS}
-            accepted[channel].append((clock[channel], sample))
+            accepted[channel].append((stamp, sample))
         tick = assembler.next_window(out)
         while tick is not None:
             windows.append((tick, out.copy(), {c: np.array(s) for c, s in accepted.items()}))
@@ -45,11 +69,11 @@ def feed(assembler, stream, start=1000.0):
 
 
 @settings(max_examples=300, deadline=None)
-@given(events)
+@given(streams())
 def test_every_window_is_on_the_grid_gap_free_finite_and_from_accepted_samples(stream):
     assembler = grid.WindowAssembler(CHANNELS, D, DT)
     previous = None
-    for tick, window, accepted in feed(assembler, stream):
+    for tick, window, accepted in feed(assembler, stamped(stream)):
         assert previous is None or tick != previous
         previous = tick
         times = grid.tick_times(tick - D + 1, tick, DT)
@@ -64,28 +88,20 @@ def test_every_window_is_on_the_grid_gap_free_finite_and_from_accepted_samples(s
             np.testing.assert_array_equal(window[:, column], np.interp(times, stamps, values))
 
 
-in_order_step = st.one_of(st.floats(0.005, 0.06), st.floats(0.1, 0.6))
-
-
 @settings(max_examples=200, deadline=None)
-@given(st.lists(st.tuples(st.sampled_from(CHANNELS), in_order_step, value),
-                min_size=1, max_size=400))
+@given(streams(kinds=('gap', 'nan')))
 def test_in_order_input_gives_exactly_the_offline_windows(stream):
-    live = {tick: window for tick, window, _ in feed(grid.WindowAssembler(CHANNELS, D, DT),
-                                                     stream)}
-    clock = dict.fromkeys(CHANNELS, 1000.0)
-    samples = {c: ([], []) for c in CHANNELS}
-    for channel, delta, sample in stream:
-        clock[channel] += delta
-        samples[channel][0].append(clock[channel])
-        samples[channel][1].append(sample)
+    events = sorted(stamped(stream), key=lambda event: event[1])  # as a node receives them
+    live = {tick: window
+            for tick, window, _ in feed(grid.WindowAssembler(CHANNELS, D, DT), events)}
+    samples = {c: ([s for other, s, _, _ in events if other == c],
+                   [v for other, _, v, _ in events if other == c]) for c in CHANNELS}
     offline = {}
-    if all(samples[c][0] for c in CHANNELS):
-        for segment in grid.segments_from_channels(samples, DT, CHANNELS):
-            assert np.isfinite(segment.values).all()
-            ticks = np.rint(segment.time / DT).astype(int)
-            for end in range(D - 1, len(ticks)):
-                offline[ticks[end]] = segment.values[end - D + 1:end + 1]
+    for segment in grid.segments_from_channels(samples, DT, CHANNELS):
+        assert np.isfinite(segment.values).all()
+        ticks = np.rint(segment.time / DT).astype(int)
+        for end in range(D - 1, len(ticks)):
+            offline[ticks[end]] = segment.values[end - D + 1:end + 1]
     assert sorted(live) == sorted(offline)
     for tick, window in offline.items():
         np.testing.assert_array_equal(live[tick], window)
@@ -95,7 +111,7 @@ def test_a_rejected_sample_between_grid_times_blocks_every_window_over_it():
     assembler = grid.WindowAssembler(CHANNELS, D, DT)
     stream = [(c, 0.01, np.nan if i == 100 and c == 'roll' else 0.5)
               for i in range(300) for c in CHANNELS]  # roll sample 100 at 1001.005 s is NaN
-    windows = feed(assembler, stream, start=1000.0 - 0.005)
+    windows = feed(assembler, stamped(stream, start=1000.0 - 0.005))
     ticks = [tick for tick, _, _ in windows]
     assert ticks and not [k for k in ticks if (k - D + 1) * DT <= 1001.005 <= k * DT]
     assert max(ticks) * DT > 1001.005 + D * DT  # it resumed by itself after the window passed
