@@ -53,6 +53,14 @@ def save(module, meta, path):
     return meta
 
 
+def resave(scripted, meta, path):
+    """Write an already scripted ``module`` with new ``meta`` (e.g. an added calibration)."""
+    check_meta(meta)
+    scripted.save(str(path), _extra_files={META_NAME: json.dumps(meta, indent=1)})
+    load(path)
+    return meta
+
+
 def load(path):
     """Load ``(scripted_module, meta)``; ArtifactError with one clear reason if unusable."""
     path = str(path)

@@ -10,6 +10,9 @@ roll restoring), not CFD. Presets:
 - ``--preset benchmark``: per heading a long noisy run (``bench_150.npz`` ...), a short-crested
   noisy run (``bench_short_150.npz`` ...) and fresh-seed runs (``bench_fresh_150.npz`` ...), plus
   their noise-free truth in ``truth/``. Bags only with ``--bags``.
+- ``--preset intervals``: per heading three noisy calibration runs (``calib_150_0.npz`` ...) and
+  three noisy check runs (``check_150_0.npz`` ...), 600 s each, with seeds of their own: the data
+  on which forecast intervals are calibrated and their coverage checked (``intervals``).
 
 Without a preset, one scenario from the options (``--name`` sets the file names).
 """
@@ -34,6 +37,7 @@ STAND_IN = ("physics-based stand-in for the paper's STAR-CCM+ URANS CFD: "
 GRID_DT = 0.1
 PAPER_HEADINGS = (150.0, 120.0, 90.0)
 PAPER_SEEDS = {150.0: 1, 120.0: 2, 90.0: 3}  # dataset #1, #2, #3
+INTERVAL_RUNS = 3  # calibration and check runs per heading (intervals preset)
 DEFAULTS = {'hs': 0.2215, 'tp': 2.16, 'speed': KCS_MODEL.speed, 'kg': 0.25, 'duration': 80.0,
             'seed': 1, 'components': 240, 'dt': 0.01, 'imu_rate': 100.0, 'gauge_rate': 20.0}
 GAUGE_NAMES = ('bow', 'port', 'starboard')
@@ -261,11 +265,28 @@ def benchmark_scenarios(args, noise):
     return out
 
 
+def interval_scenarios(args, noise):
+    """Calibration and coverage-check runs per heading, seeds apart from every other preset."""
+    out = []
+    duration = args.duration if args.duration_given else 600.0
+    common = (args.hs, args.tp, args.speed, args.kg, None, args.dt, args.imu_rate,
+              args.gauge_rate, None)
+    for k, heading in enumerate(PAPER_HEADINGS):
+        h = _heading_name(heading)
+        for i in range(INTERVAL_RUNS):
+            out.append(make_scenario(f'calib_{h}_{i}', heading, 2000 + 10 * k + i, duration,
+                                     noise, *common))
+            out.append(make_scenario(f'check_{h}_{i}', heading, 2100 + 10 * k + i, duration,
+                                     noise, *common))
+    return out
+
+
 def build_parser():
     """Build the command-line interface."""
     p = make_parser(__doc__.strip().splitlines()[0])
     p.add_argument('--out', type=pathlib.Path, help='output directory (created)')
-    p.add_argument('--preset', choices=('paper', 'benchmark'), help='a predefined dataset set')
+    p.add_argument('--preset', choices=('paper', 'benchmark', 'intervals'),
+                   help='a predefined dataset set')
     p.add_argument('--heading', type=float, default=90.0,
                    help='wave heading, deg (180 head seas, 90 from port; 0..360)')
     p.add_argument('--duration', type=float, default=None,
@@ -376,6 +397,9 @@ def main(argv=None):
             scenarios = benchmark_scenarios(args, noise)
             done = produce(out, scenarios, bags=args.bags and not args.no_bags, truth=True,
                            quiet=args.quiet)
+        elif args.preset == 'intervals':
+            scenarios = interval_scenarios(args, _noise_from_args(args, sensors.SEA_SENSORS))
+            done = produce(out, scenarios, bags=args.bags and not args.no_bags, quiet=args.quiet)
         else:
             noise = _noise_from_args(args, sensors.NO_NOISE)
             duration = args.duration if args.duration_given else DEFAULTS['duration']

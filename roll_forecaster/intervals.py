@@ -1,0 +1,211 @@
+"""
+Calibrated forecast intervals for a model file: calibrate, then check coverage on fresh runs.
+
+``calibrate`` runs the model over held-out calibration runs (``simulate --preset intervals``:
+noisy runs with seeds of their own, never trained on) and writes split-conformal per-step
+quantiles into the file's ``meta.json`` (key ``intervals``); the scripted module is not touched.
+The score is normalised by the window's roll RMS when the residuals clearly grow with it
+(Spearman rank correlation above ``NORMALISE_ABOVE`` on the calibration windows), else plain.
+``check`` measures per heading and per step the empirical coverage and mean width on check runs
+with further fresh seeds, and writes ``docs/intervals.md``, ``docs/intervals.json`` and a figure.
+The calibration set is a separate recording rather than the validation slice of the training
+runs because a narrow-banded roll needs long records for stable tail quantiles: 20 % of 80 % of
+a 20-minute run is about three minutes per heading.
+"""
+
+import json
+import pathlib
+import sys
+
+import numpy as np
+from roll_forecaster import artifact, cli, conformal, dataset, training
+from scipy import stats
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+NORMALISE_ABOVE = 0.3  # Spearman rho of |residual| vs window roll RMS that calls for scaling
+FLOOR_FRACTION = 0.1  # scale floor = this fraction of the median window roll RMS
+COVERAGE_GOAL = 0.03  # |empirical - nominal| per heading and step
+
+
+def _roll_windows(x, meta):
+    return x[:, :, meta['channels'].index('roll')]
+
+
+def windows(meta, paths):
+    """Return every (x [n, d, C], y [n, p]) window of the series files, pooled."""
+    pieces = []
+    for path in paths:
+        series = dataset.load_series(path)
+        pieces.append(dataset.sliding_windows(series.select(meta['channels']),
+                                              series.select(['roll'])[:, 0], meta['d'],
+                                              meta['p']))
+    if not pieces:
+        raise cli.UserError('no calibration data files given')
+    return np.concatenate([x for x, _ in pieces]), np.concatenate([y for _, y in pieces])
+
+
+def calibrate(module, meta, x, y, source, levels=conformal.DEFAULT_LEVELS):
+    """Fit the interval metadata for ``module`` on calibration windows x [n, d, C], y [n, p]."""
+    residuals = y - training.predict(module, x)
+    roll = _roll_windows(x, meta)
+    rms = conformal.window_scale(roll, 'roll_rms', 0.0)
+    rho = float(stats.spearmanr(np.abs(residuals).mean(axis=1), rms).statistic)
+    kind = 'roll_rms' if rho > NORMALISE_ABOVE else 'none'
+    floor = FLOOR_FRACTION * float(np.median(rms)) if kind == 'roll_rms' else 0.0
+    quantiles = conformal.calibrate(residuals, conformal.window_scale(roll, kind, floor), levels)
+    intervals = conformal.to_meta(quantiles, kind, floor, len(x), source)
+    intervals['spearman_abs_residual_vs_roll_rms'] = rho
+    return intervals
+
+
+def calibrate_file(path, data, out=None):
+    """Calibrate the model file at ``path`` on the series files ``data``; write it back."""
+    module, meta = artifact.load(path)
+    x, y = windows(meta, data)
+    source = [_relative(p) for p in data]
+    meta['intervals'] = calibrate(module, meta, x, y, source)
+    artifact.resave(module, meta, out or path)
+    return meta['intervals']
+
+
+def _relative(path):
+    path = pathlib.Path(path).resolve()
+    return str(path.relative_to(REPO)) if path.is_relative_to(REPO) else str(path)
+
+
+def runs_by_heading(paths):
+    """Group series files by the heading in their scenario: {label: [Series, ...]}."""
+    runs = {}
+    for path in paths:
+        series = dataset.load_series(path)
+        runs.setdefault(training.series_label(series, pathlib.Path(path).stem), []).append(series)
+    return runs
+
+
+def coverage_table(module, meta, runs):
+    """Per run: coverage and mean width per level and step, for the calibrated and both scales."""
+    table = {}
+    for label, series_list in runs.items():
+        pieces = [dataset.sliding_windows(s.select(meta['channels']), s.select(['roll'])[:, 0],
+                                          meta['d'], meta['p']) for s in series_list]
+        x, y = np.concatenate([x for x, _ in pieces]), np.concatenate([y for _, y in pieces])
+        forecast = training.predict(module, x)
+        roll = _roll_windows(x, meta)
+        entry = {}
+        for level in meta['intervals']['levels']:
+            lower, upper = conformal.bounds(forecast, roll, meta['intervals'], float(level))
+            covered, width = conformal.coverage(y, lower, upper)
+            entry[level] = {'coverage': covered.tolist(), 'width_deg': np.degrees(width).tolist()}
+        table[label] = {'windows': int(len(x)), 'runs': len(series_list), 'levels': entry}
+    return table
+
+
+def plot(path, module, meta, runs, level='0.9'):
+    """Forecast, interval band and actual roll at a few origins per run."""
+    from matplotlib import pyplot
+    figure, axes = pyplot.subplots(len(runs), 1, figsize=(10, 2.6 * len(runs)), squeeze=False)
+    d, p = meta['d'], meta['p']
+    for axis, (label, series_list) in zip(axes[:, 0], runs.items()):
+        series = series_list[0]
+        x, y = dataset.sliding_windows(series.select(meta['channels']),
+                                       series.select(['roll'])[:, 0], d, p)
+        roll = series.select(['roll'])[:, 0]
+        origins = np.linspace(50, len(x) - 50, 4).astype(int)
+        span = slice(origins[0], origins[-1] + d + p)
+        axis.plot(series.time[span], np.degrees(roll[span]), 'k', lw=1, label='actual roll')
+        forecast = training.predict(module, x[origins])
+        lower, upper = conformal.bounds(forecast, _roll_windows(x[origins], meta),
+                                        meta['intervals'], float(level))
+        for i, origin in enumerate(origins):
+            t = series.time[origin + d: origin + d + p]
+            axis.fill_between(t, np.degrees(lower[i]), np.degrees(upper[i]), color='tab:blue',
+                              alpha=0.25, label=f'{float(level):.0%} interval' if i == 0 else None)
+            axis.plot(t, np.degrees(forecast[i]), 'tab:blue', lw=1.5,
+                      label='forecast' if i == 0 else None)
+        axis.set_title(f'heading {label} deg (check run, fresh seed)', fontsize=9)
+        axis.set_ylabel('roll [deg]')
+    axes[-1, 0].set_xlabel('t [s] (model scale)')
+    axes[0, 0].legend(fontsize=7, loc='upper right', ncol=3)
+    figure.tight_layout()
+    figure.savefig(path, dpi=100)
+    pyplot.close(figure)
+
+
+def markdown(model_path, meta, table):
+    """Coverage table: worst per-step coverage error and mean width per heading and level."""
+    intervals = meta['intervals']
+    lines = [f'## Forecast intervals (`{pathlib.Path(model_path).name}`)', '',
+             'Split conformal per horizon step, calibrated on '
+             f"{', '.join(f'`{p}`' for p in intervals['calibration_data'])} "
+             f"({intervals['n_calibration_windows']} windows). Score scale: "
+             f"**{intervals['scale']}** (Spearman rho of |residual| vs window roll RMS on the "
+             f"calibration windows = {intervals['spearman_abs_residual_vs_roll_rms']:.2f}; "
+             f'normalised above {NORMALISE_ABOVE}). Checked on {len(table)} headings of check '
+             'runs with fresh seeds, never used for training or calibration; goal: every '
+             f'heading and step within ±{100 * COVERAGE_GOAL:.0f} points of nominal.', '',
+             '| heading | level | coverage min / mean / max over steps | worst error (points) '
+             '| mean width step 1 / p (deg) | goal met |', '| --- | --- | --- | --- | --- | --- |']
+    worst = 0.0
+    for label, entry in table.items():
+        for level, values in entry['levels'].items():
+            covered = np.asarray(values['coverage'])
+            error = float(np.max(np.abs(covered - float(level))))
+            worst = max(worst, error)
+            lines.append(
+                f'| {label} | {float(level):.0%} | {covered.min():.3f} / {covered.mean():.3f} / '
+                f"{covered.max():.3f} | {100 * error:.1f} | {values['width_deg'][0]:.3f} / "
+                f"{values['width_deg'][-1]:.3f} | {'yes' if error <= COVERAGE_GOAL else 'no'} |")
+    lines += ['', f'Worst per-step coverage error over headings, levels and steps: '
+              f'{100 * worst:.1f} points.', '']
+    return '\n'.join(lines), worst
+
+
+@cli.run_main
+def main(argv=None):
+    """Calibrate model files, or check their interval coverage on fresh runs."""
+    parser = cli.parser(__doc__.strip().splitlines()[0], prog='intervals')
+    commands = parser.add_subparsers(dest='command', required=True)
+    calibrate_parser = commands.add_parser('calibrate', help='write meta intervals into models')
+    calibrate_parser.add_argument('models', nargs='+')
+    calibrate_parser.add_argument('--data', nargs='+', default=[
+        str(p) for p in sorted((REPO / 'datasets' / 'intervals').glob('calib_*.npz'))],
+        help='calibration series (default: datasets/intervals/calib_*.npz)')
+    check_parser = commands.add_parser('check', help='coverage on fresh-seed runs')
+    check_parser.add_argument('--model', default=str(REPO / 'models' / 'convlstmpnet_d20_p20.pt'))
+    check_parser.add_argument('--check', nargs='+', default=[
+        str(p) for p in sorted((REPO / 'datasets' / 'intervals').glob('check_*.npz'))],
+        help='check series (default: datasets/intervals/check_*.npz)')
+    check_parser.add_argument('--out', default=str(REPO / 'docs'))
+    args = parser.parse_args(argv)
+    if args.command == 'calibrate':
+        for path in args.models:
+            intervals = calibrate_file(path, args.data)
+            print(f"{path}: scale {intervals['scale']}, "
+                  f"{intervals['n_calibration_windows']} calibration windows, 90 % half-width "
+                  f"step 1 / p: {intervals['levels']['0.9'][0]:.4g} / "
+                  f"{intervals['levels']['0.9'][-1]:.4g}")
+        return 0
+    module, meta = artifact.load(args.model)
+    if 'intervals' not in meta:
+        raise cli.UserError(f'{args.model}: not calibrated (run intervals calibrate first)')
+    if not args.check:
+        raise cli.UserError('no check series (run simulate --preset intervals)')
+    runs = runs_by_heading(args.check)
+    table = coverage_table(module, meta, runs)
+    text, worst = markdown(args.model, meta, table)
+    out = pathlib.Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / 'figures').mkdir(exist_ok=True)
+    plot(out / 'figures' / 'res_intervals.png', module, meta, runs)
+    (out / 'intervals.json').write_text(json.dumps(
+        {'model': _relative(args.model), 'intervals': meta['intervals'],
+         'check_data': [_relative(p) for p in args.check],
+         'coverage': table, 'worst_coverage_error': worst}, indent=1))
+    (out / 'intervals.md').write_text('# Calibrated forecast intervals\n\n' + text +
+                                      '\nFigure: `figures/res_intervals.png`.\n')
+    print(text)
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
