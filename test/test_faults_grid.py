@@ -49,7 +49,7 @@ def stamped(stream, start=1000.0):
 
 
 def feed(assembler, events):
-    """Push stamped events as a node would; return each window with the samples it came from."""
+    """Push stamped events as a node would: (tick, window, samples it came from, restarts)."""
     accepted = {c: [] for c in CHANNELS}
     windows = []
     out = np.empty((D, len(CHANNELS)))
@@ -63,7 +63,8 @@ def feed(assembler, events):
             accepted[channel].append((stamp, sample))
         tick = assembler.next_window(out)
         while tick is not None:
-            windows.append((tick, out.copy(), {c: np.array(s) for c, s in accepted.items()}))
+            windows.append((tick, out.copy(), {c: np.array(s) for c, s in accepted.items()},
+                            assembler.restarts))
             tick = assembler.next_window(out)
     return windows
 
@@ -72,10 +73,10 @@ def feed(assembler, events):
 @given(streams())
 def test_every_window_is_on_the_grid_gap_free_finite_and_from_accepted_samples(stream):
     assembler = grid.WindowAssembler(CHANNELS, D, DT)
-    previous = None
-    for tick, window, accepted in feed(assembler, stamped(stream)):
-        assert previous is None or tick != previous
-        previous = tick
+    previous = (None, None)
+    for tick, window, accepted, restarts in feed(assembler, stamped(stream)):
+        assert restarts != previous[1] or tick > previous[0]  # each tick once per epoch
+        previous = (tick, restarts)
         times = grid.tick_times(tick - D + 1, tick, DT)
         assert np.isfinite(window).all()
         for column, channel in enumerate(CHANNELS):
@@ -93,7 +94,7 @@ def test_every_window_is_on_the_grid_gap_free_finite_and_from_accepted_samples(s
 def test_in_order_input_gives_exactly_the_offline_windows(stream):
     events = sorted(stamped(stream), key=lambda event: event[1])  # as a node receives them
     live = {tick: window
-            for tick, window, _ in feed(grid.WindowAssembler(CHANNELS, D, DT), events)}
+            for tick, window, _, _ in feed(grid.WindowAssembler(CHANNELS, D, DT), events)}
     samples = {c: ([s for other, s, _, _ in events if other == c],
                    [v for other, _, v, _ in events if other == c]) for c in CHANNELS}
     offline = {}
@@ -112,7 +113,7 @@ def test_a_rejected_sample_between_grid_times_blocks_every_window_over_it():
     stream = [(c, 0.01, np.nan if i == 100 and c == 'roll' else 0.5)
               for i in range(300) for c in CHANNELS]  # roll sample 100 at 1001.005 s is NaN
     windows = feed(assembler, stamped(stream, start=1000.0 - 0.005))
-    ticks = [tick for tick, _, _ in windows]
+    ticks = [tick for tick, _, _, _ in windows]
     assert ticks and not [k for k in ticks if (k - D + 1) * DT <= 1001.005 <= k * DT]
     assert max(ticks) * DT > 1001.005 + D * DT  # it resumed by itself after the window passed
 
