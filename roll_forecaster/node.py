@@ -91,6 +91,20 @@ PARAMETERS = {
 }
 
 
+def check_intervals(intervals, p):
+    """Return why a model's ``meta['intervals']`` cannot give bounds for p steps, or None."""
+    try:
+        levels = intervals['levels']
+        usable = (intervals['scale'] in conformal.SCALES
+                  and float(intervals['scale_floor_rad']) >= 0 and levels and all(
+                      len(q) == p and all(math.isfinite(v) and v >= 0 for v in q)
+                      for q in levels.values()))
+    except (AttributeError, KeyError, TypeError, ValueError):
+        usable = False
+    return None if usable else (
+        f'model metadata intervals are not a calibration of {p} steps (conformal.to_meta)')
+
+
 def check_parameter(name, value, meta=None):
     """Return why ``value`` is not acceptable for parameter ``name``, or None."""
     if name in ('imu_topic', 'wave_height_topic', 'forecast_topic'):
@@ -140,7 +154,8 @@ class RollForecaster(Node):
                 f'{self.model_path}: model needs gauge(s) {missing} but gauge_names is '
                 f"{list(value['gauge_names'])}")
         self.intervals = self.meta.get('intervals')
-        reason = check_parameter('interval_level', value['interval_level'], self.meta)
+        reason = None if self.intervals is None else check_intervals(self.intervals, self.p)
+        reason = reason or check_parameter('interval_level', value['interval_level'], self.meta)
         if reason:
             raise cli.UserError(f'{self.model_path}: {reason}')
         self.interval_level = value['interval_level']

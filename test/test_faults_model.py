@@ -73,6 +73,9 @@ MODELS = {
     'wrong format': (lambda p: scripted_with_meta(p, dict(META, format='other/1')),
                      "is not 'roll_forecaster/1'"),
     'no roll channel': (roll_less, 'lack roll'),
+    'intervals of the wrong length': (lambda p: scripted_with_meta(p, dict(
+        META, format=artifact.FORMAT, intervals=conformal.to_meta(
+            {0.9: [0.1] * (P - 1)}, 'none', 0.0, 100, 'test'))), 'not a calibration of 10 steps'),
 }
 
 
