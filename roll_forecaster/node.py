@@ -40,6 +40,7 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 DEFAULT_MODEL = 'convlstmpnet_d20_p20.pt'
 OUTPUT_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
 WARN_THROTTLE = 5.0  # s between repeated log lines about the same kind of bad input
+SHUTDOWN_WAIT = 1.0  # s for a signal's context shutdown to show after an error in rclpy
 
 
 def default_model_path():
@@ -424,6 +425,14 @@ def main(argv=None):
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except RuntimeError:
+        # SIGINT landing while rclpy converts a queued message surfaces as a pybind11
+        # RuntimeError; rclpy's handler then shuts the context down (from its own thread).
+        deadline = time.monotonic() + SHUTDOWN_WAIT
+        while rclpy.ok() and time.monotonic() < deadline:
+            time.sleep(0.01)
+        if rclpy.ok():
+            raise
     finally:
         if node is not None:
             node.destroy_node()
