@@ -13,7 +13,7 @@ import time
 
 from matplotlib.figure import Figure
 import numpy as np
-from roll_forecaster import artifact, cli, export, studies, training
+from roll_forecaster import artifact, cli, export, intervals, studies, training
 from roll_forecaster.dataset import load_series
 from roll_forecaster.models import hyperparameters_of, make_config
 import torch
@@ -248,6 +248,10 @@ def run_studies(args):
         results['shipped_per_heading'] = ship_per_heading(
             sets['benchmark'], extra, per_heading, args.models_dir, args.benchmark_dir,
             settings.seeds[0])
+        calibration = sorted(pathlib.Path(args.intervals_dir).glob('calib_*.npz'))
+        if calibration:  # the shipped models carry their forecast intervals
+            for path in sorted(pathlib.Path(args.models_dir).glob('*.pt')):
+                intervals.calibrate_file(path, calibration)
     results['wall_time_s'] = time.perf_counter() - start
     return results, figures, sets['benchmark']['150'].dt
 
@@ -504,7 +508,8 @@ def studies_command(args):
     out.mkdir(parents=True, exist_ok=True)
     write_figures(out, figures, results, dt)
     (out / 'results.json').write_text(json.dumps(results, indent=1))
-    (out / 'results.md').write_text(markdown(results))
+    (out / 'results.md').write_text(
+        markdown(results) + intervals.results_section(out / 'intervals.json'))
     for line in closing_lines(results):
         print(line)
 
@@ -512,7 +517,8 @@ def studies_command(args):
 def report_command(args):
     """Write results.md again from results.json (no training)."""
     results = json.loads(pathlib.Path(args.results).read_text())
-    pathlib.Path(args.out).write_text(markdown(results))
+    pathlib.Path(args.out).write_text(markdown(results) + intervals.results_section(
+        pathlib.Path(args.results).with_name('intervals.json')))
     for line in closing_lines(results):
         print(line)
 
@@ -552,6 +558,8 @@ def main(argv=None):
                      help='bench_{150,120,090}.npz (+ bench_fresh_*, bench_short_*)')
     run.add_argument('--out-dir', default='docs', help='results.md, results.json, figures/')
     run.add_argument('--models-dir', help='also write the shipped models here (models)')
+    run.add_argument('--intervals-dir', default='datasets/intervals',
+                     help='calib_*.npz (simulate --preset intervals) to calibrate shipped models')
     run.add_argument('--quick', action='store_true', help='one seed, two epochs (tests)')
     run.add_argument('--jobs', type=int, default=1,
                      help='worker processes (one thread each); results do not depend on it')

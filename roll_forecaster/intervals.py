@@ -59,8 +59,13 @@ def calibrate(module, meta, x, y, source, levels=conformal.DEFAULT_LEVELS):
 
 
 def calibrate_file(path, data, out=None):
-    """Calibrate the model file at ``path`` on the series files ``data``; write it back."""
+    """
+    Calibrate the model file at ``path`` on the series files ``data``; write it back.
+
+    A per-heading model (meta ``heading_deg``) is calibrated on the runs of its heading only.
+    """
     module, meta = artifact.load(path)
+    data = matching_runs(meta, data)
     x, y = windows(meta, data)
     source = [_relative(p) for p in data]
     meta['intervals'] = calibrate(module, meta, x, y, source)
@@ -71,6 +76,19 @@ def calibrate_file(path, data, out=None):
 def _relative(path):
     path = pathlib.Path(path).resolve()
     return str(path.relative_to(REPO)) if path.is_relative_to(REPO) else str(path)
+
+
+def heading_of(path):
+    """Heading (deg) in a series file's scenario, or None."""
+    scenario = dataset.load_series(path).scenario
+    return float(scenario['heading_deg']) if 'heading_deg' in scenario else None
+
+
+def matching_runs(meta, paths):
+    """Select the runs of a per-heading model's own heading (meta heading_deg), else all."""
+    if meta.get('heading_deg') is None:
+        return list(paths)
+    return [p for p in paths if heading_of(p) == float(meta['heading_deg'])]
 
 
 def runs_by_heading(paths):
@@ -101,31 +119,35 @@ def coverage_table(module, meta, runs):
 
 
 def plot(path, module, meta, runs, level='0.9'):
-    """Forecast, interval band and actual roll at a few origins per run."""
+    """Forecast, interval band and actual roll at four origins per heading (one run each)."""
     from matplotlib import pyplot
-    figure, axes = pyplot.subplots(len(runs), 1, figsize=(10, 2.6 * len(runs)), squeeze=False)
-    d, p = meta['d'], meta['p']
-    for axis, (label, series_list) in zip(axes[:, 0], runs.items()):
+    figure, axes = pyplot.subplots(len(runs), 4, figsize=(12, 2.4 * len(runs)), squeeze=False,
+                                   sharey='row')
+    d, p, dt = meta['d'], meta['p'], meta['dt']
+    for row, (label, series_list) in zip(axes, runs.items()):
         series = series_list[0]
         x, y = dataset.sliding_windows(series.select(meta['channels']),
                                        series.select(['roll'])[:, 0], d, p)
-        roll = series.select(['roll'])[:, 0]
-        origins = np.linspace(50, len(x) - 50, 4).astype(int)
-        span = slice(origins[0], origins[-1] + d + p)
-        axis.plot(series.time[span], np.degrees(roll[span]), 'k', lw=1, label='actual roll')
+        origins = np.linspace(d, len(x) - d, 4).astype(int)
         forecast = training.predict(module, x[origins])
         lower, upper = conformal.bounds(forecast, _roll_windows(x[origins], meta),
                                         meta['intervals'], float(level))
-        for i, origin in enumerate(origins):
-            t = series.time[origin + d: origin + d + p]
-            axis.fill_between(t, np.degrees(lower[i]), np.degrees(upper[i]), color='tab:blue',
-                              alpha=0.25, label=f'{float(level):.0%} interval' if i == 0 else None)
-            axis.plot(t, np.degrees(forecast[i]), 'tab:blue', lw=1.5,
-                      label='forecast' if i == 0 else None)
-        axis.set_title(f'heading {label} deg (check run, fresh seed)', fontsize=9)
-        axis.set_ylabel('roll [deg]')
-    axes[-1, 0].set_xlabel('t [s] (model scale)')
-    axes[0, 0].legend(fontsize=7, loc='upper right', ncol=3)
+        for i, (axis, origin) in enumerate(zip(row, origins)):
+            past = np.arange(-d + 1, 1) * dt
+            ahead = np.arange(1, p + 1) * dt
+            axis.plot(past, np.degrees(_roll_windows(x[origin:origin + 1], meta)[0]), 'k', lw=1)
+            axis.plot(ahead, np.degrees(y[origin]), 'k', lw=1, label='actual roll')
+            axis.fill_between(ahead, np.degrees(lower[i]), np.degrees(upper[i]), alpha=0.3,
+                              color='tab:blue', label=f'{float(level):.0%} interval')
+            axis.plot(ahead, np.degrees(forecast[i]), 'tab:blue', lw=1.5, label='forecast')
+            axis.axvline(0.0, color='grey', lw=0.5)
+            axis.set_title(f'heading {label} deg, t0 = {series.time[origin + d - 1]:.1f} s',
+                           fontsize=8)
+        row[0].set_ylabel('roll [deg]')
+    for axis in axes[-1]:
+        axis.set_xlabel('time from t0 [s]')
+    axes[0, 0].legend(fontsize=7, loc='lower left')
+    figure.suptitle(f'{pathlib.Path(path).stem}: check runs (fresh seeds)', fontsize=9)
     figure.tight_layout()
     figure.savefig(path, dpi=100)
     pyplot.close(figure)
@@ -160,6 +182,37 @@ def markdown(model_path, meta, table):
     return '\n'.join(lines), worst
 
 
+def results_section(report_path):
+    """Render the coverage table of ``intervals.json`` for docs/results.md ('' if none)."""
+    report_path = pathlib.Path(report_path)
+    if not report_path.is_file():
+        return ''
+    report = json.loads(report_path.read_text())
+    lines = ['', '## Forecast intervals: coverage on fresh-seed check runs', '',
+             'Split conformal per horizon step (`intervals`, details in `intervals.md`). '
+             'Per heading: empirical coverage averaged over the steps, and in brackets the worst '
+             f'per-step error in points (goal ±{100 * COVERAGE_GOAL:.0f}); the 90 % width at '
+             'step 1 and step p.', '',
+             '| model | scale | heading | 50 % | 90 % | 95 % | 90 % width step 1 / p (deg) |',
+             '| --- | --- | --- | --- | --- | --- | --- |']
+    for name, entry in report['models'].items():
+        for label, heading in entry['coverage'].items():
+            cells = []
+            for level in ('0.5', '0.9', '0.95'):
+                covered = np.asarray(heading['levels'][level]['coverage'])
+                error = 100 * np.max(np.abs(covered - float(level)))
+                cells.append(f'{covered.mean():.3f} ({error:.1f})')
+            width = heading['levels']['0.9']['width_deg']
+            lines.append(f"| `{name}` | {entry['intervals']['scale']} | {label} | "
+                         f"{' | '.join(cells)} | {width[0]:.3f} / {width[-1]:.3f} |")
+    worst = max(entry['worst_coverage_error'] for entry in report['models'].values())
+    lines += ['', f'Worst per-step coverage error over all models: {100 * worst:.1f} points. '
+              'A model for all headings is calibrated on all headings pooled, so its coverage is '
+              'marginal over them, not per heading (the node cannot tell the heading); a '
+              'per-heading model is calibrated on runs of its own heading.', '']
+    return '\n'.join(lines)
+
+
 @cli.run_main
 def main(argv=None):
     """Calibrate model files, or check their interval coverage on fresh runs."""
@@ -171,7 +224,8 @@ def main(argv=None):
         str(p) for p in sorted((REPO / 'datasets' / 'intervals').glob('calib_*.npz'))],
         help='calibration series (default: datasets/intervals/calib_*.npz)')
     check_parser = commands.add_parser('check', help='coverage on fresh-seed runs')
-    check_parser.add_argument('--model', default=str(REPO / 'models' / 'convlstmpnet_d20_p20.pt'))
+    check_parser.add_argument('--models', nargs='+', default=[
+        str(p) for p in sorted((REPO / 'models').glob('*.pt'))])
     check_parser.add_argument('--check', nargs='+', default=[
         str(p) for p in sorted((REPO / 'datasets' / 'intervals').glob('check_*.npz'))],
         help='check series (default: datasets/intervals/check_*.npz)')
@@ -185,25 +239,29 @@ def main(argv=None):
                   f"step 1 / p: {intervals['levels']['0.9'][0]:.4g} / "
                   f"{intervals['levels']['0.9'][-1]:.4g}")
         return 0
-    module, meta = artifact.load(args.model)
-    if 'intervals' not in meta:
-        raise cli.UserError(f'{args.model}: not calibrated (run intervals calibrate first)')
     if not args.check:
         raise cli.UserError('no check series (run simulate --preset intervals)')
-    runs = runs_by_heading(args.check)
-    table = coverage_table(module, meta, runs)
-    text, worst = markdown(args.model, meta, table)
     out = pathlib.Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / 'figures').mkdir(exist_ok=True)
-    plot(out / 'figures' / 'res_intervals.png', module, meta, runs)
-    (out / 'intervals.json').write_text(json.dumps(
-        {'model': _relative(args.model), 'intervals': meta['intervals'],
-         'check_data': [_relative(p) for p in args.check],
-         'coverage': table, 'worst_coverage_error': worst}, indent=1))
-    (out / 'intervals.md').write_text('# Calibrated forecast intervals\n\n' + text +
-                                      '\nFigure: `figures/res_intervals.png`.\n')
-    print(text)
+    (out / 'figures').mkdir(parents=True, exist_ok=True)
+    report = {'check_data': [_relative(p) for p in args.check], 'models': {}}
+    sections, worst = [], {}
+    for path in args.models:
+        module, meta = artifact.load(path)
+        if 'intervals' not in meta:
+            raise cli.UserError(f'{path}: not calibrated (run intervals calibrate first)')
+        runs = runs_by_heading(matching_runs(meta, args.check))
+        table = coverage_table(module, meta, runs)
+        text, worst[path] = markdown(path, meta, table)
+        figure = out / 'figures' / f'res_intervals_{pathlib.Path(path).stem}.png'
+        plot(figure, module, meta, runs)
+        sections.append(text + f'\nFigure: `figures/{figure.name}`.\n')
+        report['models'][pathlib.Path(path).name] = {
+            'intervals': meta['intervals'], 'coverage': table, 'worst_coverage_error': worst[path]}
+    (out / 'intervals.json').write_text(json.dumps(report, indent=1))
+    (out / 'intervals.md').write_text('# Calibrated forecast intervals\n\n' + '\n'.join(sections))
+    print('\n'.join(sections))
+    for path, error in worst.items():
+        print(f'{pathlib.Path(path).name}: worst per-step coverage error {100 * error:.1f} points')
     return 0
 
 

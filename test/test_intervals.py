@@ -58,16 +58,16 @@ def test_coverage_on_fresh_series_is_near_nominal(model, tmp_path):
     check = [_series(tmp_path / f'check_{i}.npz', 10 + i) for i in range(3)]
     intervals.main(['calibrate', str(model), '--data', *calib])
     out = tmp_path / 'docs'
-    assert intervals.main(['check', '--model', str(model), '--check', *check,
+    assert intervals.main(['check', '--models', str(model), '--check', *check,
                            '--out', str(out)]) == 0
     report = json.loads((out / 'intervals.json').read_text())
-    for level, values in report['coverage']['90']['levels'].items():
+    for level, values in report['models']['hold.pt']['coverage']['90']['levels'].items():
         assert np.all(np.abs(np.asarray(values['coverage']) - float(level)) < 0.04)
-    assert (out / 'figures' / 'res_intervals.png').stat().st_size > 10000
+    assert (out / 'figures' / 'res_intervals_hold.png').stat().st_size > 10000
     assert 'Worst per-step coverage error' in (out / 'intervals.md').read_text()
 
 
 def test_an_uncalibrated_model_is_refused_in_one_line(model, tmp_path, capsys):
     check = [_series(tmp_path / 'check.npz', 5, n=500)]
-    assert intervals.main(['check', '--model', str(model), '--check', *check]) == 2
+    assert intervals.main(['check', '--models', str(model), '--check', *check]) == 2
     assert 'not calibrated' in capsys.readouterr().err
