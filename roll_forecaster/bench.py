@@ -21,7 +21,7 @@ import threading
 import time
 
 import numpy as np
-from roll_forecaster import __version__, artifact, cli, models
+from roll_forecaster import __version__, artifact, CHANNELS, cli, models, runtime
 from roll_forecaster.grid import first_tick
 import torch
 from tqdm import tqdm
@@ -110,7 +110,9 @@ def bench_model(calls):
         entry = {'macs': macs, 'floor_us': floor_us,
                  'eager': call_latency(net, x, calls),
                  'torchscript': call_latency(scripted, x, calls)}
-        entry['measured_over_floor'] = entry['torchscript']['p50'] / floor_us
+        onnx = runtime.OnnxRuntimeRunner(scripted, {'d': 20, 'channels': list(CHANNELS)})
+        entry['onnxruntime'] = call_latency(onnx, x.numpy(), calls)
+        entry['measured_over_floor'] = entry['onnxruntime']['p50'] / floor_us
         result['archs'][arch] = entry
     return result
 
@@ -342,18 +344,22 @@ def write_report(results, out_dir):
                   f"GEMM throughput of one core: {model['gemm_gflops_1core']:.1f} GFLOP/s "
                   '(512x512 float32 torch.mm, best of 20).', '',
                   '| model | MACs | floor µs | eager p50 / p99 / max µs | TorchScript p50 / p99 / '
-                  'max µs | measured/floor | goal |', '|---|---|---|---|---|---|---|']
+                  'max µs | ONNX Runtime p50 / p99 / max µs | ONNX Runtime p50 / floor | goal |',
+                  '|---|---|---|---|---|---|---|---|']
         for arch, e in model['archs'].items():
-            eager, script = e['eager'], e['torchscript']
-            goal = f"p50 ≤ {GOALS['model_p50_us']:.0f} µs, script ≤ eager" \
+            eager, script, onnx = e['eager'], e['torchscript'], e['onnxruntime']
+            goal = f"p50 ≤ {GOALS['model_p50_us']:.0f} µs, TorchScript ≤ eager" \
                 if arch == 'convlstmpnet' else ''
             lines.append(
                 f"| {arch} | {e['macs']:,} | {e['floor_us']:.1f} | {eager['p50']:.0f} / "
                 f"{eager['p99']:.0f} / {eager['max']:.0f} | {script['p50']:.0f} / "
-                f"{script['p99']:.0f} / {script['max']:.0f} | {e['measured_over_floor']:.0f}× "
+                f"{script['p99']:.0f} / {script['max']:.0f} | {onnx['p50']:.0f} / "
+                f"{onnx['p99']:.0f} / {onnx['max']:.0f} | {e['measured_over_floor']:.1f}× "
                 f'| {goal} |')
         lines += ['', f"{model['archs']['convlstmpnet']['torchscript']['n']} calls each after "
-                  '500 warm-up calls.', '']
+                  '500 warm-up calls. The node runs ONNX Runtime (the in-memory ONNX export of '
+                  'the TorchScript artifact, parity-checked at start-up; `roll_forecaster/'
+                  'runtime.py`); TorchScript is its fallback.', '']
     for key in sorted((k for k in results if k.startswith('node_')),
                       key=lambda k: results[k]['imu_rate_hz']):
         n = results[key]

@@ -29,7 +29,7 @@ class TorchScriptRunner:
 
     def __call__(self, window):
         """Forecast ``[p]`` rad from one window ``[1, d, C]`` (float32 numpy array)."""
-        with torch.inference_mode():
+        with torch.no_grad():  # not inference_mode: safe after an ONNX export of the module
             return self.module(torch.from_numpy(window))[0].numpy()
 
 
