@@ -408,9 +408,10 @@ def test_intervals_bracket_the_forecast_and_equal_the_offline_bounds(
 
 def test_without_calibration_nothing_is_published_on_interval_and_diagnostics_say_so(
         colcon_install, models, rig):
+    wait_for(lambda: rig.count_publishers('/roll_forecast/interval') == 0)  # earlier nodes gone
     diagnostics, subscription = collect(rig, DiagnosticArray, '/diagnostics')
     node = start_node(colcon_install, models['plain'], '-p', 'diagnostics_period:=0.2')
-    wait_for(lambda: len(diagnostics) > 0, node)
+    wait_for(lambda: rig.count_publishers('/roll_forecast') > 0 and len(diagnostics) > 0, node)
     assert rig.count_publishers('/roll_forecast/interval') == 0
     stop(node)
     rig.destroy_subscription(subscription)
