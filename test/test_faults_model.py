@@ -21,6 +21,7 @@ from trajectory_msgs.msg import JointTrajectory
 
 TIMEOUT = 60
 rig = test_faults_node.rig  # the fault-injecting, answer-collecting node fixture
+reap = test_faults_node.reap  # kills a node a failed test left running
 META = {'arch': 'window-linear', 'd': D, 'p': P, 'dt': DT, 'channels': list(CHANNELS)}
 
 

@@ -74,10 +74,26 @@ def collect(node, msg_type, topic):
     return received, subscription
 
 
+STARTED = []  # node processes of the running test
+
+
+@pytest.fixture(autouse=True)
+def reap():
+    """Kill any node a failed test left running, so it cannot disturb the next test."""
+    yield
+    while STARTED:
+        process = STARTED.pop()
+        if process.poll() is None:
+            process.kill()
+            process.communicate()
+
+
 def start_node(install, model, *ros_args):
-    return subprocess.Popen(
+    process = subprocess.Popen(
         [str(install['lib'] / 'node'), '--ros-args', '-p', f'model_path:={model}', *ros_args],
         env=install['env'], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    STARTED.append(process)
+    return process
 
 
 def wait_for(condition, process=None, timeout=TIMEOUT):

@@ -28,6 +28,13 @@ D, P, DT = 20, 10, 0.1
 TIMEOUT = 60
 
 
+def reliable(*topics):
+    """Return overrides making the node's inputs reliable and deep: no DDS drop under load."""
+    return [arg for topic in topics for arg in (
+        '-p', f'qos_overrides.{topic}.subscription.reliability:=reliable',
+        '-p', f'qos_overrides.{topic}.subscription.depth:=1000')]
+
+
 class WindowLinear(torch.nn.Module):
     """A linear map of the flattened window: a real, cheap TorchScript forecaster."""
 
@@ -124,8 +131,11 @@ def tick_of(trajectory):
 def test_live_forecasts_equal_the_offline_model_on_the_same_windows(
         colcon_install, data, probe):
     trajectories = collect(probe, JointTrajectory, '/roll_forecast/trajectory')
+    # A drop of 0.1 s of samples is a gap the node never forecasts across (issue 6).
     node = start_node(colcon_install, '-p', f"model_path:={data['model']}",
-                      '-p', 'use_sim_time:=true', '-p', 'diagnostics_period:=0.5')
+                      '-p', 'use_sim_time:=true', '-p', 'diagnostics_period:=0.5',
+                      *reliable('/imu', '/wave_height/bow', '/wave_height/port',
+                                '/wave_height/starboard'))
     diagnostics = collect(probe, DiagnosticArray, '/diagnostics')
     wait_for(lambda: probe.count_publishers('/roll_forecast/trajectory') > 0, node)
     record = data['dir'] / 'live'
@@ -175,7 +185,7 @@ def test_namespace_remap_params_file_and_a_roll_only_model(colcon_install, data,
     node = start_node(
         colcon_install, '-r', '__ns:=/ship', '-r', 'imu:=sensors/imu',
         '--params-file', str(REPO / 'config' / 'roll_forecaster.yaml'),
-        '--params-file', str(overrides))
+        '--params-file', str(overrides), *reliable('/ship/sensors/imu'))
     wait_for(lambda: probe.count_publishers('/ship/roll_ahead') > 0, node)
     wait_for(lambda: probe.count_subscribers('/ship/sensors/imu') == 1, node)
     assert probe.count_subscribers('/ship/wave_height/bow') == 0  # roll-only: no gauges
