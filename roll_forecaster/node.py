@@ -30,7 +30,7 @@ from rclpy.qos import qos_profile_sensor_data, QoSProfile, ReliabilityPolicy
 from rclpy.qos_overriding_options import QoSOverridingOptions
 from rclpy.utilities import remove_ros_args
 from rclpy.validate_topic_name import validate_topic_name
-from roll_forecaster import artifact, cli, conformal, grid, input_checks
+from roll_forecaster import artifact, cli, conformal, grid, input_checks, runtime
 from roll_forecaster.ship import GAUGES
 from sensor_msgs.msg import Imu
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
@@ -64,6 +64,9 @@ def _descriptor(description, read_only=True, low=None, high=None):
 PARAMETERS = {
     'model_path': ('', _descriptor(
         'TorchScript model artifact; empty: the shipped ' + DEFAULT_MODEL)),
+    'runtime': ('auto', _descriptor(
+        'inference runtime: auto (ONNX Runtime when it reproduces the TorchScript output, '
+        'else TorchScript), onnxruntime or torchscript')),
     'imu_topic': ('imu', _descriptor(
         'sensor_msgs/Imu input; roll from the orientation', read_only=False)),
     'wave_height_topic': ('wave_height', _descriptor(
@@ -166,8 +169,15 @@ class RollForecaster(Node):
         self.window = torch.zeros(1, self.d, len(self.channels))
         self.window_array = self.window.numpy()[0]
         self.roll_column = self.channels.index('roll')
-        with torch.inference_mode():
-            self.model(self.window)  # warm-up: the first call is the slow one
+        if value['runtime'] not in runtime.RUNTIMES:
+            raise cli.UserError(f"runtime {value['runtime']!r} is not one of {runtime.RUNTIMES}")
+        try:
+            self.runner, self.runtime_note = runtime.make_runner(
+                self.model, self.meta, value['runtime'])
+        except RuntimeError as error:
+            raise cli.UserError(str(error)) from None
+        self.window_input = self.window.numpy()  # [1, d, C] float32, filled in place
+        self.runner(self.window_input)  # warm-up: the first call is the slow one
         self.publish_trajectory = value['publish_trajectory']
         self.received = dict.fromkeys(self.channels, 0)
         self.rejected = dict.fromkeys(self.channels, 0)
@@ -199,8 +209,8 @@ class RollForecaster(Node):
         self.diagnostics_timer = self.create_timer(value['diagnostics_period'], self._diagnose)
         self.get_logger().info(
             f"model {self.meta['arch']} d={self.d} p={self.p} dt={self.dt} channels="
-            f'{list(self.channels)} from {self.model_path}; inputs {self.topics}; intervals: '
-            f'{self._interval_summary()}')
+            f'{list(self.channels)} from {self.model_path}; runtime {self.runtime_note}; inputs '
+            f'{self.topics}; intervals: {self._interval_summary()}')
 
     def _subscribe(self, imu_topic, wave_height_topic):
         """(Re-)subscribe to the inputs; a new source never shares a window with the old one."""
@@ -309,8 +319,7 @@ class RollForecaster(Node):
 
     def _forecast(self, tick):
         start = time.perf_counter()
-        with torch.inference_mode():
-            forecast = self.model(self.window)[0]
+        forecast = self.runner(self.window_input)
         roll = forecast.tolist()
         self.latencies.append(time.perf_counter() - start)
         if not all(map(math.isfinite, roll)):
@@ -322,7 +331,7 @@ class RollForecaster(Node):
         self.forecast_pub.publish(message)
         if self.interval_pub is not None:
             lower, upper = conformal.bounds(
-                forecast.numpy()[None], self.window_array[None, :, self.roll_column],
+                forecast[None], self.window_array[None, :, self.roll_column],
                 self.intervals, self.interval_level)
             interval = Float64MultiArray(data=[*lower[0].tolist(), *upper[0].tolist()])
             interval.layout.dim = self.interval_layout
@@ -390,7 +399,7 @@ class RollForecaster(Node):
                                  level=DiagnosticStatus.OK, message='ok')
         model.values = _key_values(
             arch=self.meta['arch'], d=self.d, p=self.p, dt=self.dt,
-            channels=','.join(self.channels), path=self.model_path,
+            channels=','.join(self.channels), path=self.model_path, runtime=self.runtime_note,
             inference_latency_mean_ms=1e3 * sum(latencies) / len(latencies) if latencies else 0.0,
             inference_latency_max_ms=1e3 * max(latencies, default=0.0),
             forecasts_published=self.forecasts, forecasts_not_finite=self.rejected_forecasts,
