@@ -36,6 +36,7 @@ GOALS = {
 }
 GAUGE_RATE = 20.0  # Hz, as in the simulated bags
 ARCHS = ('convlstmpnet', 'lstm', 'cnn')
+PARTS = ('model', 'node', 'replay', 'train', 'soak')
 
 
 def percentiles_us(samples_ns):
@@ -287,7 +288,7 @@ def bench_replay(prefix, bag, seconds):
     with tempfile.TemporaryDirectory() as tmp:
         recording = pathlib.Path(tmp) / 'rec'
         command = [str(node_exe.parent / 'replay'), str(bag), '--rate', '1', '--record',
-                   str(recording), '--record-topics', '--linger', '0.2']
+                   str(recording), '--record-topics', 'roll_forecast', '--linger', '0.2']
         with Reader(bag) as reader:
             duration = (reader.end_time - reader.start_time) * 1e-9
         command += ['--start-offset', str(max(duration - seconds, 0.0))]
@@ -407,9 +408,9 @@ def write_report(results, out_dir):
 def main(argv=None):
     """Run the benchmarks and write docs/benchmarks.md and .json."""
     parser = cli.parser(__doc__.strip().splitlines()[0])
-    parser.add_argument('parts', nargs='*', default=['model', 'node', 'replay', 'train'],
-                        choices=['model', 'node', 'replay', 'train', 'soak'],
-                        help='what to measure (soak is the separate 10-minute mode)')
+    parser.add_argument('parts', nargs='*', metavar='PART',
+                        help=f"what to measure, of {', '.join(PARTS)} (default: all but soak, "
+                        'the separate 10-minute mode)')
     parser.add_argument('--calls', type=int, default=10000, help='model calls per variant')
     parser.add_argument('--node-seconds', type=float, default=30.0,
                         help='publishing time per node rate')
@@ -423,6 +424,10 @@ def main(argv=None):
     parser.add_argument('--epochs', type=int, default=5)
     parser.add_argument('--out', default=str(REPO / 'docs'))
     args = parser.parse_args(argv)
+    args.parts = args.parts or [part for part in PARTS if part != 'soak']
+    unknown = sorted(set(args.parts) - set(PARTS))
+    if unknown:
+        raise cli.UserError(f"unknown part(s) {unknown}; choose from {', '.join(PARTS)}")
     if args.calls < 100 or args.node_seconds < 5:
         raise cli.UserError('need --calls >= 100 and --node-seconds >= 5')
     previous = pathlib.Path(args.out) / 'benchmarks.json'
@@ -445,7 +450,8 @@ def main(argv=None):
         results['train'] = bench_train(args.data, args.epochs)
         summary = REPO / 'docs' / 'results.json'
         if summary.is_file():
-            results['full_reproduction_wall_s'] = json.loads(summary.read_text()).get('wall_s')
+            results['full_reproduction_wall_s'] = json.loads(summary.read_text()).get(
+                'wall_time_s')
     report = write_report(results, args.out)
     print(report.read_text())
 
