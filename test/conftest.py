@@ -1,10 +1,12 @@
 """Test-wide environment: DDS on loopback only, a domain per run, logs in a temp folder."""
+import contextlib
 import os
 import pathlib
 import random
 import subprocess
 import sys
 import tempfile
+import threading
 
 import pytest
 
@@ -34,3 +36,22 @@ def colcon_install(tmp_path_factory):
     env, lib = installed_environment(base / 'install')
     env['ROS_DOMAIN_ID'] = os.environ['ROS_DOMAIN_ID']
     return {'env': env, 'lib': lib, 'install': base / 'install'}
+
+
+@contextlib.contextmanager
+def spinning_node(name):
+    """Yield an rclpy node of this test process, spun by an executor in a thread of its own."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    node = rclpy.create_node(name, context=context)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    threading.Thread(target=executor.spin, daemon=True).start()
+    try:
+        yield node
+    finally:
+        executor.shutdown(timeout_sec=2)
+        node.destroy_node()
+        rclpy.shutdown(context=context)

@@ -7,15 +7,13 @@ each published forecast against them, independently of the node's own grid code.
 import math
 import signal
 import subprocess
-import threading
 import time
 
+from conftest import spinning_node
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PointStamped
 import numpy as np
 import pytest
-import rclpy
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from rclpy.parameter_client import AsyncParameterClient
 from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -52,20 +50,11 @@ def models(tmp_path_factory):
 @pytest.fixture(scope='module')
 def rig():
     """Spin a node in this process (in a thread) that publishes faults and collects answers."""
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    node = rclpy.create_node('fault_injector', context=context)
-    executor = SingleThreadedExecutor(context=context)
-    executor.add_node(node)
-    thread = threading.Thread(target=executor.spin, daemon=True)
-    thread.start()
-    node.imu_pub = node.create_publisher(Imu, '/imu', RELIABLE)
-    node.gauge_pubs = {g: node.create_publisher(PointStamped, f'/wave_height/{g}', RELIABLE)
-                       for g in GAUGE_NAMES}
-    yield node
-    executor.shutdown(timeout_sec=2)
-    node.destroy_node()
-    rclpy.shutdown(context=context)
+    with spinning_node('fault_injector') as node:
+        node.imu_pub = node.create_publisher(Imu, '/imu', RELIABLE)
+        node.gauge_pubs = {g: node.create_publisher(PointStamped, f'/wave_height/{g}', RELIABLE)
+                           for g in GAUGE_NAMES}
+        yield node
 
 
 def collect(node, msg_type, topic):

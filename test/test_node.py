@@ -7,14 +7,12 @@ node in this process subscribes to the forecasts.
 import pathlib
 import signal
 import subprocess
-import threading
 import time
 
+from conftest import spinning_node
 from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
 import pytest
-import rclpy
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from rclpy.parameter_client import AsyncParameterClient
 from roll_forecaster import artifact, bagio, CHANNELS, scoring
@@ -75,17 +73,8 @@ def data(tmp_path_factory):
 @pytest.fixture(scope='module')
 def probe():
     """Spin a node in this process (in a thread) that collects what it subscribes to."""
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    node = rclpy.create_node('test_probe', context=context)
-    executor = SingleThreadedExecutor(context=context)
-    executor.add_node(node)
-    thread = threading.Thread(target=executor.spin, daemon=True)
-    thread.start()
-    yield node
-    executor.shutdown(timeout_sec=2)
-    node.destroy_node()
-    rclpy.shutdown(context=context)
+    with spinning_node('test_probe') as node:
+        yield node
 
 
 def collect(node, msg_type, topic):

@@ -1,14 +1,12 @@
 """The installed replay tool as a separate process, observed over DDS by a probe node here."""
 import signal
 import subprocess
-import threading
 import time
 
+from conftest import spinning_node
 from geometry_msgs.msg import PointStamped
 import numpy as np
 import pytest
-import rclpy
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import DurabilityPolicy, qos_profile_sensor_data, QoSProfile, ReliabilityPolicy
 from roll_forecaster import bagio
 from rosbags.interfaces import (Qos, QosDurability, QosHistory, QosLiveliness, QosReliability,
@@ -34,16 +32,8 @@ def bag(tmp_path_factory):
 
 @pytest.fixture(scope='module')
 def probe():
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    node = rclpy.create_node('replay_probe', context=context)
-    executor = SingleThreadedExecutor(context=context)
-    executor.add_node(node)
-    threading.Thread(target=executor.spin, daemon=True).start()
-    yield node
-    executor.shutdown(timeout_sec=2)
-    node.destroy_node()
-    rclpy.shutdown(context=context)
+    with spinning_node('replay_probe') as node:
+        yield node
 
 
 def collect(node, msg_type, topic, qos=100, raw=False):
