@@ -152,21 +152,27 @@ class SensorRig:
     def __init__(self, imu_rate, duration):
         import rclpy
         from geometry_msgs.msg import PointStamped
+        from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
         from rclpy.qos import qos_profile_sensor_data, QoSProfile, ReliabilityPolicy
         from sensor_msgs.msg import Imu
         from trajectory_msgs.msg import JointTrajectory
         self.rclpy = rclpy
         self.context = rclpy.Context()
         rclpy.init(context=self.context)
-        self.node = rclpy.create_node('roll_forecaster_bench', context=self.context)
-        self.imu_pub = self.node.create_publisher(Imu, 'imu', qos_profile_sensor_data)
+        self.node = rclpy.create_node('roll_forecaster_bench', context=self.context,
+                                      start_parameter_services=False)
+        quiet = PublisherEventCallbacks(use_default_callbacks=False)
+        self.imu_pub = self.node.create_publisher(
+            Imu, 'imu', qos_profile_sensor_data, event_callbacks=quiet)
         self.gauge_pubs = {g: self.node.create_publisher(
-            PointStamped, f'wave_height/{g}', qos_profile_sensor_data)
+            PointStamped, f'wave_height/{g}', qos_profile_sensor_data, event_callbacks=quiet)
             for g in ('bow', 'port', 'starboard')}
         self.arrivals = []
+        self.trajectory_type = JointTrajectory
         self.node.create_subscription(
             JointTrajectory, 'roll_forecast/trajectory', self._on_forecast,
-            QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
+            QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE), raw=True,
+            event_callbacks=SubscriptionEventCallbacks(use_default_callbacks=False))
         self.imu_msg, self.gauge_msg = Imu(), PointStamped()
         self.imu_msg.header.frame_id = self.gauge_msg.header.frame_id = 'base_link'
         self.imu_rate, self.duration = imu_rate, duration
@@ -176,9 +182,9 @@ class SensorRig:
         self.spinner = threading.Thread(target=self.executor.spin, daemon=True)
         self.spinner.start()
 
-    def _on_forecast(self, msg):
-        self.arrivals.append((time.perf_counter_ns(), msg.header.stamp.sec * 10**9
-                              + msg.header.stamp.nanosec))
+    def _on_forecast(self, serialized):
+        """Note the arrival time; decoding waits until the run is over (raw subscription)."""
+        self.arrivals.append((time.perf_counter_ns(), serialized))
 
     def wait_for_node(self, timeout=60.0):
         """Wait until the node subscribes to every input and publishes the trajectory."""
@@ -230,7 +236,10 @@ class SensorRig:
         sent = {c: np.array([t for _, t in v]) for c, v in self.published.items()}
         dt_ns = round(dt * 1e9)
         latencies, forecast_ticks = [], set()
-        for arrival, t0_ns in self.arrivals:
+        from rclpy.serialization import deserialize_message
+        for arrival, serialized in self.arrivals:
+            stamp = deserialize_message(serialized, self.trajectory_type).header.stamp
+            t0_ns = stamp.sec * 10**9 + stamp.nanosec
             tick = round(t0_ns / dt_ns)
             forecast_ticks.add(tick)
             completing = max(sent[c][np.searchsorted(stamps[c], tick * dt_ns)] for c in stamps)

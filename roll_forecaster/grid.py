@@ -200,6 +200,11 @@ class WindowAssembler:
         latest = min(last_tick(b.newest, self.dt) for b in self.buffers.values())
         return earliest, latest
 
+    def _waiting(self):
+        """Return True while some channel has no sample at or after the next tick's time."""
+        due = self.next_tick * self.dt
+        return any(b.newest is None or b.newest < due for b in self.buffers.values())
+
     def next_window(self, out):
         """
         Write the window of the next ready tick into ``out`` [d, channels]; return k or None.
@@ -208,6 +213,8 @@ class WindowAssembler:
         a caller can bound the time it spends. Ticks whose window spans a dropout are skipped.
         """
         while True:
+            if self.next_tick is not None and self._waiting():
+                return None  # the common case, without computing the bounds
             bounds = self._window_bounds()
             if bounds is None:
                 return None

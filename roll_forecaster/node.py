@@ -18,29 +18,42 @@ import sys
 import time
 
 from ament_index_python.packages import get_package_share_directory, PackageNotFoundError
-from builtin_interfaces.msg import Duration, Time
+from builtin_interfaces.msg import Duration
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PointStamped
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, SetParametersResult
 import rclpy
+from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.exceptions import InvalidParameterValueException
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import qos_profile_sensor_data, QoSProfile, ReliabilityPolicy
 from rclpy.qos_overriding_options import QoSOverridingOptions
 from rclpy.utilities import remove_ros_args
 from rclpy.validate_topic_name import validate_topic_name
-from roll_forecaster import artifact, cli, conformal, grid, input_checks, runtime
+from roll_forecaster import artifact, bagio, cli, conformal, grid, input_checks, runtime
+from roll_forecaster.executor import LeanExecutor
 from roll_forecaster.ship import GAUGES
+from rosbags.typesys import get_typestore, Stores
 from sensor_msgs.msg import Imu
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 import torch
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 DEFAULT_MODEL = 'convlstmpnet_d20_p20.pt'
+TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 OUTPUT_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
 WARN_THROTTLE = 5.0  # s between repeated log lines about the same kind of bad input
 SHUTDOWN_WAIT = 1.0  # s for a signal's context shutdown to show after an error in rclpy
+# rclpy's default QoS event handlers (incompatible QoS or type warnings) are two waitables per
+# publisher and subscription, which its executor re-adds to the wait set at every wake: at
+# 100 Hz they were 40 % of this node's CPU (docs/benchmarks.md). The peer across a mismatch
+# still warns, and /diagnostics names the publishers of an input that delivers nothing.
+PUBLISHER_EVENTS = PublisherEventCallbacks(use_default_callbacks=False)
+SUBSCRIPTION_EVENTS = SubscriptionEventCallbacks(use_default_callbacks=False)
+
+
+EXECUTORS = {'lean': LeanExecutor, 'rclpy': SingleThreadedExecutor}
 
 
 def default_model_path():
@@ -194,23 +207,39 @@ class RollForecaster(Node):
         self.topics = {}
         self.subscriptions_by_channel = {}
         self._subscribe(value['imu_topic'], value['wave_height_topic'])
-        self.forecast_pub = self.create_publisher(
-            Float64MultiArray, value['forecast_topic'], OUTPUT_QOS)
-        self.trajectory_pub = self.create_publisher(
-            JointTrajectory, value['forecast_topic'] + '/trajectory', OUTPUT_QOS)
+        self.forecast_pub = self._publisher(Float64MultiArray, value['forecast_topic'])
+        self.trajectory_pub = self._publisher(
+            JointTrajectory, value['forecast_topic'] + '/trajectory')
         self.interval_pub = None
         if self.intervals is not None:
-            self.interval_pub = self.create_publisher(
-                Float64MultiArray, value['forecast_topic'] + '/interval', OUTPUT_QOS)
-        self.interval_layout = [
-            MultiArrayDimension(label='bound', size=2, stride=2 * self.p),
-            MultiArrayDimension(label='horizon', size=self.p, stride=self.p)]
-        self.diagnostics_pub = self.create_publisher(DiagnosticArray, '/diagnostics', OUTPUT_QOS)
+            self.interval_pub = self._publisher(
+                Float64MultiArray, value['forecast_topic'] + '/interval')
+        self._make_output_messages()
+        self.diagnostics_pub = self._publisher(DiagnosticArray, '/diagnostics')
         self.diagnostics_timer = self.create_timer(value['diagnostics_period'], self._diagnose)
         self.get_logger().info(
             f"model {self.meta['arch']} d={self.d} p={self.p} dt={self.dt} channels="
             f'{list(self.channels)} from {self.model_path}; runtime {self.runtime_note}; inputs '
             f'{self.topics}; intervals: {self._interval_summary()}')
+
+    def _publisher(self, message_type, topic):
+        return self.create_publisher(
+            message_type, topic, OUTPUT_QOS, event_callbacks=PUBLISHER_EVENTS)
+
+    def _make_output_messages(self):
+        """Build the output messages once; each tick only writes its numbers into them."""
+        horizon = MultiArrayDimension(label='horizon', size=self.p, stride=self.p)
+        self.forecast_msg = Float64MultiArray()
+        self.forecast_msg.layout.dim = [horizon]
+        self.interval_msg = Float64MultiArray()
+        self.interval_msg.layout.dim = [
+            MultiArrayDimension(label='bound', size=2, stride=2 * self.p), horizon]
+        self.trajectory_msg = JointTrajectory(joint_names=['roll'])
+        self.trajectory_msg.header.frame_id = 'base_link'
+        for step in range(1, self.p + 1):
+            sec, nanosec = divmod(step * self.dt_ns, 10**9)
+            self.trajectory_msg.points.append(JointTrajectoryPoint(
+                positions=[0.0], time_from_start=Duration(sec=sec, nanosec=nanosec)))
 
     def _subscribe(self, imu_topic, wave_height_topic):
         """(Re-)subscribe to the inputs; a new source never shares a window with the old one."""
@@ -220,16 +249,38 @@ class RollForecaster(Node):
         topics = {'roll': imu_topic}
         topics.update({f'wave_{g}': f'{wave_height_topic}/{g}' for g in self.gauges})
         self.subscriptions_by_channel = {'roll': self.create_subscription(
-            Imu, imu_topic, self._on_imu, qos_profile_sensor_data,
-            qos_overriding_options=qos_options)}
+            Imu, imu_topic, self._decoding('roll', bagio.IMU_TYPE, self._on_imu),
+            qos_profile_sensor_data, qos_overriding_options=qos_options,
+            event_callbacks=SUBSCRIPTION_EVENTS, raw=True)}
         for gauge in self.gauges:
             channel = f'wave_{gauge}'
             self.subscriptions_by_channel[channel] = self.create_subscription(
-                PointStamped, topics[channel], self._gauge_callback(channel),
-                qos_profile_sensor_data, qos_overriding_options=qos_options)
+                PointStamped, topics[channel],
+                self._decoding(channel, bagio.POINT_TYPE, self._gauge_callback(channel)),
+                qos_profile_sensor_data, qos_overriding_options=qos_options,
+                event_callbacks=SUBSCRIPTION_EVENTS, raw=True)
         if self.topics:
             self._restart()
         self.topics = topics
+
+    def _decoding(self, channel, type_name, callback):
+        """
+        Wrap ``callback`` to take the serialized message (a raw subscription) and decode it.
+
+        rosbags' CDR decoder, the one the bag tools use, gives the same fields as rclpy's
+        message classes in half the time: with rclpy's conversion this node spent 1.5 % more
+        of a core at 100 Hz (docs/benchmarks.md).
+        """
+        decode = TYPESTORE.deserialize_cdr
+
+        def on_message(data):
+            try:
+                message = decode(data, type_name)
+            except Exception as error:  # rosbags raises several kinds on a malformed payload
+                self._reject(channel, f'undecodable {type_name}: {error}')
+                return
+            callback(message)
+        return on_message
 
     def _restart(self):
         self.assembler.restart()
@@ -326,27 +377,20 @@ class RollForecaster(Node):
             self._reject_output()
             return
         self.forecasts += 1
-        message = Float64MultiArray(data=roll)
-        message.layout.dim = [MultiArrayDimension(label='horizon', size=self.p, stride=self.p)]
-        self.forecast_pub.publish(message)
+        self.forecast_msg.data = roll
+        self.forecast_pub.publish(self.forecast_msg)
         if self.interval_pub is not None:
             lower, upper = conformal.bounds(
                 forecast[None], self.window_array[None, :, self.roll_column],
                 self.intervals, self.interval_level)
-            interval = Float64MultiArray(data=[*lower[0].tolist(), *upper[0].tolist()])
-            interval.layout.dim = self.interval_layout
-            self.interval_pub.publish(interval)
+            self.interval_msg.data = [*lower[0].tolist(), *upper[0].tolist()]
+            self.interval_pub.publish(self.interval_msg)
         if self.publish_trajectory:
-            t0_ns = tick * self.dt_ns
-            trajectory = JointTrajectory(joint_names=['roll'])
-            trajectory.header.frame_id = 'base_link'
-            trajectory.header.stamp = Time(sec=t0_ns // 10**9, nanosec=t0_ns % 10**9)
-            for step, value in enumerate(roll, start=1):
-                ahead = step * self.dt_ns
-                trajectory.points.append(JointTrajectoryPoint(
-                    positions=[value],
-                    time_from_start=Duration(sec=ahead // 10**9, nanosec=ahead % 10**9)))
-            self.trajectory_pub.publish(trajectory)
+            stamp = self.trajectory_msg.header.stamp
+            stamp.sec, stamp.nanosec = divmod(tick * self.dt_ns, 10**9)
+            for point, value in zip(self.trajectory_msg.points, roll):
+                point.positions[0] = value
+            self.trajectory_pub.publish(self.trajectory_msg)
 
     def _reject_output(self):
         self.rejected_forecasts += 1
@@ -364,7 +408,12 @@ class RollForecaster(Node):
         source = 'IMU' if channel == 'roll' else f"gauge {channel[len('wave_'):]}"
         if stale > staleness_limit:
             age = 'no message yet' if math.isinf(stale) else f'no message for {stale:.3g} s'
-            return DiagnosticStatus.ERROR, f'{source} dropped out ({age}): no forecasts'
+            topic = self.topics[channel]
+            publishers = self.count_publishers(topic)
+            cause = (f'{publishers} publisher(s) on {topic}: check their message type, QoS '
+                     'and stamps against this node (ros2 topic info -v)' if publishers
+                     else f'nothing publishes {topic}')
+            return DiagnosticStatus.ERROR, f'{source} dropped out ({age}): no forecasts; {cause}'
         if channel != 'roll' and self.frozen_since[channel] is not None:
             return DiagnosticStatus.ERROR, f'{source} frozen: {self.rejected_reason[channel]}'
         if self.rejected[channel]:
@@ -423,15 +472,20 @@ def _key_values(**values):
 def main(argv=None):
     """Run the node until SIGINT/SIGTERM (exit 0); a bad model or parameter exits 2."""
     args = sys.argv if argv is None else ['node', *argv]
-    cli.parser(__doc__.strip().splitlines()[0] + ' Configure it with --ros-args '
-               '(-p name:=value, --params-file config/roll_forecaster.yaml, -r remaps).'
-               ).parse_args(remove_ros_args(args)[1:])
+    parser = cli.parser(__doc__.strip().splitlines()[0] + ' Configure it with --ros-args '
+                        '(-p name:=value, --params-file config/roll_forecaster.yaml, -r remaps).')
+    parser.add_argument('--executor', choices=EXECUTORS, default='lean',
+                        help='lean: roll_forecaster.executor.LeanExecutor, half the CPU; '
+                        "rclpy: rclpy's SingleThreadedExecutor (default: %(default)s)")
+    options = parser.parse_args(remove_ros_args(args)[1:])
     torch.set_num_threads(1)  # one core: the hot path must not compete with the executor
     rclpy.init(args=args)
     node = None
+    executor = EXECUTORS[options.executor]()
     try:
         node = RollForecaster()
-        rclpy.spin(node)
+        executor.add_node(node)
+        executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except RuntimeError:
@@ -443,6 +497,7 @@ def main(argv=None):
         if rclpy.ok():
             raise
     finally:
+        executor.shutdown()
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()

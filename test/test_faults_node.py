@@ -324,6 +324,22 @@ def test_diagnostics_warn_on_bad_imu_and_name_a_frozen_or_dropped_out_gauge(
     assert int({kv.key: kv.value for kv in last.values}['rejected_samples']) > 0
 
 
+def test_an_input_whose_publisher_never_matches_is_reported_with_that_publisher(
+        colcon_install, models, rig):
+    """A wrong message type on the IMU topic: no QoS event handler logs it, /diagnostics does."""
+    diagnostics, subscription = collect(rig, DiagnosticArray, '/diagnostics')
+    wrong = rig.create_publisher(Float64MultiArray, '/imu_wrong_type', RELIABLE)
+    node = start_node(colcon_install, models['plain'], '-p', 'diagnostics_period:=0.2',
+                      '-p', 'imu_topic:=/imu_wrong_type')
+    wait_for(lambda: any(
+        'IMU dropped out (no message yet)' in _input_status(a, 'roll').message
+        and '1 publisher(s) on /imu_wrong_type' in _input_status(a, 'roll').message
+        for a in diagnostics), node)
+    stop(node)
+    rig.destroy_subscription(subscription)
+    rig.destroy_publisher(wrong)
+
+
 def test_a_1khz_imu_and_a_burst_of_10000_queued_messages(colcon_install, models, rig):
     trajectories, subscription = collect(rig, JointTrajectory, '/roll_forecast/trajectory')
     diagnostics, diag_subscription = collect(rig, DiagnosticArray, '/diagnostics')
