@@ -9,6 +9,7 @@ loopback: the node in its own process, the sensors and the forecast subscriber i
 as a separate longer mode, ``soak`` (RSS growth of the node over 10 minutes at 100 Hz).
 """
 
+import argparse
 import json
 import os
 import pathlib
@@ -22,6 +23,7 @@ import time
 
 import numpy as np
 from roll_forecaster import __version__, artifact, CHANNELS, cli, models, runtime
+from roll_forecaster.executor import LeanExecutor
 from roll_forecaster.grid import first_tick
 import torch
 from tqdm import tqdm
@@ -149,12 +151,13 @@ class SensorRig:
     first sample at or after t_k of the channel that arrives last) is known exactly.
     """
 
-    def __init__(self, imu_rate, duration):
+    def __init__(self, imu_rate, duration, all_outputs=False):
         import rclpy
         from geometry_msgs.msg import PointStamped
         from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
         from rclpy.qos import qos_profile_sensor_data, QoSProfile, ReliabilityPolicy
         from sensor_msgs.msg import Imu
+        from std_msgs.msg import Float64MultiArray
         from trajectory_msgs.msg import JointTrajectory
         self.rclpy = rclpy
         self.context = rclpy.Context()
@@ -173,11 +176,16 @@ class SensorRig:
             JointTrajectory, 'roll_forecast/trajectory', self._on_forecast,
             QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE), raw=True,
             event_callbacks=SubscriptionEventCallbacks(use_default_callbacks=False))
+        if all_outputs:  # the node skips an output nobody subscribes to
+            for topic in ('roll_forecast', 'roll_forecast/interval'):
+                self.node.create_subscription(
+                    Float64MultiArray, topic, lambda data: None,
+                    QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE), raw=True)
         self.imu_msg, self.gauge_msg = Imu(), PointStamped()
         self.imu_msg.header.frame_id = self.gauge_msg.header.frame_id = 'base_link'
         self.imu_rate, self.duration = imu_rate, duration
         self.published = {c: [] for c in ('roll', 'wave_bow', 'wave_port', 'wave_starboard')}
-        self.executor = rclpy.executors.SingleThreadedExecutor(context=self.context)
+        self.executor = LeanExecutor(context=self.context)  # the node's, so as not to add lag
         self.executor.add_node(self.node)
         self.spinner = threading.Thread(target=self.executor.spin, daemon=True)
         self.spinner.start()
@@ -256,14 +264,11 @@ class SensorRig:
         self.context.try_shutdown()
 
 
-def bench_node(prefix, model_path, imu_rate, duration):
-    """Run the installed node against the sensor rig; latency, missed ticks, CPU, RSS."""
-    env, node_exe = installed_node(prefix)
-    _, meta = artifact.load(model_path)
-    process = subprocess.Popen(
-        [str(node_exe), '--ros-args', '-p', f'model_path:={model_path}'], env=env,
-        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    rig = SensorRig(imu_rate, duration)
+def drive(command, env, imu_rate, duration, all_outputs=False):
+    """Run ``command`` (a node process) against the sensor rig; return (rig, CPU/RSS figures)."""
+    process = subprocess.Popen(command, env=env, stdout=subprocess.DEVNULL,
+                               stderr=subprocess.PIPE, text=True)
+    rig = SensorRig(imu_rate, duration, all_outputs)
     try:
         rig.wait_for_node()
         rss_start = proc_rss_mb(process.pid)
@@ -271,23 +276,85 @@ def bench_node(prefix, model_path, imu_rate, duration):
         rig.run()
         cpu = (proc_cpu_seconds(process.pid) - cpu_start) / (time.monotonic() - wall_start)
         rss_end = proc_rss_mb(process.pid)
-        latencies, eligible, missed = rig.latencies(meta['dt'], meta['d'])
     finally:
         rig.close()
         process.send_signal(signal.SIGINT)
         try:
-            process.wait(timeout=20)
+            _, errors = process.communicate(timeout=20)
         except subprocess.TimeoutExpired:
             process.kill()
+            _, errors = process.communicate()
+    return rig, {'imu_rate_hz': imu_rate, 'gauge_rate_hz': GAUGE_RATE, 'duration_s': duration,
+                 'cpu_percent_of_one_core': 100 * cpu, 'rss_mb_start': rss_start,
+                 'rss_mb_end': rss_end, 'exit_code': process.returncode,
+                 'stderr_tail': errors[-500:]}
+
+
+def bench_node(prefix, model_path, imu_rate, duration, node_args=(), all_outputs=False):
+    """
+    Run the installed node against the sensor rig; latency, missed ticks, CPU, RSS.
+
+    The rig subscribes to the trajectory, and with ``all_outputs`` to the other two outputs too.
+    """
+    env, node_exe = installed_node(prefix)
+    _, meta = artifact.load(model_path)
+    rig, result = drive([str(node_exe), *node_args, '--ros-args', '-p',
+                         f'model_path:={model_path}'], env, imu_rate, duration, all_outputs)
+    latencies, eligible, missed = rig.latencies(meta['dt'], meta['d'])
     if not latencies:
-        raise cli.UserError(f'no forecast arrived from the node: {process.stderr.read()[-500:]}')
-    result = {'imu_rate_hz': imu_rate, 'gauge_rate_hz': GAUGE_RATE, 'duration_s': duration,
-              'latency_ms': {k: v / 1e3 if k != 'n' else v
-                             for k, v in percentiles_us(latencies).items()},
-              'eligible_ticks': eligible, 'missed_ticks': missed,
-              'cpu_percent_of_one_core': 100 * cpu, 'rss_mb_start': rss_start,
-              'rss_mb_end': rss_end, 'node_exit_code': process.returncode}
+        raise cli.UserError(f"no forecast arrived from the node: {result['stderr_tail']}")
+    result.update(latency_ms={k: v / 1e3 if k != 'n' else v
+                              for k, v in percentiles_us(latencies).items()},
+                  eligible_ticks=eligible, missed_ticks=missed, node_args=list(node_args),
+                  all_outputs_subscribed=all_outputs)
     return result
+
+
+def serve_null_node(executor):
+    """
+    Spin the framework floor: the node's four inputs with no-op callbacks, until SIGINT.
+
+    ``rclpy``: rclpy's SingleThreadedExecutor and message classes, what any rclpy node pays;
+    ``lean``: LeanExecutor and raw messages decoded by rosbags, what this node pays before any
+    work of its own.
+    """
+    import rclpy
+    from geometry_msgs.msg import PointStamped
+    from rclpy.event_handler import SubscriptionEventCallbacks
+    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from rclpy.qos import qos_profile_sensor_data
+    from rosbags.typesys import get_typestore, Stores
+    from sensor_msgs.msg import Imu
+    from trajectory_msgs.msg import JointTrajectory
+    rclpy.init()
+    node = rclpy.create_node('roll_forecaster_floor')
+    raw = executor == 'lean'
+    decode = get_typestore(Stores.ROS2_JAZZY).deserialize_cdr
+    events = SubscriptionEventCallbacks(use_default_callbacks=False)
+    for message_type, topic in [(Imu, 'imu')] + [
+            (PointStamped, f'wave_height/{g}') for g in ('bow', 'port', 'starboard')]:
+        type_name = f"{message_type.__module__.split('.')[0]}/msg/{message_type.__name__}"
+        callback = (lambda data, t=type_name: decode(data, t)) if raw else (lambda m: None)
+        node.create_subscription(message_type, topic, callback, qos_profile_sensor_data,
+                                 raw=raw, event_callbacks=events)
+    node.create_publisher(JointTrajectory, 'roll_forecast/trajectory', 10)
+    spinner = LeanExecutor() if raw else SingleThreadedExecutor()
+    try:
+        rclpy.spin(node, spinner)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        spinner.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown()
+
+
+def bench_floor(prefix, executor, imu_rate, duration):
+    """CPU of the no-op node (``serve_null_node``) against the sensor rig."""
+    env, _ = installed_node(prefix)
+    _, result = drive([sys.executable, '-m', 'roll_forecaster.bench', '--serve-null-node',
+                       executor], env, imu_rate, duration)
+    return dict(result, executor=executor)
 
 
 def bench_replay(prefix, bag, seconds):
@@ -340,6 +407,49 @@ def bench_train(data, epochs):
             'wall_s': wall, 'windows_per_s': windows / wall}
 
 
+def node_section(results):
+    """Markdown of the node runs: this node, its variants, the baseline and the floors."""
+    first = results['node_100hz']
+    lines = [f"## Node end to end (gauges {first['gauge_rate_hz']:g} Hz, "
+             f"{first['duration_s']:g} s per run)", '',
+             'The installed node in its own process; the sensors and a raw (undecoded) '
+             'subscriber of `roll_forecast/trajectory` on LeanExecutor in this one (the node '
+             'builds only the outputs someone subscribes to; one run subscribes to all three). '
+             'Latency: '
+             'from the publication of the sample that completes a window to the arrival of '
+             "that window's trajectory. CPU: the node process's user + system time over the "
+             'run, in % of one core.', '',
+             '| run | IMU Hz | publish → forecast p50 / p99 / max ms | missed ticks | CPU % | '
+             'RSS start → end MB |', '|---|---|---|---|---|---|']
+    runs = [('this node (LeanExecutor)', 'node_100hz'),
+            ('this node (LeanExecutor)', 'node_1000hz'),
+            ('this node, all three outputs subscribed', 'node_100hz_all_outputs'),
+            ("this node with `--executor rclpy` (rclpy's SingleThreadedExecutor)",
+             'node_100hz_rclpy_executor'),
+            (f"before: {results.get('node_100hz_baseline', {}).get('label')}",
+             'node_100hz_baseline')]
+    for name, key in runs:
+        if key not in results:
+            continue
+        n, lat = results[key], results[key]['latency_ms']
+        lines.append(f"| {name} | {n['imu_rate_hz']:g} | {lat['p50']:.2f} / {lat['p99']:.2f} / "
+                     f"{lat['max']:.2f} | {n['missed_ticks']} of {n['eligible_ticks']} | "
+                     f"{n['cpu_percent_of_one_core']:.1f} | {n['rss_mb_start']:.1f} → "
+                     f"{n['rss_mb_end']:.1f} |")
+    floor_names = {'rclpy': 'floor: no-op rclpy node, SingleThreadedExecutor, rclpy messages',
+                   'lean': 'floor: no-op node, LeanExecutor, raw messages decoded by rosbags'}
+    for executor, f in results.get('floor', {}).items():
+        lines.append(f"| {floor_names[executor]} | {f['imu_rate_hz']:g} | – | – | "
+                     f"{f['cpu_percent_of_one_core']:.1f} | {f['rss_mb_start']:.1f} → "
+                     f"{f['rss_mb_end']:.1f} |")
+    at_1khz = results.get('node_1000hz', {})
+    lines += ['', f"Goals: p99 ≤ {GOALS['node_p99_ms_100hz']} ms at 100 Hz (measured "
+              f"{first['latency_ms']['p99']:.2f}); CPU ≤ {GOALS['node_cpu_percent_100hz']} % "
+              f"at 100 Hz (measured {first['cpu_percent_of_one_core']:.1f}); no missed tick at "
+              f"1 kHz (missed {at_1khz.get('missed_ticks', '–')}).", '']
+    return lines
+
+
 def write_report(results, out_dir):
     """Write benchmarks.json and the markdown table with the goals beside the figures."""
     out_dir = pathlib.Path(out_dir)
@@ -370,21 +480,8 @@ def write_report(results, out_dir):
                   '500 warm-up calls. The node runs ONNX Runtime (the in-memory ONNX export of '
                   'the TorchScript artifact, parity-checked at start-up; `roll_forecaster/'
                   'runtime.py`); TorchScript is its fallback.', '']
-    for key in sorted((k for k in results if k.startswith('node_')),
-                      key=lambda k: results[k]['imu_rate_hz']):
-        n = results[key]
-        lat = n['latency_ms']
-        lines += [f"## Node end to end, IMU {n['imu_rate_hz']:g} Hz, gauges "
-                  f"{n['gauge_rate_hz']:g} Hz, {n['duration_s']:g} s", '',
-                  '| figure | value | goal |', '|---|---|---|',
-                  f"| publish → forecast p50 / p99 / max | {lat['p50']:.2f} / {lat['p99']:.2f} / "
-                  f"{lat['max']:.2f} ms | p99 ≤ {GOALS['node_p99_ms_100hz']} ms at 100 Hz |",
-                  f"| missed ticks | {n['missed_ticks']} of {n['eligible_ticks']} | 0 at 1 kHz |",
-                  f"| node CPU | {n['cpu_percent_of_one_core']:.1f} % of one core | "
-                  f"≤ {GOALS['node_cpu_percent_100hz']} % at 100 Hz |",
-                  f"| node RSS start → end | {n['rss_mb_start']:.1f} → {n['rss_mb_end']:.1f} "
-                  'MB | |',
-                  '']
+    if 'node_100hz' in results:
+        lines += node_section(results)
     if 'soak' in results:
         s = results['soak']
         lines += [f"## Soak, IMU 100 Hz for {s['duration_s'] / 60:g} min", '',
@@ -431,8 +528,16 @@ def main(argv=None):
     parser.add_argument('--data', nargs='+',
                         default=[str(REPO / 'datasets' / 'paper' / 'paper_090.npz')])
     parser.add_argument('--epochs', type=int, default=5)
+    parser.add_argument('--baseline-install', metavar='PREFIX',
+                        help='also run the node of this colcon install (an earlier commit) at '
+                        '100 Hz, for before/after figures in the same run')
+    parser.add_argument('--baseline-label', default='baseline',
+                        help='what the baseline install is, for the report')
     parser.add_argument('--out', default=str(REPO / 'docs'))
+    parser.add_argument('--serve-null-node', choices=('rclpy', 'lean'), help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    if args.serve_null_node:
+        return serve_null_node(args.serve_null_node)
     args.parts = args.parts or [part for part in PARTS if part != 'soak']
     unknown = sorted(set(args.parts) - set(PARTS))
     if unknown:
@@ -448,9 +553,23 @@ def main(argv=None):
     if 'model' in args.parts:
         results['model'] = bench_model(args.calls)
     if 'node' in args.parts:
+        node_runs = {key: value for key, value in results.items() if key.startswith('node_')}
+        for key in node_runs:
+            del results[key]  # a baseline of an earlier run must not stand beside this one
         for rate in (100.0, 1000.0):
             results[f'node_{rate:g}hz'] = bench_node(args.install, args.model, rate,
                                                      args.node_seconds)
+        results['node_100hz_all_outputs'] = bench_node(
+            args.install, args.model, 100.0, args.node_seconds, all_outputs=True)
+        results['node_100hz_rclpy_executor'] = bench_node(
+            args.install, args.model, 100.0, args.node_seconds, ('--executor', 'rclpy'))
+        if args.baseline_install:
+            results['node_100hz_baseline'] = dict(
+                bench_node(args.baseline_install, args.model, 100.0, args.node_seconds),
+                label=args.baseline_label)
+        results['floor'] = {executor: bench_floor(args.install, executor, 100.0,
+                                                  args.node_seconds)
+                            for executor in ('rclpy', 'lean')}
     if 'soak' in args.parts:
         results['soak'] = bench_node(args.install, args.model, 100.0, 60 * args.soak_minutes)
     if 'replay' in args.parts:

@@ -101,15 +101,12 @@ class LeanExecutor(Executor):
     def __init__(self, *, context=None):
         super().__init__(context=context)
         self._layout = None
-        self._layout_key = None
 
     def _current_layout(self):
-        nodes = self.get_nodes()
-        key = tuple((tuple(n.subscriptions), tuple(n.timers), tuple(n.services),
-                     tuple(n.clients), tuple(n.guards), tuple(n.waitables)) for n in nodes)
-        if key != self._layout_key:
-            self._layout = Layout(nodes, [self._guard, self._sigint_gc], self._context)
-            self._layout_key = key
+        # rebuilt after a wake by self._guard: rclpy triggers it on every node added and every
+        # entity created or destroyed
+        if self._layout is None:
+            self._layout = Layout(self.get_nodes(), [self._guard, self._sigint_gc], self._context)
         return self._layout
 
     def spin_once(self, timeout_sec=None):
@@ -124,11 +121,13 @@ class LeanExecutor(Executor):
                 return
             if not self._context.ok():
                 raise ExternalShutdownException()
+            if self._guard.handle.pointer in ready[2]:
+                self._layout = None  # entities may have changed: lay out before the next wait
             work = layout.ready_work(*ready)
         except InvalidHandle:
             if not self._context.ok():
                 raise ExternalShutdownException() from None
-            self._layout_key = None  # another thread destroyed an entity: lay out again
+            self._layout = None  # an entity was destroyed meanwhile: lay out again
             return
         for entity, run in work:
             try:
@@ -138,7 +137,7 @@ class LeanExecutor(Executor):
 
     def shutdown(self, timeout_sec=None):
         """Free the wait set while the context still lives, then shut down as rclpy does."""
-        self._layout = self._layout_key = None
+        self._layout = None
         return super().shutdown(timeout_sec)
 
     def spin_once_until_future_complete(self, future, timeout_sec=None):

@@ -377,15 +377,17 @@ class RollForecaster(Node):
             self._reject_output()
             return
         self.forecasts += 1
-        self.forecast_msg.data = roll
-        self.forecast_pub.publish(self.forecast_msg)
-        if self.interval_pub is not None:
+        # An output nobody subscribes to is not built (a consumer typically takes one form).
+        if self.forecast_pub.get_subscription_count():
+            self.forecast_msg.data = roll
+            self.forecast_pub.publish(self.forecast_msg)
+        if self.interval_pub is not None and self.interval_pub.get_subscription_count():
             lower, upper = conformal.bounds(
                 forecast[None], self.window_array[None, :, self.roll_column],
                 self.intervals, self.interval_level)
             self.interval_msg.data = [*lower[0].tolist(), *upper[0].tolist()]
             self.interval_pub.publish(self.interval_msg)
-        if self.publish_trajectory:
+        if self.publish_trajectory and self.trajectory_pub.get_subscription_count():
             stamp = self.trajectory_msg.header.stamp
             stamp.sec, stamp.nanosec = divmod(tick * self.dt_ns, 10**9)
             for point, value in zip(self.trajectory_msg.points, roll):

@@ -26,7 +26,7 @@ def wait_for(condition, timeout=TIMEOUT):
 
 @pytest.fixture
 def lean():
-    """A node of its own context spun by LeanExecutor in a thread; errors of spin collected."""
+    """Yield a node of its own context, spun by LeanExecutor in a thread, and spin errors."""
     context = rclpy.Context()
     rclpy.init(context=context)
     node = rclpy.create_node('lean_under_test', context=context)
