@@ -36,3 +36,19 @@ def test_model_benchmark_writes_markdown_and_json(tmp_path):
 def test_bad_arguments_give_one_line(capsys):
     assert bench.main(['model', '--calls', '5']) == 2
     assert capsys.readouterr().err.count('\n') == 1
+
+
+def test_node_benchmark_runs_every_variant_against_the_installed_node(colcon_install, tmp_path):
+    assert bench.main(['node', '--node-seconds', '5', '--install',
+                       str(colcon_install['install']), '--out', str(tmp_path)]) == 0
+    results = json.loads((tmp_path / 'benchmarks.json').read_text())
+    for key in ('node_100hz', 'node_1000hz', 'node_100hz_all_outputs',
+                'node_100hz_rclpy_executor'):
+        run = results[key]
+        assert run['exit_code'] == 0 and run['latency_ms']['n'] > 10, (key, run)
+        assert run['eligible_ticks'] > 10 and 0 < run['cpu_percent_of_one_core'] < 100
+    assert results['node_100hz_rclpy_executor']['node_args'] == ['--executor', 'rclpy']
+    assert set(results['floor']) == {'rclpy', 'lean'}
+    assert all(f['exit_code'] == 0 for f in results['floor'].values())
+    text = (tmp_path / 'benchmarks.md').read_text()
+    assert 'floor: no-op rclpy node' in text and 'all three outputs subscribed' in text
