@@ -1,4 +1,4 @@
-"""LeanExecutor with real rclpy nodes: what a plain node needs runs, what it cannot run is refused."""
+"""LeanExecutor with real rclpy nodes: what a plain node needs runs, the rest is refused."""
 import threading
 import time
 
