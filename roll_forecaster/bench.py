@@ -14,6 +14,7 @@ import json
 import os
 import pathlib
 import platform
+import shlex
 import signal
 import subprocess
 import sys
@@ -442,11 +443,18 @@ def node_section(results):
         lines.append(f"| {floor_names[executor]} | {f['imu_rate_hz']:g} | – | – | "
                      f"{f['cpu_percent_of_one_core']:.1f} | {f['rss_mb_start']:.1f} → "
                      f"{f['rss_mb_end']:.1f} |")
+    if 'node_100hz_baseline' in results:
+        lines += ['', 'The baseline is the colcon install of an earlier commit, run by the same '
+                  'command: `git worktree add /tmp/base COMMIT`, `colcon build --packages-select '
+                  'roll_forecaster` in it, then `--baseline-install /tmp/base/install`.']
     at_1khz = results.get('node_1000hz', {})
+    soak = results.get('soak')
+    soak_note = (f"; over the 10-minute soak {soak['latency_ms']['p99']:.2f} ms and "
+                 f"{soak['cpu_percent_of_one_core']:.2f} %" if soak else '')
     lines += ['', f"Goals: p99 ≤ {GOALS['node_p99_ms_100hz']} ms at 100 Hz (measured "
               f"{first['latency_ms']['p99']:.2f}); CPU ≤ {GOALS['node_cpu_percent_100hz']} % "
-              f"at 100 Hz (measured {first['cpu_percent_of_one_core']:.1f}); no missed tick at "
-              f"1 kHz (missed {at_1khz.get('missed_ticks', '–')}).", '']
+              f"at 100 Hz (measured {first['cpu_percent_of_one_core']:.1f}){soak_note}; no "
+              f"missed tick at 1 kHz (missed {at_1khz.get('missed_ticks', '–')}).", '']
     return lines
 
 
@@ -487,8 +495,11 @@ def write_report(results, out_dir):
         lines += [f"## Soak, IMU 100 Hz for {s['duration_s'] / 60:g} min", '',
                   f"RSS {s['rss_mb_start']:.1f} → {s['rss_mb_end']:.1f} MB "
                   f"(growth {s['rss_mb_end'] - s['rss_mb_start']:.2f} MB, goal < "
-                  f"{GOALS['soak_rss_growth_mb']} MB); missed ticks {s['missed_ticks']}; "
-                  f"p99 {s['latency_ms']['p99']:.2f} ms.", '']
+                  f"{GOALS['soak_rss_growth_mb']} MB); missed ticks {s['missed_ticks']} of "
+                  f"{s['eligible_ticks']}; publish → forecast p50 / p99 / max "
+                  f"{s['latency_ms']['p50']:.2f} / {s['latency_ms']['p99']:.2f} / "
+                  f"{s['latency_ms']['max']:.2f} ms; node CPU "
+                  f"{s['cpu_percent_of_one_core']:.2f} % of one core.", '']
     if 'replay' in results:
         r = results['replay']
         e = r['abs_error_ms']
@@ -548,7 +559,7 @@ def main(argv=None):
     results = json.loads(previous.read_text()) if previous.is_file() else {}
     results.update(machine=f'{platform.machine()}, {os.cpu_count()} cores, '
                    f'torch {torch.__version__}, Python {platform.python_version()}',
-                   command='python -m roll_forecaster.bench ' + ' '.join(
+                   command='python -m roll_forecaster.bench ' + shlex.join(
                        argv if argv is not None else sys.argv[1:]))
     if 'model' in args.parts:
         results['model'] = bench_model(args.calls)
