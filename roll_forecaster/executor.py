@@ -2,14 +2,14 @@
 A single-threaded executor that keeps its wait set between wakes.
 
 rclpy's SingleThreadedExecutor rebuilds its wait set in Python and wraps every callback in a
-Task at each wake. With an IMU at 100 Hz and three 20 Hz gauges, that machinery alone costs
-about 5 % of a core here: an rclpy node with four no-op subscriptions used 9.0 % under it and
-4.0 % under this loop (docs/benchmarks.md). ``LeanExecutor`` lays the node's entities out once,
-again only when they change, and calls each callback directly, in the stock executor's order
-(timers, subscriptions, guard conditions, services, waitables). Everything a plain node has
-runs: subscriptions, timers, services (the parameter services), guard conditions and waitables
-(QoS event handlers). What needs a running event loop does not: coroutine callbacks and service
-clients are refused when the node is laid out.
+Task at each wake. With an IMU at 100 Hz and three 20 Hz gauges that machinery costs a few %
+of a core here: a no-op node with the same four inputs used 6.3 % under it, and 2.9 % under
+this loop with raw messages decoded by rosbags (docs/benchmarks.md). ``LeanExecutor`` lays the
+node's entities out once, again only when they change, and calls each callback directly, in the
+stock executor's order (timers, subscriptions, guard conditions, services, waitables).
+Everything a plain node has runs: subscriptions, timers, services (the parameter services),
+guard conditions and waitables (QoS event handlers). What needs a running event loop does not:
+coroutine callbacks and service clients are refused when the node is laid out.
 """
 
 import inspect

@@ -46,9 +46,9 @@ OUTPUT_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
 WARN_THROTTLE = 5.0  # s between repeated log lines about the same kind of bad input
 SHUTDOWN_WAIT = 1.0  # s for a signal's context shutdown to show after an error in rclpy
 # rclpy's default QoS event handlers (incompatible QoS or type warnings) are two waitables per
-# publisher and subscription, which its executor re-adds to the wait set at every wake: at
-# 100 Hz they were 40 % of this node's CPU (docs/benchmarks.md). The peer across a mismatch
-# still warns, and /diagnostics names the publishers of an input that delivers nothing.
+# publisher and subscription, which an executor re-adds to the wait set at every wake (18 of
+# this node's 34 entities). The peer across a mismatch still warns, and /diagnostics names the
+# publishers of an input that delivers nothing.
 PUBLISHER_EVENTS = PublisherEventCallbacks(use_default_callbacks=False)
 SUBSCRIPTION_EVENTS = SubscriptionEventCallbacks(use_default_callbacks=False)
 
@@ -268,8 +268,8 @@ class RollForecaster(Node):
         Wrap ``callback`` to take the serialized message (a raw subscription) and decode it.
 
         rosbags' CDR decoder, the one the bag tools use, gives the same fields as rclpy's
-        message classes in half the time: with rclpy's conversion this node spent 1.5 % more
-        of a core at 100 Hz (docs/benchmarks.md).
+        message classes in about half the time (8 against 19 µs for an Imu); a no-op node on
+        LeanExecutor used about 1.5 points less of a core at 100 Hz decoding this way.
         """
         decode = TYPESTORE.deserialize_cdr
 
@@ -477,7 +477,7 @@ def main(argv=None):
     parser = cli.parser(__doc__.strip().splitlines()[0] + ' Configure it with --ros-args '
                         '(-p name:=value, --params-file config/roll_forecaster.yaml, -r remaps).')
     parser.add_argument('--executor', choices=EXECUTORS, default='lean',
-                        help='lean: roll_forecaster.executor.LeanExecutor, half the CPU; '
+                        help='lean: roll_forecaster.executor.LeanExecutor (less CPU); '
                         "rclpy: rclpy's SingleThreadedExecutor (default: %(default)s)")
     options = parser.parse_args(remove_ros_args(args)[1:])
     torch.set_num_threads(1)  # one core: the hot path must not compete with the executor
