@@ -15,17 +15,13 @@ import os
 import pathlib
 import platform
 import shlex
-import signal
-import subprocess
 import sys
-import tempfile
-import threading
 import time
 
 import numpy as np
-from roll_forecaster import __version__, artifact, CHANNELS, cli, models, runtime
-from roll_forecaster.executor import LeanExecutor
-from roll_forecaster.grid import first_tick
+from roll_forecaster import __version__, CHANNELS, cli
+from roll_forecaster.forecast import models, runtime
+from roll_forecaster.ros import rig
 import torch
 from tqdm import tqdm
 
@@ -37,16 +33,8 @@ GOALS = {
     'node_cpu_percent_100hz': 5.0,
     'soak_rss_growth_mb': 5.0,
 }
-GAUGE_RATE = 20.0  # Hz, as in the simulated bags
 ARCHS = ('convlstmpnet', 'lstm', 'cnn')
 PARTS = ('model', 'node', 'replay', 'train', 'soak')
-
-
-def percentiles_us(samples_ns):
-    """Return p50 / p99 / max in microseconds."""
-    samples = np.asarray(samples_ns, dtype=np.float64) / 1e3
-    return {'p50': float(np.percentile(samples, 50)), 'p99': float(np.percentile(samples, 99)),
-            'max': float(samples.max()), 'n': int(samples.size)}
 
 
 def call_latency(function, x, calls, warmup=500):
@@ -59,7 +47,7 @@ def call_latency(function, x, calls, warmup=500):
             start = time.perf_counter_ns()
             function(x)
             samples[i] = time.perf_counter_ns() - start
-    return percentiles_us(samples)
+    return rig.percentiles_us(samples)
 
 
 def count_macs(net, x):
@@ -121,280 +109,10 @@ def bench_model(calls):
     return result
 
 
-def proc_cpu_seconds(pid):
-    """User + system CPU seconds of process ``pid``."""
-    fields = pathlib.Path(f'/proc/{pid}/stat').read_text().rsplit(')', 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
-
-
-def proc_rss_mb(pid):
-    """Resident set size of process ``pid`` in MB."""
-    for line in pathlib.Path(f'/proc/{pid}/status').read_text().splitlines():
-        if line.startswith('VmRSS:'):
-            return int(line.split()[1]) / 1024
-    raise RuntimeError(f'no VmRSS for process {pid}')
-
-
-def installed_node(prefix):
-    """Return (environment, node executable) of the colcon install at ``prefix``."""
-    from roll_forecaster.demo import installed_environment
-    env, lib = installed_environment(prefix)
-    for name in ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE'):
-        os.environ[name] = env[name]  # this process's rclpy joins the node's graph
-    return env, lib / 'node'
-
-
-class SensorRig:
-    """
-    Publish IMU and gauge messages on a schedule and time the forecasts that come back.
-
-    Stamps are the wall-clock publish times, so every grid tick's completing message (the
-    first sample at or after t_k of the channel that arrives last) is known exactly.
-    """
-
-    def __init__(self, imu_rate, duration, all_outputs=False):
-        import rclpy
-        from geometry_msgs.msg import PointStamped
-        from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
-        from rclpy.qos import qos_profile_sensor_data, QoSProfile, ReliabilityPolicy
-        from sensor_msgs.msg import Imu
-        from std_msgs.msg import Float64MultiArray
-        from trajectory_msgs.msg import JointTrajectory
-        self.rclpy = rclpy
-        self.context = rclpy.Context()
-        rclpy.init(context=self.context)
-        self.node = rclpy.create_node('roll_forecaster_bench', context=self.context,
-                                      start_parameter_services=False)
-        quiet = PublisherEventCallbacks(use_default_callbacks=False)
-        self.imu_pub = self.node.create_publisher(
-            Imu, 'imu', qos_profile_sensor_data, event_callbacks=quiet)
-        self.gauge_pubs = {g: self.node.create_publisher(
-            PointStamped, f'wave_height/{g}', qos_profile_sensor_data, event_callbacks=quiet)
-            for g in ('bow', 'port', 'starboard')}
-        self.arrivals = []
-        self.trajectory_type = JointTrajectory
-        self.node.create_subscription(
-            JointTrajectory, 'roll_forecast/trajectory', self._on_forecast,
-            QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE), raw=True,
-            event_callbacks=SubscriptionEventCallbacks(use_default_callbacks=False))
-        if all_outputs:  # the node skips an output nobody subscribes to
-            for topic in ('roll_forecast', 'roll_forecast/interval'):
-                self.node.create_subscription(
-                    Float64MultiArray, topic, lambda data: None,
-                    QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE), raw=True)
-        self.imu_msg, self.gauge_msg = Imu(), PointStamped()
-        self.imu_msg.header.frame_id = self.gauge_msg.header.frame_id = 'base_link'
-        self.imu_rate, self.duration = imu_rate, duration
-        self.published = {c: [] for c in ('roll', 'wave_bow', 'wave_port', 'wave_starboard')}
-        self.executor = LeanExecutor(context=self.context)  # the node's, so as not to add lag
-        self.executor.add_node(self.node)
-        self.spinner = threading.Thread(target=self.executor.spin, daemon=True)
-        self.spinner.start()
-
-    def _on_forecast(self, serialized):
-        """Note the arrival time; decoding waits until the run is over (raw subscription)."""
-        self.arrivals.append((time.perf_counter_ns(), serialized))
-
-    def wait_for_node(self, timeout=60.0):
-        """Wait until the node subscribes to every input and publishes the trajectory."""
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            if (self.imu_pub.get_subscription_count() and self.node.count_publishers(
-                    'roll_forecast/trajectory') and all(
-                    p.get_subscription_count() for p in self.gauge_pubs.values())):
-                time.sleep(0.5)
-                return
-            time.sleep(0.1)
-        raise RuntimeError('the node did not appear on the ROS graph')
-
-    def _stamp(self, header, now_ns):
-        header.stamp.sec, header.stamp.nanosec = divmod(now_ns, 10**9)
-
-    def run(self):
-        """Publish for ``duration`` s: IMU at ``imu_rate`` Hz (a roll sine), gauges at 20 Hz."""
-        events = sorted([(i / self.imu_rate, 'roll')
-                         for i in range(int(self.duration * self.imu_rate))]
-                        + [(j / GAUGE_RATE, g) for j in range(int(self.duration * GAUGE_RATE))
-                           for g in ('bow', 'port', 'starboard')])
-        start = time.perf_counter()
-        for offset, channel in tqdm(events, desc=f'node @ IMU {self.imu_rate:g} Hz',
-                                    file=sys.stderr, mininterval=1.0):
-            delay = start + offset - time.perf_counter()
-            if delay > 0:
-                time.sleep(delay)
-            wall_ns = time.time_ns()
-            phase = 2 * np.pi * wall_ns * 1e-9 / 2.17
-            if channel == 'roll':
-                self._stamp(self.imu_msg.header, wall_ns)
-                half = 0.1 * np.sin(phase)
-                self.imu_msg.orientation.x, self.imu_msg.orientation.w = np.sin(half), np.cos(half)
-                sent = time.perf_counter_ns()
-                self.imu_pub.publish(self.imu_msg)
-                self.published['roll'].append((wall_ns, sent))
-            else:
-                self._stamp(self.gauge_msg.header, wall_ns)
-                self.gauge_msg.point.z = 0.1 * np.cos(phase)
-                sent = time.perf_counter_ns()
-                self.gauge_pubs[channel].publish(self.gauge_msg)
-                self.published[f'wave_{channel}'].append((wall_ns, sent))
-        time.sleep(1.0)
-
-    def latencies(self, dt, d):
-        """Return publish-to-forecast latencies [ns] and the eligible ticks that got none."""
-        stamps = {c: np.array([s for s, _ in v]) for c, v in self.published.items()}
-        sent = {c: np.array([t for _, t in v]) for c, v in self.published.items()}
-        dt_ns = round(dt * 1e9)
-        latencies, forecast_ticks = [], set()
-        from rclpy.serialization import deserialize_message
-        for arrival, serialized in self.arrivals:
-            stamp = deserialize_message(serialized, self.trajectory_type).header.stamp
-            t0_ns = stamp.sec * 10**9 + stamp.nanosec
-            tick = round(t0_ns / dt_ns)
-            forecast_ticks.add(tick)
-            completing = max(sent[c][np.searchsorted(stamps[c], tick * dt_ns)] for c in stamps)
-            latencies.append(arrival - completing)
-        first = max(first_tick(s[0] * 1e-9, dt) for s in stamps.values()) + d  # bracketed start
-        last = min(int(s[-1] // dt_ns) for s in stamps.values())
-        eligible = set(range(first, last + 1))
-        return latencies, len(eligible), len(eligible - forecast_ticks)
-
-    def close(self):
-        """Stop spinning and shut this process's ROS context down."""
-        self.executor.shutdown()
-        self.node.destroy_node()
-        self.context.try_shutdown()
-
-
-def drive(command, env, imu_rate, duration, all_outputs=False):
-    """Run ``command`` (a node process) against the sensor rig; return (rig, CPU/RSS figures)."""
-    process = subprocess.Popen(command, env=env, stdout=subprocess.DEVNULL,
-                               stderr=subprocess.PIPE, text=True)
-    rig = SensorRig(imu_rate, duration, all_outputs)
-    try:
-        rig.wait_for_node()
-        rss_start = proc_rss_mb(process.pid)
-        cpu_start, wall_start = proc_cpu_seconds(process.pid), time.monotonic()
-        rig.run()
-        cpu = (proc_cpu_seconds(process.pid) - cpu_start) / (time.monotonic() - wall_start)
-        rss_end = proc_rss_mb(process.pid)
-    finally:
-        rig.close()
-        process.send_signal(signal.SIGINT)
-        try:
-            _, errors = process.communicate(timeout=20)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            _, errors = process.communicate()
-    return rig, {'imu_rate_hz': imu_rate, 'gauge_rate_hz': GAUGE_RATE, 'duration_s': duration,
-                 'cpu_percent_of_one_core': 100 * cpu, 'rss_mb_start': rss_start,
-                 'rss_mb_end': rss_end, 'exit_code': process.returncode,
-                 'stderr_tail': errors[-500:]}
-
-
-def bench_node(prefix, model_path, imu_rate, duration, node_args=(), all_outputs=False):
-    """
-    Run the installed node against the sensor rig; latency, missed ticks, CPU, RSS.
-
-    The rig subscribes to the trajectory, and with ``all_outputs`` to the other two outputs too.
-    """
-    env, node_exe = installed_node(prefix)
-    _, meta = artifact.load(model_path)
-    rig, result = drive([str(node_exe), *node_args, '--ros-args', '-p',
-                         f'model_path:={model_path}'], env, imu_rate, duration, all_outputs)
-    latencies, eligible, missed = rig.latencies(meta['dt'], meta['d'])
-    if not latencies:
-        raise cli.UserError(f"no forecast arrived from the node: {result['stderr_tail']}")
-    result.update(latency_ms={k: v / 1e3 if k != 'n' else v
-                              for k, v in percentiles_us(latencies).items()},
-                  eligible_ticks=eligible, missed_ticks=missed, node_args=list(node_args),
-                  all_outputs_subscribed=all_outputs)
-    return result
-
-
-def serve_null_node(executor):
-    """
-    Spin the framework floor: the node's four inputs with no-op callbacks, until SIGINT.
-
-    ``rclpy``: rclpy's SingleThreadedExecutor and message classes, what any rclpy node pays;
-    ``lean``: LeanExecutor and raw messages decoded by rosbags, what this node pays before any
-    work of its own.
-    """
-    import rclpy
-    from geometry_msgs.msg import PointStamped
-    from rclpy.event_handler import SubscriptionEventCallbacks
-    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
-    from rclpy.qos import qos_profile_sensor_data
-    from rosbags.typesys import get_typestore, Stores
-    from sensor_msgs.msg import Imu
-    from trajectory_msgs.msg import JointTrajectory
-    rclpy.init()
-    node = rclpy.create_node('roll_forecaster_floor')
-    raw = executor == 'lean'
-    decode = get_typestore(Stores.ROS2_JAZZY).deserialize_cdr
-    events = SubscriptionEventCallbacks(use_default_callbacks=False)
-    for message_type, topic in [(Imu, 'imu')] + [
-            (PointStamped, f'wave_height/{g}') for g in ('bow', 'port', 'starboard')]:
-        type_name = f"{message_type.__module__.split('.')[0]}/msg/{message_type.__name__}"
-        callback = (lambda data, t=type_name: decode(data, t)) if raw else (lambda m: None)
-        node.create_subscription(message_type, topic, callback, qos_profile_sensor_data,
-                                 raw=raw, event_callbacks=events)
-    node.create_publisher(JointTrajectory, 'roll_forecast/trajectory', 10)
-    spinner = LeanExecutor() if raw else SingleThreadedExecutor()
-    try:
-        rclpy.spin(node, spinner)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        spinner.shutdown()
-        node.destroy_node()
-        rclpy.try_shutdown()
-
-
-def bench_floor(prefix, executor, imu_rate, duration):
-    """CPU of the no-op node (``serve_null_node``) against the sensor rig."""
-    env, _ = installed_node(prefix)
-    _, result = drive([sys.executable, '-m', 'roll_forecaster.bench', '--serve-null-node',
-                       executor], env, imu_rate, duration)
-    return dict(result, executor=executor)
-
-
-def bench_replay(prefix, bag, seconds):
-    """Replay ``bag`` at rate 1 with --record; compare its recorded send times to schedule."""
-    from rosbags.rosbag2 import Reader
-    env, node_exe = installed_node(prefix)
-    with tempfile.TemporaryDirectory() as tmp:
-        recording = pathlib.Path(tmp) / 'rec'
-        command = [str(node_exe.parent / 'replay'), str(bag), '--rate', '1', '--record',
-                   str(recording), '--record-topics', 'roll_forecast', '--linger', '0.2']
-        with Reader(bag) as reader:
-            duration = (reader.end_time - reader.start_time) * 1e-9
-        command += ['--start-offset', str(max(duration - seconds, 0.0))]
-        subprocess.run(command, env=env, check=True, capture_output=True, timeout=seconds + 120)
-        bag_times, sent = {}, {}
-        with Reader(bag) as reader:
-            for connection, timestamp, _ in reader.messages():
-                bag_times.setdefault(connection.topic, []).append(timestamp)
-        with Reader(recording) as reader:
-            for connection, timestamp, _ in reader.messages():
-                sent.setdefault(connection.topic, []).append(timestamp)
-    scheduled, actual = [], []
-    for topic, times in sent.items():
-        played = np.array(bag_times[topic][-len(times):])
-        scheduled.append(played)
-        actual.append(np.array(times))
-    scheduled, actual = np.concatenate(scheduled), np.concatenate(actual)
-    order = np.argsort(scheduled, kind='stable')
-    scheduled, actual = scheduled[order], actual[order]
-    error = (actual - actual[0]) - (scheduled - scheduled[0])
-    error = error - np.median(error)
-    stats = percentiles_us(np.abs(error))
-    return {'bag': str(bag), 'seconds': seconds, 'messages': int(len(error)),
-            'abs_error_ms': {k: v / 1e3 if k != 'n' else v for k, v in stats.items()}}
-
-
 def bench_train(data, epochs):
     """Wall time and windows per second of one `train` run on ``data``."""
-    from roll_forecaster import dataset, training
+    from roll_forecaster.data import dataset
+    from roll_forecaster.forecast import training
     torch.set_num_threads(1)
     series = [dataset.load_series(path) for path in data]
     protocol = training.Protocol(max_epochs=epochs, patience=epochs)
@@ -548,7 +266,7 @@ def main(argv=None):
     parser.add_argument('--serve-null-node', choices=('rclpy', 'lean'), help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.serve_null_node:
-        return serve_null_node(args.serve_null_node)
+        return rig.serve_null_node(args.serve_null_node)
     args.parts = args.parts or [part for part in PARTS if part != 'soak']
     unknown = sorted(set(args.parts) - set(PARTS))
     if unknown:
@@ -568,23 +286,23 @@ def main(argv=None):
         for key in node_runs:
             del results[key]  # a baseline of an earlier run must not stand beside this one
         for rate in (100.0, 1000.0):
-            results[f'node_{rate:g}hz'] = bench_node(args.install, args.model, rate,
-                                                     args.node_seconds)
-        results['node_100hz_all_outputs'] = bench_node(
+            results[f'node_{rate:g}hz'] = rig.bench_node(
+                args.install, args.model, rate, args.node_seconds)
+        results['node_100hz_all_outputs'] = rig.bench_node(
             args.install, args.model, 100.0, args.node_seconds, all_outputs=True)
-        results['node_100hz_rclpy_executor'] = bench_node(
+        results['node_100hz_rclpy_executor'] = rig.bench_node(
             args.install, args.model, 100.0, args.node_seconds, ('--executor', 'rclpy'))
         if args.baseline_install:
             results['node_100hz_baseline'] = dict(
-                bench_node(args.baseline_install, args.model, 100.0, args.node_seconds),
+                rig.bench_node(args.baseline_install, args.model, 100.0, args.node_seconds),
                 label=args.baseline_label)
-        results['floor'] = {executor: bench_floor(args.install, executor, 100.0,
-                                                  args.node_seconds)
+        results['floor'] = {executor: rig.bench_floor(
+            args.install, executor, 100.0, args.node_seconds)
                             for executor in ('rclpy', 'lean')}
     if 'soak' in args.parts:
-        results['soak'] = bench_node(args.install, args.model, 100.0, 60 * args.soak_minutes)
+        results['soak'] = rig.bench_node(args.install, args.model, 100.0, 60 * args.soak_minutes)
     if 'replay' in args.parts:
-        results['replay'] = bench_replay(args.install, args.bag, 20.0)
+        results['replay'] = rig.bench_replay(args.install, args.bag, 20.0)
     if 'train' in args.parts:
         results['train'] = bench_train(args.data, args.epochs)
         summary = REPO / 'docs' / 'results.json'

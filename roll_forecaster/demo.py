@@ -11,7 +11,6 @@ a PNG of forecast vs actual roll and a JSON of the scores.
 import json
 import os
 import pathlib
-import random
 import shutil
 import signal
 import subprocess
@@ -20,26 +19,14 @@ import time
 
 import numpy as np
 
-from roll_forecaster import artifact, cli, scoring
+from roll_forecaster import cli
 from roll_forecaster.cli import UserError
+from roll_forecaster.forecast import artifact, scoring
+from roll_forecaster.ros import install
 import torch
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 STARTUP_TIMEOUT = 60.0  # s the replay waits for the node's subscriptions
-
-
-def installed_environment(prefix):
-    """Return the environment ``source install/setup.bash`` gives for this one package."""
-    package = pathlib.Path(prefix) / 'roll_forecaster'
-    sites = sorted((package / 'lib').glob('python3*/site-packages'))
-    if not (package / 'lib' / 'roll_forecaster' / 'node').is_file() or not sites:
-        raise UserError(f'{package}: the package is not colcon-built there (run make build)')
-    env = os.environ.copy()
-    for name, path in (('AMENT_PREFIX_PATH', package), ('PYTHONPATH', sites[0])):
-        env[name] = os.pathsep.join([str(path)] + [p for p in [env.get(name)] if p])
-    env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
-    env.setdefault('ROS_DOMAIN_ID', str(random.randint(101, 200)))  # away from the tests' 1-100
-    return env, package / 'lib' / 'roll_forecaster'
 
 
 def run_live(lib, env, model, bag, rate, recording):
@@ -133,7 +120,7 @@ def main(argv=None):
     meta = artifact.load(args.model)[1]
     if not (pathlib.Path(args.bag) / 'metadata.yaml').is_file():
         raise UserError(f'{args.bag}: no such bag (metadata.yaml missing)')
-    env, lib = installed_environment(args.install)
+    env, lib = install.installed_environment(args.install)
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     recording = out / 'live'

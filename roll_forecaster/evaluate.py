@@ -13,9 +13,10 @@ import time
 
 from matplotlib.figure import Figure
 import numpy as np
-from roll_forecaster import artifact, cli, export, intervals, studies, training
-from roll_forecaster.dataset import load_series
-from roll_forecaster.models import hyperparameters_of, make_config
+from roll_forecaster import cli, intervals
+from roll_forecaster.data.dataset import load_series
+from roll_forecaster.forecast import artifact, studies, training
+from roll_forecaster.forecast.models import hyperparameters_of, make_config
 import torch
 from tqdm import tqdm
 
@@ -205,7 +206,7 @@ def ship_per_heading(benchmark, extra, per_heading, models_dir, benchmark_dir, s
         for kind, by_heading in scores.items():
             meta[f'{kind}_rmse_deg_per_step_by_heading'] = {
                 h: entry['model'] for h, entry in by_heading.items()}
-        path = pathlib.Path(models_dir) / export.PER_HEADING_MODELS[float(heading)]
+        path = pathlib.Path(models_dir) / artifact.PER_HEADING_MODELS[float(heading)]
         artifact.save(module, meta, path)
         written[heading] = {'path': str(path), 'arch': arch, 'scores': scores}
     return written
@@ -536,13 +537,13 @@ def print_scores(result, prefix=''):
 
 def bag_command(args):
     """Score a model offline over every window of a bag."""
-    from roll_forecaster import scoring
+    from roll_forecaster.forecast import scoring
     print_scores(scoring.score_bag_offline(args.model, args.bag))
 
 
 def live_command(args):
     """Compare a node's recorded forecasts with the offline run over the same inputs."""
-    from roll_forecaster import scoring
+    from roll_forecaster.forecast import scoring
     print_scores(scoring.score_live(args.recorded, args.inputs, args.model))
 
 

@@ -18,7 +18,9 @@ import pathlib
 import sys
 
 import numpy as np
-from roll_forecaster import artifact, cli, conformal, dataset, training
+from roll_forecaster import cli
+from roll_forecaster.data import dataset
+from roll_forecaster.forecast import artifact, conformal, training
 from scipy import stats
 
 REPO = pathlib.Path(__file__).resolve().parents[1]

@@ -26,131 +26,10 @@ import time
 
 import numpy as np
 
-from roll_forecaster import __version__, CHANNELS
+from roll_forecaster import CHANNELS
 from roll_forecaster.cli import parser as make_parser, run_main, UserError
-from roll_forecaster.ship import GAUGES, KCS_MODEL
-
-GENERATOR = f'roll_forecaster.simulate {__version__}'
-STAND_IN = ("physics-based stand-in for the paper's STAR-CCM+ URANS CFD: "
-            'capytaine BEM (zero speed) + Cummins time-domain sway-heave-roll-pitch, '
-            'Ikeda viscous roll damping, nonlinear wave-dependent roll restoring; not CFD')
-GRID_DT = 0.1
-PAPER_HEADINGS = (150.0, 120.0, 90.0)
-PAPER_SEEDS = {150.0: 1, 120.0: 2, 90.0: 3}  # dataset #1, #2, #3
-INTERVAL_RUNS = 3  # calibration and check runs per heading (intervals preset)
-DEFAULTS = {'hs': 0.2215, 'tp': 2.16, 'speed': KCS_MODEL.speed, 'kg': 0.25, 'duration': 80.0,
-            'seed': 1, 'components': 240, 'dt': 0.01, 'imu_rate': 100.0, 'gauge_rate': 20.0}
-GAUGE_NAMES = ('bow', 'port', 'starboard')
-
-
-def _heading_name(heading):
-    return f'{int(round(heading)):03d}'
-
-
-def gauge_series(model, field, t, roll_amplitude=np.deg2rad(10.0)):
-    """
-    Elevation at the three gauges [len(t), 3] (bow, port, starboard), moving with the ship.
-
-    Incident wave + diffracted wave (zero-speed BEM at the wave frequency) + the waves radiated by
-    the ship's motion (BEM radiation at the encounter frequency times the linear motion response,
-    roll with the equivalent viscous damping at ``roll_amplitude``).
-    """
-    from roll_forecaster.waves import synthesize
-
-    points = np.array([GAUGES[g] for g in GAUGE_NAMES])
-    incident = np.exp(1j * field.spatial_phase(points[:, 0], points[:, 1])).T  # [N, 3]
-    diffracted = model.diffraction_transfer(field.omega, field.mu)
-    force = model.excitation_transfer(field.omega, field.mu)
-    motion = model.linear_response(field.omega_e, force,
-                                   roll_damping=model.roll_damping_equivalent(roll_amplitude))
-    radiation = model.radiation_transfer(np.abs(field.omega_e))  # [N, 4, 3]
-    neg = field.omega_e < 0
-    radiation[neg] = np.conj(radiation[neg])
-    radiated = np.einsum('nd,ndg->ng', motion, radiation)
-    transfer = incident + diffracted + radiated
-    coeff = field.complex_amplitudes()[:, None] * transfer
-    return synthesize(t, field.omega_e, coeff)
-
-
-def run_scenario(scenario, progress=None):
-    """
-    Simulate one scenario dict; returns a dict of the truth and the sensor streams.
-
-    Keys: imu_t, roll, pitch, roll_rate (truth at the IMU rate), gauge_t, gauges (truth),
-    sensor roll/pitch/gauges (noisy), grid (Series values), wall time, model.
-    """
-    from roll_forecaster import hydro, motion, sensors, waves
-
-    s = scenario
-    model = hydro.HullModel(kg=s['kg'], speed=s['speed'])
-    field = waves.make_field(s['hs'], s['tp'], s['heading_deg'], s['speed'],
-                             n_components=s['components'], seed=s['seed'],
-                             spreading_s=s.get('spreading_s'))
-    started = time.time()
-    options = motion.MotionOptions(dt=s['dt'])
-    result = motion.simulate_motion(model, field, s['duration'], options=options,
-                                    progress=progress)
-    imu_dt = 1.0 / s['imu_rate']
-    imu_t = np.arange(int(round(s['duration'] / imu_dt)) + 1) * imu_dt
-
-    def at_imu(values):
-        return np.interp(imu_t, result.t, values)
-    roll, pitch = at_imu(result.roll), at_imu(result.pitch)
-    omega_body = np.stack([at_imu(c) for c in result.angular_velocity_body().T], axis=1)
-    accel_body = np.stack([at_imu(c) for c in result.specific_force_body().T], axis=1)
-    gauge_dt = 1.0 / s['gauge_rate']
-    gauge_t = np.arange(int(round(s['duration'] / gauge_dt)) + 1) * gauge_dt
-    z = gauge_series(model, field, gauge_t)
-    gauges = {name: z[:, i] for i, name in enumerate(GAUGE_NAMES)}
-    noise = sensors.NoiseModel(**s['noise_si'])
-    roll_s, pitch_s = sensors.add_imu_noise(noise, s['seed'], imu_dt, roll, pitch)
-    gauges_s = sensors.add_gauge_noise(noise, s['seed'], gauge_dt, gauges)
-    wall = time.time() - started
-    return {'model': model, 'field': field, 'motion': result, 'imu_t': imu_t, 'roll': roll,
-            'pitch': pitch, 'angular_velocity': omega_body, 'linear_acceleration': accel_body,
-            'gauge_t': gauge_t, 'gauges': gauges, 'roll_sensor': roll_s, 'pitch_sensor': pitch_s,
-            'gauges_sensor': gauges_s, 'wall_seconds': wall}
-
-
-def to_grid(run, duration, sensor=True):
-    """Put the series on the model grid (dt 0.1 s): (time, values [N, 4] in CHANNELS order)."""
-    t = np.arange(int(round(duration / GRID_DT)) + 1) * GRID_DT
-    roll = run['roll_sensor'] if sensor else run['roll']
-    gauges = run['gauges_sensor'] if sensor else run['gauges']
-    columns = {'roll': np.interp(t, run['imu_t'], roll)}
-    for name in GAUGE_NAMES:
-        columns[f'wave_{name}'] = np.interp(t, run['gauge_t'], gauges[name])
-    return t, np.stack([columns[c] for c in CHANNELS], axis=1)
-
-
-def make_scenario(name, heading, seed, duration, noise, hs, tp, speed, kg, components, dt,
-                  imu_rate, gauge_rate, spreading_s, dataset=None):
-    """Build the scenario dict stored with every output (JSON-serialisable)."""
-    from roll_forecaster import waves
-
-    if components is None:
-        components = waves.auto_components(duration, hs, tp)
-    scenario = {
-        'name': name, 'generator': GENERATOR, 'stand_in_for': STAND_IN,
-        'ship': 'KCS model scale 1:31.599 (paper Table 1), parametric KCS-like hull',
-        'lpp': KCS_MODEL.lpp, 'beam': KCS_MODEL.beam, 'draft': KCS_MODEL.draft,
-        'displacement': KCS_MODEL.displacement, 'kxx_over_beam': KCS_MODEL.kxx_over_beam,
-        'kg': kg, 'speed': speed, 'hs': hs, 'tp': tp,
-        'spectrum': 'Pierson-Moskowitz (paper eq. 15)',
-        'heading_deg': heading, 'heading_convention': '180 = head seas, 90 = waves from port',
-        'seed': seed, 'components': int(components), 'duration': duration,
-        'short_crested': spreading_s is not None, 'spreading_s': spreading_s,
-        'dt': dt, 'imu_rate': imu_rate, 'gauge_rate': gauge_rate, 'grid_dt': GRID_DT,
-        'noise': noise.describe(), 'noise_si': {k: float(v) for k, v in noise.__dict__.items()},
-        'gauges': {g: list(GAUGES[g]) for g in GAUGE_NAMES}, 'channels': list(CHANNELS),
-        'units': {'lpp, beam, draft, kg, hs, gauges': 'm', 'displacement': 'm^3', 'speed': 'm/s',
-                  'tp, duration, dt, grid_dt': 's', 'imu_rate, gauge_rate': 'Hz',
-                  'series': 'SI: roll rad, wave elevation m'},
-        'stamp_origin': 1_700_000_000,
-    }
-    if dataset is not None:
-        scenario['paper_dataset'] = dataset
-    return scenario
+from roll_forecaster.sim import scenarios
+from roll_forecaster.sim.ship import KCS_MODEL
 
 
 def _check_out(out):
@@ -166,27 +45,27 @@ def _check_out(out):
 
 
 def _write_outputs(out, scenario, run, bag, truth_dir=None):
-    from roll_forecaster import bagio, dataset
+    from roll_forecaster.data import bagio, dataset
 
     name = scenario['name']
-    t, values = to_grid(run, scenario['duration'], sensor=True)
+    t, values = scenarios.to_grid(run, scenario['duration'], sensor=True)
     stored = dict(scenario)
     stored.pop('noise_si', None)
     dataset.save_series(out / f'{name}.npz', dataset.Series(
-        time=t, values=values, channels=CHANNELS, dt=GRID_DT, scenario=stored))
+        time=t, values=values, channels=CHANNELS, dt=scenarios.GRID_DT, scenario=stored))
     if truth_dir is not None:
         truth_dir.mkdir(parents=True, exist_ok=True)
-        t, values = to_grid(run, scenario['duration'], sensor=False)
+        t, values = scenarios.to_grid(run, scenario['duration'], sensor=False)
         clean = dict(stored, truth_of=f'{name}.npz', noise='none (truth)')
         dataset.save_series(truth_dir / f'{name}.npz', dataset.Series(
-            time=t, values=values, channels=CHANNELS, dt=GRID_DT, scenario=clean))
+            time=t, values=values, channels=CHANNELS, dt=scenarios.GRID_DT, scenario=clean))
     if bag:
         path = out / name
         if path.exists():
             if not (path / 'metadata.yaml').is_file():
                 raise UserError(f'{path} exists and is not a bag; not overwriting')
             shutil.rmtree(path)
-        gauges = {g: (run['gauge_t'], run['gauges_sensor'][g]) for g in GAUGE_NAMES}
+        gauges = {g: (run['gauge_t'], run['gauges_sensor'][g]) for g in scenarios.GAUGE_NAMES}
         variance = scenario['noise_si']['roll_white'] ** 2 + \
             scenario['noise_si']['roll_markov'] ** 2
         bagio.write_bag(path, run['imu_t'], run['roll_sensor'], run['pitch_sensor'], gauges,
@@ -217,13 +96,13 @@ def _progress_bar(desc, enabled):
     return bar, update
 
 
-def produce(out, scenarios, bags, truth=False, quiet=False):
+def produce(out, runs, bags, truth=False, quiet=False):
     """Simulate and write every scenario; returns [(scenario, run)]."""
     done = []
-    for scenario in scenarios:
+    for scenario in runs:
         bar, update = _progress_bar(scenario['name'], not quiet)
         try:
-            run = run_scenario(scenario, progress=update)
+            run = scenarios.run_scenario(scenario, progress=update)
         except FloatingPointError as error:
             raise UserError(f"{scenario['name']}: {error}") from None
         finally:
@@ -236,51 +115,6 @@ def produce(out, scenarios, bags, truth=False, quiet=False):
     return done
 
 
-def paper_scenarios(args):
-    """Datasets #1-#3 of the paper: 80 s, seeded, noise-free."""
-    from roll_forecaster.sensors import NO_NOISE
-
-    out = []
-    for number, heading in enumerate(PAPER_HEADINGS, start=1):
-        out.append(make_scenario(
-            f'paper_{_heading_name(heading)}', heading, PAPER_SEEDS[heading], 80.0, NO_NOISE,
-            args.hs, args.tp, args.speed, args.kg, 240, args.dt, args.imu_rate, args.gauge_rate,
-            None, dataset=f'#{number}'))
-    return out
-
-
-def benchmark_scenarios(args, noise):
-    """Long noisy runs, short-crested noisy runs and fresh-seed runs per heading."""
-    out = []
-    duration = args.duration if args.duration_given else 1200.0
-    for i, heading in enumerate(PAPER_HEADINGS):
-        h = _heading_name(heading)
-        common = (args.hs, args.tp, args.speed, args.kg, None, args.dt, args.imu_rate,
-                  args.gauge_rate)
-        out.append(make_scenario(f'bench_{h}', heading, 1000 + i, duration, noise, *common, None))
-        out.append(make_scenario(f'bench_short_{h}', heading, 1100 + i, duration, noise, *common,
-                                 args.spreading_s or 15.0))
-        out.append(make_scenario(f'bench_fresh_{h}', heading, 1200 + i, duration / 2, noise,
-                                 *common, None))
-    return out
-
-
-def interval_scenarios(args, noise):
-    """Calibration and coverage-check runs per heading, seeds apart from every other preset."""
-    out = []
-    duration = args.duration if args.duration_given else 600.0
-    common = (args.hs, args.tp, args.speed, args.kg, None, args.dt, args.imu_rate,
-              args.gauge_rate, None)
-    for k, heading in enumerate(PAPER_HEADINGS):
-        h = _heading_name(heading)
-        for i in range(INTERVAL_RUNS):
-            out.append(make_scenario(f'calib_{h}_{i}', heading, 2000 + 10 * k + i, duration,
-                                     noise, *common))
-            out.append(make_scenario(f'check_{h}_{i}', heading, 2100 + 10 * k + i, duration,
-                                     noise, *common))
-    return out
-
-
 def build_parser():
     """Build the command-line interface."""
     p = make_parser(__doc__.strip().splitlines()[0])
@@ -291,18 +125,22 @@ def build_parser():
                    help='wave heading, deg (180 head seas, 90 from port; 0..360)')
     p.add_argument('--duration', type=float, default=None,
                    help='record length, s (default 80; benchmark 1200)')
-    p.add_argument('--seed', type=int, default=DEFAULTS['seed'],
+    p.add_argument('--seed', type=int, default=scenarios.DEFAULTS['seed'],
                    help='random phases (and noise) seed')
-    p.add_argument('--hs', type=float, default=DEFAULTS['hs'], help='significant wave height, m')
-    p.add_argument('--tp', type=float, default=DEFAULTS['tp'], help='peak period, s')
+    p.add_argument('--hs', type=float, default=scenarios.DEFAULTS['hs'],
+                   help='significant wave height, m')
+    p.add_argument('--tp', type=float, default=scenarios.DEFAULTS['tp'], help='peak period, s')
     p.add_argument('--components', type=int, default=None,
                    help='wave components (default 240, or enough not to repeat within the run)')
-    p.add_argument('--speed', type=float, default=DEFAULTS['speed'], help='ship speed, m/s')
-    p.add_argument('--kg', type=float, default=DEFAULTS['kg'],
+    p.add_argument('--speed', type=float, default=scenarios.DEFAULTS['speed'],
+                   help='ship speed, m/s')
+    p.add_argument('--kg', type=float, default=scenarios.DEFAULTS['kg'],
                    help='centre of gravity above keel, m')
-    p.add_argument('--dt', type=float, default=DEFAULTS['dt'], help='solver time step, s')
-    p.add_argument('--imu-rate', type=float, default=DEFAULTS['imu_rate'], help='IMU rate, Hz')
-    p.add_argument('--gauge-rate', type=float, default=DEFAULTS['gauge_rate'],
+    p.add_argument('--dt', type=float, default=scenarios.DEFAULTS['dt'],
+                   help='solver time step, s')
+    p.add_argument('--imu-rate', type=float, default=scenarios.DEFAULTS['imu_rate'],
+                   help='IMU rate, Hz')
+    p.add_argument('--gauge-rate', type=float, default=scenarios.DEFAULTS['gauge_rate'],
                    help='gauge rate, Hz')
     p.add_argument('--noise', choices=('none', 'sea'), default=None,
                    help='sensor noise model (default: none; benchmark: sea)')
@@ -332,7 +170,7 @@ def build_parser():
 
 
 def _noise_from_args(args, default):
-    from roll_forecaster import sensors
+    from roll_forecaster.sim import sensors
 
     base = {'none': sensors.NO_NOISE, 'sea': sensors.SEA_SENSORS, None: default}[args.noise]
     changes = {}
@@ -383,33 +221,34 @@ def main(argv=None):
     args = build_parser().parse_args(argv)
     _validate_args(args)
     args.duration_given = args.duration is not None
-    from roll_forecaster import sensors
+    from roll_forecaster.sim import sensors
 
     done = []
     started = time.time()
     if args.out is not None:
         out = _check_out(args.out)
         if args.preset == 'paper':
-            scenarios = paper_scenarios(args)
-            done = produce(out, scenarios, bags=not args.no_bags, quiet=args.quiet)
+            runs = scenarios.paper_scenarios(args)
+            done = produce(out, runs, bags=not args.no_bags, quiet=args.quiet)
         elif args.preset == 'benchmark':
             noise = _noise_from_args(args, sensors.SEA_SENSORS)
-            scenarios = benchmark_scenarios(args, noise)
-            done = produce(out, scenarios, bags=args.bags and not args.no_bags, truth=True,
+            runs = scenarios.benchmark_scenarios(args, noise)
+            done = produce(out, runs, bags=args.bags and not args.no_bags, truth=True,
                            quiet=args.quiet)
         elif args.preset == 'intervals':
-            scenarios = interval_scenarios(args, _noise_from_args(args, sensors.SEA_SENSORS))
-            done = produce(out, scenarios, bags=args.bags and not args.no_bags, quiet=args.quiet)
+            runs = scenarios.interval_scenarios(args, _noise_from_args(args, sensors.SEA_SENSORS))
+            done = produce(out, runs, bags=args.bags and not args.no_bags, quiet=args.quiet)
         else:
             noise = _noise_from_args(args, sensors.NO_NOISE)
-            duration = args.duration if args.duration_given else DEFAULTS['duration']
+            duration = args.duration if args.duration_given else scenarios.DEFAULTS['duration']
             spreading = (args.spreading_s or 15.0) if args.short_crested else None
-            name = args.name or f'sim_{_heading_name(args.heading)}_s{args.seed}'
+            name = args.name or f'sim_{scenarios.heading_name(args.heading)}_s{args.seed}'
             if any(c in name for c in '/\\') or name.startswith('.'):
                 raise UserError(f'--name {name!r} must be a plain file name stem')
-            scenario = make_scenario(name, args.heading, args.seed, duration, noise, args.hs,
-                                     args.tp, args.speed, args.kg, args.components, args.dt,
-                                     args.imu_rate, args.gauge_rate, spreading)
+            scenario = scenarios.make_scenario(
+                name, args.heading, args.seed, duration, noise, args.hs, args.tp,
+                args.speed, args.kg, args.components, args.dt, args.imu_rate, args.gauge_rate,
+                spreading)
             done = produce(out, [scenario], bags=not args.no_bags, truth=not noise.is_zero,
                            quiet=args.quiet)
         if not args.quiet:
@@ -420,7 +259,7 @@ def main(argv=None):
         index = [{k: v for k, v in s.items() if k != 'noise_si'} for s, _ in done]
         (out / 'scenarios.json').write_text(json.dumps(index, indent=1) + '\n')
     if args.validate or args.figures or args.report:
-        from roll_forecaster import validation
+        from roll_forecaster.sim import validation
         validation.main_report(done, figures=args.figures, report=args.report, kg=args.kg,
                                quiet=args.quiet, n_spread_seeds=max(0, args.spread_seeds))
     return 0

@@ -11,13 +11,14 @@ import pathlib
 import sys
 
 import numpy as np
-from roll_forecaster import CHANNELS, cli, training
-from roll_forecaster.artifact import save
-from roll_forecaster.baselines import ARX, persistence_forecast
-from roll_forecaster.dataset import load_series
-from roll_forecaster.export import save_checkpoint
-from roll_forecaster.grid import segments_from_bag
-from roll_forecaster.models import ARCHS, hyperparameters_of, make_config
+from roll_forecaster import CHANNELS, cli
+from roll_forecaster.data.dataset import load_series
+from roll_forecaster.data.grid import segments_from_bag
+from roll_forecaster.forecast import training
+from roll_forecaster.forecast.artifact import save
+from roll_forecaster.forecast.artifact import save_checkpoint
+from roll_forecaster.forecast.baselines import ARX, persistence_forecast
+from roll_forecaster.forecast.models import ARCHS, hyperparameters_of, make_config
 import torch
 from tqdm import tqdm
 

@@ -25,7 +25,7 @@ def colcon_install(tmp_path_factory):
     Returns the environment ``source install/setup.bash`` gives, the ``lib/roll_forecaster``
     folder ``ros2 run`` resolves executables in, and the install base.
     """
-    from roll_forecaster.demo import installed_environment
+    from roll_forecaster.ros.install import installed_environment
     base = tmp_path_factory.mktemp('colcon')
     colcon = pathlib.Path(sys.executable).parent / 'colcon'
     subprocess.run(

@@ -1,7 +1,7 @@
 """Synthetic roll series for tests: a damped oscillator driven by a random-phase wave sum."""
 import numpy as np
 from roll_forecaster import CHANNELS
-from roll_forecaster.dataset import Series
+from roll_forecaster.data.dataset import Series
 
 
 def oscillator_series(n=800, dt=0.1, seed=0, amplitude=0.1, heading=90.0):

@@ -4,9 +4,9 @@ import pathlib
 import numpy as np
 import pytest
 
-from roll_forecaster import bagio
+from roll_forecaster import GAUGES
 from roll_forecaster.cli import UserError
-from roll_forecaster.ship import GAUGES
+from roll_forecaster.data import bagio
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 SHIPPED = [REPO / 'bags' / f'paper_{h}' for h in ('150', '120', '090')]

@@ -1,7 +1,7 @@
 """Split-conformal intervals: coverage where the error distribution is known."""
 import numpy as np
 import pytest
-from roll_forecaster import conformal
+from roll_forecaster.forecast import conformal
 from scipy import stats
 
 

@@ -6,8 +6,10 @@ import sys
 
 import numpy as np
 import pytest
-from roll_forecaster import artifact, bagio, CHANNELS, evaluate, training
-from roll_forecaster.dataset import save_series
+from roll_forecaster import CHANNELS, evaluate
+from roll_forecaster.data import bagio
+from roll_forecaster.data.dataset import save_series
+from roll_forecaster.forecast import artifact, training
 from synthetic import oscillator_series
 import torch
 

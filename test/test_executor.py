@@ -10,7 +10,7 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.parameter import Parameter
 from rclpy.parameter_client import AsyncParameterClient
 from rclpy.qos import QoSProfile, ReliabilityPolicy
-from roll_forecaster.executor import LeanExecutor
+from roll_forecaster.ros.executor import LeanExecutor
 from std_msgs.msg import Float64
 
 TIMEOUT = 20.0

@@ -8,11 +8,12 @@ import zipfile
 
 import numpy as np
 import pytest
-from roll_forecaster import artifact, CHANNELS, training
+from roll_forecaster import CHANNELS
 from roll_forecaster.cli import UserError
 from roll_forecaster.export import (load_checkpoint, model_for_heading, PER_HEADING_MODELS,
                                     save_checkpoint)
-from roll_forecaster.models import ARCHS
+from roll_forecaster.forecast import artifact, training
+from roll_forecaster.forecast.models import ARCHS
 from synthetic import oscillator_series
 import torch
 

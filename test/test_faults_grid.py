@@ -8,7 +8,7 @@ rejected (NaN) sample in its span, and is finite; for in-order input it is the o
 from hypothesis import given, settings, strategies as st
 import numpy as np
 
-from roll_forecaster import grid
+from roll_forecaster.data import grid
 
 DT = 0.1
 D = 5

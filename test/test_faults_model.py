@@ -12,7 +12,8 @@ import zipfile
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 import numpy as np
 import pytest
-from roll_forecaster import artifact, CHANNELS, conformal
+from roll_forecaster import CHANNELS
+from roll_forecaster.forecast import artifact, conformal
 import test_faults_node
 from test_faults_node import collect, D, DT, P, start_node, stop, wait_for
 from test_node import make_bag, replay, WindowLinear

@@ -17,7 +17,9 @@ import pytest
 from rclpy.parameter import Parameter
 from rclpy.parameter_client import AsyncParameterClient
 from rclpy.qos import QoSProfile, ReliabilityPolicy
-from roll_forecaster import artifact, bagio, CHANNELS, conformal, grid
+from roll_forecaster import CHANNELS
+from roll_forecaster.data import bagio, grid
+from roll_forecaster.forecast import artifact, conformal
 from sensor_msgs.msg import Imu
 from std_msgs.msg import Float64MultiArray
 from test_node import make_bag, replay, WindowLinear

@@ -9,7 +9,7 @@ import shutil
 from geometry_msgs.msg import PointStamped
 import numpy as np
 import pytest
-from roll_forecaster import bagio
+from roll_forecaster.data import bagio
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import get_types_from_msg, get_typestore, Stores
 from sensor_msgs.msg import CameraInfo

@@ -2,7 +2,7 @@
 from hypothesis import given, settings, strategies as st
 import numpy as np
 
-from roll_forecaster import bagio, grid
+from roll_forecaster.data import bagio, grid
 
 DT = 0.1
 D = 20

@@ -3,8 +3,9 @@ import json
 
 import numpy as np
 import pytest
-from roll_forecaster import artifact, CHANNELS, intervals
-from roll_forecaster.dataset import save_series, Series
+from roll_forecaster import CHANNELS, intervals
+from roll_forecaster.data.dataset import save_series, Series
+from roll_forecaster.forecast import artifact
 import torch
 
 

@@ -1,9 +1,10 @@
 """The networks: shapes, scripting, the highway's ARX start, and the baselines."""
 import numpy as np
 import pytest
-from roll_forecaster import CHANNELS, training
-from roll_forecaster.baselines import ARX, persistence_forecast
-from roll_forecaster.models import ARCHS, Highway, make_model, ScaledForecaster
+from roll_forecaster import CHANNELS
+from roll_forecaster.forecast import training
+from roll_forecaster.forecast.baselines import ARX, persistence_forecast
+from roll_forecaster.forecast.models import ARCHS, Highway, make_model, ScaledForecaster
 from synthetic import oscillator_series
 import torch
 
@@ -72,7 +73,7 @@ def test_arx_recovers_a_linear_process_and_persistence_holds_the_last_roll():
     for t in range(2, 600):
         roll[t] = 1.6 * roll[t - 1] - 0.8 * roll[t - 2] + 0.01 * rng.normal()
     inputs = roll[:, None]
-    from roll_forecaster.dataset import sliding_windows
+    from roll_forecaster.data.dataset import sliding_windows
     x, y = sliding_windows(inputs, roll, 5, 1)
     arx = ARX().fit(x, y)
     assert np.allclose(arx.coef[-2:, 0], [-0.8, 1.6], atol=0.05)

@@ -2,9 +2,9 @@
 import numpy as np
 import pytest
 
-from roll_forecaster import hull, hydro, motion, validation, waves
-from roll_forecaster.hydro import ROLL
-from roll_forecaster.ship import KCS_MODEL
+from roll_forecaster.sim import hull, hydro, motion, validation, waves
+from roll_forecaster.sim.hydro import ROLL
+from roll_forecaster.sim.ship import KCS_MODEL
 
 
 @pytest.fixture(scope='module')

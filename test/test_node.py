@@ -15,7 +15,9 @@ import numpy as np
 import pytest
 from rclpy.parameter import Parameter
 from rclpy.parameter_client import AsyncParameterClient
-from roll_forecaster import artifact, bagio, CHANNELS, scoring
+from roll_forecaster import CHANNELS
+from roll_forecaster.data import bagio
+from roll_forecaster.forecast import artifact, scoring
 from std_msgs.msg import Float64MultiArray
 import torch
 from trajectory_msgs.msg import JointTrajectory

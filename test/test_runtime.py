@@ -1,7 +1,7 @@
 """The fast runtime reproduces the TorchScript artifact, and falls back when it cannot."""
 import numpy as np
 import pytest
-from roll_forecaster import artifact, runtime
+from roll_forecaster.forecast import artifact, runtime
 import torch
 
 MODEL = 'models/convlstmpnet_d20_p20.pt'

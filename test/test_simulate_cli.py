@@ -8,8 +8,9 @@ import sys
 import numpy as np
 import pytest
 
-from roll_forecaster import bagio, CHANNELS
-from roll_forecaster.dataset import load_series
+from roll_forecaster import CHANNELS
+from roll_forecaster.data import bagio
+from roll_forecaster.data.dataset import load_series
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 

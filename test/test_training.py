@@ -6,8 +6,9 @@ import sys
 
 import numpy as np
 import pytest
-from roll_forecaster import artifact, CHANNELS, training
-from roll_forecaster.dataset import save_series
+from roll_forecaster import CHANNELS
+from roll_forecaster.data.dataset import save_series
+from roll_forecaster.forecast import artifact, training
 from synthetic import oscillator_series
 import torch
 
@@ -122,7 +123,7 @@ def test_train_cli_writes_an_artifact_with_full_metadata(tmp_path):
 
 
 def test_train_cli_reads_a_bag_with_some_gauges(tmp_path):
-    from roll_forecaster import bagio
+    from roll_forecaster.data import bagio
     series = oscillator_series(600)
     rng = np.random.default_rng(0)
     imu_t = np.cumsum(rng.uniform(0.008, 0.012, 5400))  # uneven IMU sampling around 100 Hz

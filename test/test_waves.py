@@ -2,8 +2,9 @@
 import numpy as np
 import pytest
 
-from roll_forecaster import waves
-from roll_forecaster.ship import GAUGES, KCS_MODEL
+from roll_forecaster import GAUGES
+from roll_forecaster.sim import waves
+from roll_forecaster.sim.ship import KCS_MODEL
 
 HS, TP = 0.2215, 2.16
 # Stated tolerances: a record of one full repeat period holds each component on its own FFT bin,
@@ -111,7 +112,8 @@ def test_gauge_phase_lags_as_theory_predicts():
 
 def test_gauges_with_diffraction_keep_the_order():
     """The simulated gauges (incident + diffracted + radiated waves) lead as the wave travels."""
-    from roll_forecaster import hydro, simulate
+    from roll_forecaster import simulate
+    from roll_forecaster.sim import hydro
 
     model = hydro.HullModel()
     t = np.arange(0, 120, 0.05)

@@ -31,9 +31,11 @@ from rclpy.qos import qos_profile_sensor_data, QoSProfile, ReliabilityPolicy
 from rclpy.qos_overriding_options import QoSOverridingOptions
 from rclpy.utilities import remove_ros_args
 from rclpy.validate_topic_name import validate_topic_name
-from roll_forecaster import artifact, bagio, cli, conformal, grid, input_checks, runtime
-from roll_forecaster.executor import LeanExecutor
-from roll_forecaster.ship import GAUGES
+from roll_forecaster import cli
+from roll_forecaster import GAUGES
+from roll_forecaster.data import bagio, grid, input_checks
+from roll_forecaster.forecast import artifact, conformal, runtime
+from roll_forecaster.ros.executor import LeanExecutor
 from rosbags.typesys import get_typestore, Stores
 from sensor_msgs.msg import Imu
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
@@ -64,7 +66,7 @@ def default_model_path():
             return str(share / 'models' / DEFAULT_MODEL)
     except PackageNotFoundError:
         pass
-    return str(pathlib.Path(__file__).resolve().parents[1] / 'models' / DEFAULT_MODEL)
+    return str(pathlib.Path(__file__).resolve().parents[2] / 'models' / DEFAULT_MODEL)
 
 
 def _descriptor(description, read_only=True, low=None, high=None):
@@ -477,7 +479,7 @@ def main(argv=None):
     parser = cli.parser(__doc__.strip().splitlines()[0] + ' Configure it with --ros-args '
                         '(-p name:=value, --params-file config/roll_forecaster.yaml, -r remaps).')
     parser.add_argument('--executor', choices=EXECUTORS, default='lean',
-                        help='lean: roll_forecaster.executor.LeanExecutor (less CPU); '
+                        help='lean: roll_forecaster.ros.executor.LeanExecutor (less CPU); '
                         "rclpy: rclpy's SingleThreadedExecutor (default: %(default)s)")
     options = parser.parse_args(remove_ros_args(args)[1:])
     torch.set_num_threads(1)  # one core: the hot path must not compete with the executor

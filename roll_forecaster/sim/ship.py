@@ -33,11 +33,3 @@ class Ship:
 
 
 KCS_MODEL = Ship()
-
-# Gauge positions (x, y) in base_link, m: bow gauge 0.2 Lpp ahead of the forward perpendicular on
-# the centreline; side gauges 1.5 B out from the hull side, amidships.
-GAUGES = {
-    'bow': (KCS_MODEL.lpp / 2 + 0.2 * KCS_MODEL.lpp, 0.0),
-    'port': (0.0, KCS_MODEL.beam / 2 + 1.5 * KCS_MODEL.beam),
-    'starboard': (0.0, -(KCS_MODEL.beam / 2 + 1.5 * KCS_MODEL.beam)),
-}

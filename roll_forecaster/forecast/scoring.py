@@ -9,8 +9,9 @@ k+1..k+p; forecasts whose horizon runs past the data are not scored.
 
 import numpy as np
 
-from roll_forecaster import artifact, bagio, grid
 from roll_forecaster.cli import UserError
+from roll_forecaster.data import bagio, grid
+from roll_forecaster.forecast import artifact
 from rosbags.rosbag2 import Reader
 from rosbags.typesys import get_typestore, Stores
 import torch

@@ -17,10 +17,10 @@ import copy
 from dataclasses import asdict, dataclass, replace
 
 import numpy as np
-from roll_forecaster.baselines import ARX
 from roll_forecaster.cli import UserError
-from roll_forecaster.dataset import sliding_windows
-from roll_forecaster.models import Highway, make_model, ScaledForecaster
+from roll_forecaster.data.dataset import sliding_windows
+from roll_forecaster.forecast.baselines import ARX
+from roll_forecaster.forecast.models import Highway, make_model, ScaledForecaster
 import torch
 
 

@@ -24,9 +24,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from roll_forecaster.hydro import HEAVE, interp_matrix, PITCH, ROLL, SWAY
-from roll_forecaster.ship import GRAVITY
-from roll_forecaster.waves import synthesize
+from roll_forecaster.sim.hydro import HEAVE, interp_matrix, PITCH, ROLL, SWAY
+from roll_forecaster.sim.ship import GRAVITY
+from roll_forecaster.sim.waves import synthesize
 
 
 @dataclass

@@ -13,9 +13,9 @@ import math
 
 import numpy as np
 
-from roll_forecaster import bagio
 from roll_forecaster.cli import UserError
-from roll_forecaster.dataset import Series
+from roll_forecaster.data import bagio
+from roll_forecaster.data.dataset import Series
 
 DEFAULT_MAX_GAP = 0.5  # s: the node's default input staleness limit (never above one grid step)
 BUFFER_MARGIN = 1.0  # s kept beyond the d*dt window, for the bracketing samples and late ticks

@@ -27,7 +27,7 @@ import math
 
 import numpy as np
 
-from roll_forecaster.ship import KCS_MODEL
+from roll_forecaster.sim.ship import KCS_MODEL
 
 
 def superellipse_area_coefficient(n):

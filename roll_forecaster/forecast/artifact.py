@@ -11,6 +11,7 @@ import zipfile
 
 from roll_forecaster import __version__, CHANNELS
 from roll_forecaster.cli import UserError
+from roll_forecaster.forecast.models import make_model, ScaledForecaster
 import torch
 
 META_NAME = 'meta.json'
@@ -105,3 +106,55 @@ def load(path):
         raise ArtifactError(
             f"{path}: module output {shape} is not [1, p={meta['p']}] as its metadata says")
     return module, meta
+
+
+CHECKPOINT_KEYS = ('meta', 'state_dict')
+# Per-heading d = p = 20 models shipped beside the all-heading default, by relative wave
+# direction in degrees (180 head seas, 90 beam seas from port).
+PER_HEADING_MODELS = {150.0: 'convlstmpnet_d20_p20_h150.pt', 120.0: 'convlstmpnet_d20_p20_h120.pt',
+                      90.0: 'convlstmpnet_d20_p20_h090.pt'}
+
+
+def model_for_heading(heading_deg):
+    """
+    Select the per-heading model file for a known relative wave direction (degrees).
+
+    The nearest trained heading wins. The models were trained on waves from port (0-180 deg);
+    waves from starboard swap the side gauges and the sign of roll, so they are refused. Set
+    the node's ``model_path`` to the result (the file name under ``models/``).
+    """
+    heading = float(heading_deg)
+    if not 0.0 <= heading <= 180.0:
+        raise UserError(f'heading {heading_deg} deg is outside 0-180 (waves from port), '
+                        'the range the per-heading models were trained for')
+    return PER_HEADING_MODELS[min(PER_HEADING_MODELS, key=lambda h: abs(h - heading))]
+
+
+def save_checkpoint(module, meta, path):
+    """Save the eager ScaledForecaster weights with their metadata."""
+    torch.save({'meta': meta, 'state_dict': module.state_dict()}, str(path))
+
+
+def load_checkpoint(path):
+    """Rebuild ``(ScaledForecaster, meta)`` from a checkpoint; UserError if it is not one."""
+    try:
+        checkpoint = torch.load(str(path), map_location='cpu', weights_only=True)
+    except FileNotFoundError:
+        raise
+    except Exception as error:  # torch raises many kinds for a foreign file
+        raise UserError(f'{path}: not a roll_forecaster checkpoint ({error})') from None
+    if not isinstance(checkpoint, dict) or any(k not in checkpoint for k in CHECKPOINT_KEYS):
+        raise UserError(f'{path}: not a roll_forecaster checkpoint (needs {CHECKPOINT_KEYS})')
+    meta = checkpoint['meta']
+    try:
+        channels, d, p = len(meta['channels']), meta['d'], meta['p']
+        net = make_model(meta['arch'], channels, d, p, **meta['hyperparameters'])
+    except (KeyError, TypeError, ValueError) as error:
+        raise UserError(f'{path}: checkpoint metadata is unusable ({error})') from None
+    module = ScaledForecaster(net, torch.zeros(channels), torch.ones(channels), 0.0, 1.0)
+    try:
+        module.load_state_dict(checkpoint['state_dict'])
+    except RuntimeError as error:
+        first_line = str(error).strip().splitlines()[0]
+        raise UserError(f'{path}: weights do not fit the metadata ({first_line})') from None
+    return module.eval(), meta

@@ -13,10 +13,11 @@ import itertools
 from multiprocessing import get_context
 
 import numpy as np
-from roll_forecaster import CHANNELS, training
-from roll_forecaster.baselines import ARX, persistence_forecast
-from roll_forecaster.dataset import sliding_windows
-from roll_forecaster.models import hyperparameters_of, make_config
+from roll_forecaster import CHANNELS
+from roll_forecaster.data.dataset import sliding_windows
+from roll_forecaster.forecast import training
+from roll_forecaster.forecast.baselines import ARX, persistence_forecast
+from roll_forecaster.forecast.models import hyperparameters_of, make_config
 import torch
 
 HEADINGS = ('150', '120', '090')  # the paper's datasets #1, #2, #3

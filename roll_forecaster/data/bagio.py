@@ -15,8 +15,8 @@ import pathlib
 
 import numpy as np
 
+from roll_forecaster import GAUGES
 from roll_forecaster.cli import UserError
-from roll_forecaster.ship import GAUGES
 
 STAMP_ORIGIN = 1_700_000_000  # s since the epoch, the default origin of simulated stamps
 FRAME_ID = 'base_link'

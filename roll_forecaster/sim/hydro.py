@@ -28,8 +28,8 @@ import pathlib
 
 import numpy as np
 
-from roll_forecaster import hull
-from roll_forecaster.ship import GRAVITY, KCS_MODEL, WATER_DENSITY
+from roll_forecaster.sim import hull
+from roll_forecaster.sim.ship import GRAVITY, KCS_MODEL, WATER_DENSITY
 
 DATA_FILE = pathlib.Path(__file__).resolve().parent / 'data' / 'kcs_bem.npz'
 SWAY, HEAVE, ROLL, PITCH = range(4)

@@ -3,7 +3,7 @@ Linear potential-flow (BEM) coefficients of the KCS-like hull with capytaine; wr
 
 Regenerate the shipped file (a few minutes; capytaine is needed by this command only)::
 
-    python -m roll_forecaster.bem --out roll_forecaster/data/kcs_bem.npz
+    python -m roll_forecaster.sim.bem --out roll_forecaster/sim/data/kcs_bem.npz
 
 Zero forward speed (a prototype found capytaine's forward-speed radiation gave negative roll
 damping), infinite depth, degrees of freedom sway, heave, roll, pitch about the rotation centre
@@ -30,8 +30,10 @@ import time
 
 import numpy as np
 
-from roll_forecaster import __version__, hull
-from roll_forecaster.ship import GAUGES, GRAVITY, KCS_MODEL, WATER_DENSITY
+from roll_forecaster import __version__
+from roll_forecaster import GAUGES
+from roll_forecaster.sim import hull
+from roll_forecaster.sim.ship import GRAVITY, KCS_MODEL, WATER_DENSITY
 
 DOFS = ('Sway', 'Heave', 'Roll', 'Pitch')
 DEFAULT_OUT = pathlib.Path(__file__).resolve().parent / 'data' / 'kcs_bem.npz'
@@ -144,14 +146,14 @@ def main(argv=None):
     provenance = {
         'file': args.out.name,
         'sha256': hashlib.sha256(args.out.read_bytes()).hexdigest(),
-        'generator': f'roll_forecaster.bem {__version__}',
-        'command': 'python -m roll_forecaster.bem '
+        'generator': f'roll_forecaster.sim.bem {__version__}',
+        'command': 'python -m roll_forecaster.sim.bem '
                    + ' '.join(argv if argv is not None else sys.argv[1:]),
         'created_utc': datetime.datetime.now(datetime.timezone.utc).isoformat(timespec='seconds'),
         'solver': f'capytaine {cpt.__version__} (BEMSolver defaults: Delhommeau Green function)',
         'python': platform.python_version(), 'machine': platform.machine(),
         'cpu_count': os.cpu_count(), 'wall_seconds': float(data['wall_seconds']),
-        'hull': {'form': 'roll_forecaster.hull.kcs_like()', 'parameters': form.__dict__,
+        'hull': {'form': 'roll_forecaster.sim.hull.kcs_like()', 'parameters': form.__dict__,
                  'hydrostatics': form.hydrostatics()},
         'mesh': {'half_panels_x': args.nx, 'half_panels_girth': args.ngirth, 'symmetry': 'xOz',
                  'panels': int(data['n_panels']), 'volume_m3': float(data['mesh_volume']),

@@ -7,7 +7,7 @@ ever built (``roll_forecaster.grid``) and forecasting resumes once valid data co
 
 import math
 
-from roll_forecaster.bagio import roll_from_quaternion
+from roll_forecaster.data.bagio import roll_from_quaternion
 
 DEFAULT_MAX_ROLL = math.radians(45.0)  # rad: beyond this the IMU is wrong, or the ship is lost
 QUATERNION_NORM_TOLERANCE = 0.01  # |q| of an orientation is 1; anything else is not a rotation

@@ -24,7 +24,7 @@ import math
 
 import numpy as np
 
-from roll_forecaster.ship import GRAVITY
+from roll_forecaster.sim.ship import GRAVITY
 
 # Band of the components, in units of the peak frequency: it reproduces the "theoretical" spectral
 # moments of the paper's Table 3 (m0 0.003055, m1 0.01149, m2 0.049561) within 0.2 %.

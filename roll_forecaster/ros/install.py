@@ -1,0 +1,21 @@
+"""Find a colcon install of the package and the environment ``source install/setup.bash`` gives."""
+
+import os
+import pathlib
+import random
+
+from roll_forecaster.cli import UserError
+
+
+def installed_environment(prefix):
+    """Return the environment ``source install/setup.bash`` gives for this one package."""
+    package = pathlib.Path(prefix) / 'roll_forecaster'
+    sites = sorted((package / 'lib').glob('python3*/site-packages'))
+    if not (package / 'lib' / 'roll_forecaster' / 'node').is_file() or not sites:
+        raise UserError(f'{package}: the package is not colcon-built there (run make build)')
+    env = os.environ.copy()
+    for name, path in (('AMENT_PREFIX_PATH', package), ('PYTHONPATH', sites[0])):
+        env[name] = os.pathsep.join([str(path)] + [p for p in [env.get(name)] if p])
+    env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    env.setdefault('ROS_DOMAIN_ID', str(random.randint(101, 200)))  # away from the tests' 1-100
+    return env, package / 'lib' / 'roll_forecaster'
