@@ -1,4 +1,4 @@
-"""Command line ``node`` (``ros2 run roll_forecaster node``): ``roll_forecaster.ros.node.main``."""
+"""Command line ``node`` (``ros2 run roll_forecaster node``): ``ros.node.main``."""
 
 import sys
 

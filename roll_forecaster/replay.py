@@ -1,4 +1,4 @@
-"""Command line ``replay`` (``ros2 run roll_forecaster replay``): ``roll_forecaster.ros.replay.main``."""
+"""Command line ``replay`` (``ros2 run roll_forecaster replay``): ``ros.replay.main``."""
 
 import sys
 
