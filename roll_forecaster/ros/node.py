@@ -31,10 +31,9 @@ from rclpy.qos import qos_profile_sensor_data, QoSProfile, ReliabilityPolicy
 from rclpy.qos_overriding_options import QoSOverridingOptions
 from rclpy.utilities import remove_ros_args
 from rclpy.validate_topic_name import validate_topic_name
-from roll_forecaster import cli
-from roll_forecaster import GAUGES
+from roll_forecaster import cli, GAUGES
 from roll_forecaster.data import bagio, grid, input_checks
-from roll_forecaster.forecast import artifact, conformal, runtime
+from roll_forecaster.forecast import live
 from roll_forecaster.ros.executor import LeanExecutor
 from rosbags.typesys import get_typestore, Stores
 from sensor_msgs.msg import Imu
@@ -56,6 +55,9 @@ SUBSCRIPTION_EVENTS = SubscriptionEventCallbacks(use_default_callbacks=False)
 
 
 EXECUTORS = {'lean': LeanExecutor, 'rclpy': SingleThreadedExecutor}
+# Parameters that are settings of the ROS-free forecaster (roll_forecaster.forecast.live).
+SETTINGS = ('runtime', 'gauge_names', 'max_input_staleness', 'max_roll', 'gauge_frozen_after',
+            'interval_level')
 
 
 def default_model_path():
@@ -110,20 +112,6 @@ PARAMETERS = {
 }
 
 
-def check_intervals(intervals, p):
-    """Return why a model's ``meta['intervals']`` cannot give bounds for p steps, or None."""
-    try:
-        levels = intervals['levels']
-        usable = (intervals['scale'] in conformal.SCALES
-                  and float(intervals['scale_floor_rad']) >= 0 and levels and all(
-                      len(q) == p and all(math.isfinite(v) and v >= 0 for v in q)
-                      for q in levels.values()))
-    except (AttributeError, KeyError, TypeError, ValueError):
-        usable = False
-    return None if usable else (
-        f'model metadata intervals are not a calibration of {p} steps (conformal.to_meta)')
-
-
 def check_parameter(name, value, meta=None):
     """Return why ``value`` is not acceptable for parameter ``name``, or None."""
     if name in ('imu_topic', 'wave_height_topic', 'forecast_topic'):
@@ -131,17 +119,9 @@ def check_parameter(name, value, meta=None):
             validate_topic_name(value)
         except Exception as error:  # rclpy raises InvalidTopicNameException with the reason
             return f'{name}: {error}'.splitlines()[0]
-    if name == 'gauge_names':
-        unknown = [g for g in value if g not in GAUGES]
-        if unknown or len(set(value)) != len(value):
-            return f'gauge_names {list(value)} must be distinct names from {list(GAUGES)}'
     if name == 'model_path' and value and not pathlib.Path(value).is_file():
         return f'model_path {value!r} is not a file'
-    if name == 'interval_level' and meta is not None and 'intervals' in meta:
-        levels = sorted(meta['intervals']['levels'])
-        if f'{value:g}' not in levels:
-            return f'interval_level {value:g}: the model is calibrated for levels {levels} only'
-    return None
+    return live.check_setting(name, value, meta)
 
 
 class RollForecaster(Node):
@@ -149,8 +129,7 @@ class RollForecaster(Node):
 
     def __init__(self):
         super().__init__('roll_forecaster')
-        self.assembler = None  # until the parameters are declared and the model is loaded
-        self.meta = None
+        self.forecaster = None  # until the parameters are declared and the model is loaded
         self.add_on_set_parameters_callback(self._on_set_parameters)
         try:
             for name, (default, descriptor) in PARAMETERS.items():
@@ -158,54 +137,15 @@ class RollForecaster(Node):
         except InvalidParameterValueException as error:
             raise cli.UserError(str(error).splitlines()[0]) from None
         value = {name: self.get_parameter(name).value for name in PARAMETERS}
-        self.model_path = value['model_path'] or default_model_path()
-        self.model, self.meta = artifact.load(self.model_path)
-        self.channels = tuple(self.meta['channels'])
-        self.d, self.p, self.dt = self.meta['d'], self.meta['p'], float(self.meta['dt'])
+        settings = live.Settings(**{name: value[name] for name in SETTINGS})
+        settings.gauge_names = tuple(settings.gauge_names)
+        self.forecaster = live.LiveForecaster(
+            value['model_path'] or default_model_path(), settings)
+        fc = self.forecaster
+        self.meta, self.p, self.dt = fc.meta, fc.p, fc.dt
         self.dt_ns = round(self.dt * 1e9)
-        self.gauges = [c[len('wave_'):] for c in self.channels if c != 'roll']
-        if 'roll' not in self.channels:
-            raise cli.UserError(
-                f'{self.model_path}: model channels {list(self.channels)} lack roll')
-        missing = [g for g in self.gauges if g not in value['gauge_names']]
-        if missing:
-            raise cli.UserError(
-                f'{self.model_path}: model needs gauge(s) {missing} but gauge_names is '
-                f"{list(value['gauge_names'])}")
-        self.intervals = self.meta.get('intervals')
-        reason = None if self.intervals is None else check_intervals(self.intervals, self.p)
-        reason = reason or check_parameter('interval_level', value['interval_level'], self.meta)
-        if reason:
-            raise cli.UserError(f'{self.model_path}: {reason}')
-        self.interval_level = value['interval_level']
-        self.max_roll = value['max_roll']
-        self.assembler = grid.WindowAssembler(
-            self.channels, self.d, self.dt, max_gap=min(value['max_input_staleness'], self.dt))
-        self.window = torch.zeros(1, self.d, len(self.channels))
-        self.window_array = self.window.numpy()[0]
-        self.roll_column = self.channels.index('roll')
-        if value['runtime'] not in runtime.RUNTIMES:
-            raise cli.UserError(f"runtime {value['runtime']!r} is not one of {runtime.RUNTIMES}")
-        try:
-            self.runner, self.runtime_note = runtime.make_runner(
-                self.model, self.meta, value['runtime'])
-        except RuntimeError as error:
-            raise cli.UserError(str(error)) from None
-        self.window_input = self.window.numpy()  # [1, d, C] float32, filled in place
-        self.runner(self.window_input)  # warm-up: the first call is the slow one
         self.publish_trajectory = value['publish_trajectory']
-        self.received = dict.fromkeys(self.channels, 0)
-        self.rejected = dict.fromkeys(self.channels, 0)
-        self.rejected_total = dict.fromkeys(self.channels, 0)
-        self.rejected_reason = dict.fromkeys(self.channels, '')
-        self.frozen = {f'wave_{g}': input_checks.FrozenDetector(value['gauge_frozen_after'])
-                       for g in self.gauges}
-        self.frozen_since = dict.fromkeys(self.frozen)
-        self.latencies = []
-        self.forecasts = 0
-        self.rejected_forecasts = 0
         self.rate_since = time.monotonic()
-
         self.topics = {}
         self.subscriptions_by_channel = {}
         self._subscribe(value['imu_topic'], value['wave_height_topic'])
@@ -213,15 +153,15 @@ class RollForecaster(Node):
         self.trajectory_pub = self._publisher(
             JointTrajectory, value['forecast_topic'] + '/trajectory')
         self.interval_pub = None
-        if self.intervals is not None:
+        if fc.intervals is not None:
             self.interval_pub = self._publisher(
                 Float64MultiArray, value['forecast_topic'] + '/interval')
         self._make_output_messages()
         self.diagnostics_pub = self._publisher(DiagnosticArray, '/diagnostics')
         self.diagnostics_timer = self.create_timer(value['diagnostics_period'], self._diagnose)
         self.get_logger().info(
-            f"model {self.meta['arch']} d={self.d} p={self.p} dt={self.dt} channels="
-            f'{list(self.channels)} from {self.model_path}; runtime {self.runtime_note}; inputs '
+            f"model {self.meta['arch']} d={fc.d} p={self.p} dt={self.dt} channels="
+            f'{list(fc.channels)} from {fc.model_path}; runtime {fc.runtime_note}; inputs '
             f'{self.topics}; intervals: {self._interval_summary()}')
 
     def _publisher(self, message_type, topic):
@@ -248,13 +188,14 @@ class RollForecaster(Node):
         for subscription in self.subscriptions_by_channel.values():
             self.destroy_subscription(subscription)
         qos_options = QoSOverridingOptions.with_default_policies()
+        gauges = self.forecaster.gauges
         topics = {'roll': imu_topic}
-        topics.update({f'wave_{g}': f'{wave_height_topic}/{g}' for g in self.gauges})
+        topics.update({f'wave_{g}': f'{wave_height_topic}/{g}' for g in gauges})
         self.subscriptions_by_channel = {'roll': self.create_subscription(
             Imu, imu_topic, self._decoding('roll', bagio.IMU_TYPE, self._on_imu),
             qos_profile_sensor_data, qos_overriding_options=qos_options,
             event_callbacks=SUBSCRIPTION_EVENTS, raw=True)}
-        for gauge in self.gauges:
+        for gauge in gauges:
             channel = f'wave_{gauge}'
             self.subscriptions_by_channel[channel] = self.create_subscription(
                 PointStamped, topics[channel],
@@ -262,7 +203,7 @@ class RollForecaster(Node):
                 qos_profile_sensor_data, qos_overriding_options=qos_options,
                 event_callbacks=SUBSCRIPTION_EVENTS, raw=True)
         if self.topics:
-            self._restart()
+            self.forecaster.restart()
         self.topics = topics
 
     def _decoding(self, channel, type_name, callback):
@@ -279,26 +220,24 @@ class RollForecaster(Node):
             try:
                 message = decode(data, type_name)
             except Exception as error:  # rosbags raises several kinds on a malformed payload
-                self._reject(channel, f'undecodable {type_name}: {error}')
+                self.forecaster.count_undecodable(channel, f'undecodable {type_name}: {error}')
+                self._warn_rejected(channel, f'undecodable {type_name}: {error}')
                 return
             callback(message)
         return on_message
 
-    def _restart(self):
-        self.assembler.restart()
-        for detector in self.frozen.values():
-            detector.reset()
-
     def _on_set_parameters(self, parameters):
+        fc = self.forecaster
         for parameter in parameters:
-            reason = check_parameter(parameter.name, parameter.value, self.meta)
+            reason = check_parameter(parameter.name, parameter.value,
+                                     None if fc is None else fc.meta)
             if reason:
                 return SetParametersResult(successful=False, reason=reason)
         for parameter in parameters:
-            if self.assembler is None:
+            if fc is None:
                 break  # still declaring: __init__ reads the values itself
             if parameter.name == 'max_input_staleness':
-                self.assembler.max_gap = min(parameter.value, self.dt)
+                fc.set_max_input_staleness(parameter.value)
             elif parameter.name == 'publish_trajectory':
                 self.publish_trajectory = parameter.value
             elif parameter.name == 'diagnostics_period':
@@ -306,12 +245,11 @@ class RollForecaster(Node):
                 self.destroy_timer(self.diagnostics_timer)
                 self.diagnostics_timer = self.create_timer(parameter.value, self._diagnose)
             elif parameter.name == 'max_roll':
-                self.max_roll = parameter.value
+                fc.settings.max_roll = parameter.value
             elif parameter.name == 'gauge_frozen_after':
-                for detector in self.frozen.values():
-                    detector.frozen_after = parameter.value
+                fc.set_gauge_frozen_after(parameter.value)
             elif parameter.name == 'interval_level':
-                self.interval_level = parameter.value
+                fc.settings.interval_level = parameter.value
             elif parameter.name == 'imu_topic':
                 self._subscribe(parameter.value, self.get_parameter('wave_height_topic').value)
             elif parameter.name == 'wave_height_topic':
@@ -326,68 +264,48 @@ class RollForecaster(Node):
         if msg.orientation_covariance[0] == -1.0:
             return  # REP-145: this IMU gives no orientation
         q = msg.orientation
-        roll, reason = input_checks.imu_roll(q.x, q.y, q.z, q.w, self.max_roll)
-        if reason:
-            self._reject('roll', reason)
-        self._add('roll', self._stamp(msg.header), roll)
+        restarts = self.forecaster.assembler.restarts
+        reason = self.forecaster.push_imu(self._stamp(msg.header), q.x, q.y, q.z, q.w)
+        self._after_push('roll', reason, restarts)
 
     def _gauge_callback(self, channel):
-        detector = self.frozen[channel]
+        push = self.forecaster.push_gauge
 
         def on_gauge(msg):
-            stamp, elevation = self._stamp(msg.header), msg.point.z
-            reason = input_checks.gauge_fault(elevation)
-            since = None if reason else detector.update(stamp, elevation)
-            if since is not None:
-                if self.frozen_since[channel] is None:
-                    self.assembler.buffers[channel].invalidate_since(since)
-                reason = f'frozen at {elevation:.6g} m since {since:.3f} s'
-            self.frozen_since[channel] = since
-            if reason:
-                self._reject(channel, reason)
-                elevation = math.nan
-            self._add(channel, stamp, elevation)
+            restarts = self.forecaster.assembler.restarts
+            reason = push(channel, self._stamp(msg.header), msg.point.z)
+            self._after_push(channel, reason, restarts)
         return on_gauge
 
-    def _reject(self, channel, reason):
-        self.rejected[channel] += 1
-        self.rejected_total[channel] += 1
-        self.rejected_reason[channel] = reason
+    def _warn_rejected(self, channel, reason):
         self.get_logger().warning(f'{self.topics[channel]}: sample rejected: {reason}',
                                   throttle_duration_sec=WARN_THROTTLE)
 
-    def _add(self, channel, stamp, value):
-        self.received[channel] += 1
-        restarts = self.assembler.restarts
-        self.assembler.push(channel, stamp, value)
-        if self.assembler.restarts != restarts:
-            for detector in self.frozen.values():
-                detector.reset()
+    def _after_push(self, channel, reason, restarts):
+        """Log what the forecaster made of a sample, then publish the forecast it allows."""
+        fc = self.forecaster
+        if reason:
+            self._warn_rejected(channel, reason)
+        if fc.assembler.restarts != restarts:
             self.get_logger().warning(
-                f'{self.topics[channel]}: stamp {stamp:.3f} s went back in time; buffers reset',
+                f'{self.topics[channel]}: stamp went back in time; buffers reset',
                 throttle_duration_sec=WARN_THROTTLE)
-        tick = self.assembler.next_window(self.window_array)
+        not_finite = fc.not_finite
+        tick = fc.forecast()
         if tick is not None:
-            self._forecast(tick)
+            self._publish(tick, fc.roll)
+        elif fc.not_finite != not_finite:
+            self.get_logger().error('the model returned a non-finite forecast; not published',
+                                    throttle_duration_sec=WARN_THROTTLE)
 
-    def _forecast(self, tick):
-        start = time.perf_counter()
-        forecast = self.runner(self.window_input)
-        roll = forecast.tolist()
-        self.latencies.append(time.perf_counter() - start)
-        if not all(map(math.isfinite, roll)):
-            self._reject_output()
-            return
-        self.forecasts += 1
+    def _publish(self, tick, roll):
         # An output nobody subscribes to is not built (a consumer typically takes one form).
         if self.forecast_pub.get_subscription_count():
             self.forecast_msg.data = roll
             self.forecast_pub.publish(self.forecast_msg)
         if self.interval_pub is not None and self.interval_pub.get_subscription_count():
-            lower, upper = conformal.bounds(
-                forecast[None], self.window_array[None, :, self.roll_column],
-                self.intervals, self.interval_level)
-            self.interval_msg.data = [*lower[0].tolist(), *upper[0].tolist()]
+            lower, upper = self.forecaster.interval()
+            self.interval_msg.data = [*lower, *upper]
             self.interval_pub.publish(self.interval_msg)
         if self.publish_trajectory and self.trajectory_pub.get_subscription_count():
             stamp = self.trajectory_msg.header.stamp
@@ -396,19 +314,16 @@ class RollForecaster(Node):
                 point.positions[0] = value
             self.trajectory_pub.publish(self.trajectory_msg)
 
-    def _reject_output(self):
-        self.rejected_forecasts += 1
-        self.get_logger().error('the model returned a non-finite forecast; not published',
-                                throttle_duration_sec=WARN_THROTTLE)
-
     def _interval_summary(self):
-        if self.intervals is None:
+        fc = self.forecaster
+        if fc.intervals is None:
             return 'none: the model carries no calibration, nothing is published on .../interval'
-        return (f"{self.intervals['method']} scale={self.intervals['scale']} "
-                f'level={self.interval_level:g}')
+        return (f"{fc.intervals['method']} scale={fc.intervals['scale']} "
+                f'level={fc.settings.interval_level:g}')
 
-    def _input_status(self, channel, stale, staleness_limit):
+    def _input_status(self, channel, stale, staleness_limit, rejected):
         """Return (level, message) for one input over the last diagnostics period."""
+        fc = self.forecaster
         source = 'IMU' if channel == 'roll' else f"gauge {channel[len('wave_'):]}"
         if stale > staleness_limit:
             age = 'no message yet' if math.isinf(stale) else f'no message for {stale:.3g} s'
@@ -418,15 +333,16 @@ class RollForecaster(Node):
                      'and stamps against this node (ros2 topic info -v)' if publishers
                      else f'nothing publishes {topic}')
             return DiagnosticStatus.ERROR, f'{source} dropped out ({age}): no forecasts; {cause}'
-        if channel != 'roll' and self.frozen_since[channel] is not None:
-            return DiagnosticStatus.ERROR, f'{source} frozen: {self.rejected_reason[channel]}'
-        if self.rejected[channel]:
+        if channel != 'roll' and fc.frozen_since[channel] is not None:
+            return DiagnosticStatus.ERROR, f'{source} frozen: {fc.rejected_reason[channel]}'
+        if rejected:
             level = DiagnosticStatus.WARN if channel == 'roll' else DiagnosticStatus.ERROR
-            return level, (f'{source}: {self.rejected[channel]} samples rejected '
-                           f'({self.rejected_reason[channel]}); no forecast over them')
+            return level, (f'{source}: {rejected} samples rejected '
+                           f'({fc.rejected_reason[channel]}); no forecast over them')
         return DiagnosticStatus.OK, 'ok'
 
     def _diagnose(self):
+        fc = self.forecaster
         now = self.get_clock().now().nanoseconds * 1e-9
         elapsed = max(time.monotonic() - self.rate_since, 1e-9)
         self.rate_since = time.monotonic()
@@ -434,35 +350,34 @@ class RollForecaster(Node):
         array = DiagnosticArray()
         array.header.stamp = self.get_clock().now().to_msg()
         name = self.get_fully_qualified_name()
-        for channel in self.channels:
-            newest = self.assembler.buffers[channel].newest
+        for channel in fc.channels:
+            newest = fc.assembler.buffers[channel].newest
             stale = math.inf if newest is None else now - newest
+            received, rejected = fc.take_period_counts(channel)
             status = DiagnosticStatus(name=f'{name}: input {channel}', hardware_id=name)
-            status.level, status.message = self._input_status(channel, stale, staleness_limit)
+            status.level, status.message = self._input_status(
+                channel, stale, staleness_limit, rejected)
             status.values = _key_values(
-                topic=self.topics[channel], rate_hz=self.received[channel] / elapsed,
-                staleness_s=stale, buffer_fill=self.assembler.fill(channel),
-                rejected_samples=self.rejected_total[channel],
-                rejected_last_period=self.rejected[channel])
-            self.received[channel] = 0
-            self.rejected[channel] = 0
+                topic=self.topics[channel], rate_hz=received / elapsed,
+                staleness_s=stale, buffer_fill=fc.assembler.fill(channel),
+                rejected_samples=fc.rejected_total[channel], rejected_last_period=rejected)
             array.status.append(status)
-        latencies, self.latencies = self.latencies, []
+        latencies = fc.take_latencies()
         model = DiagnosticStatus(name=f'{name}: model', hardware_id=name,
                                  level=DiagnosticStatus.OK, message='ok')
         model.values = _key_values(
-            arch=self.meta['arch'], d=self.d, p=self.p, dt=self.dt,
-            channels=','.join(self.channels), path=self.model_path, runtime=self.runtime_note,
+            arch=self.meta['arch'], d=fc.d, p=self.p, dt=self.dt,
+            channels=','.join(fc.channels), path=fc.model_path, runtime=fc.runtime_note,
             inference_latency_mean_ms=1e3 * sum(latencies) / len(latencies) if latencies else 0.0,
             inference_latency_max_ms=1e3 * max(latencies, default=0.0),
-            forecasts_published=self.forecasts, forecasts_not_finite=self.rejected_forecasts,
-            ticks_skipped=self.assembler.skipped_ticks,
-            samples_out_of_order=self.assembler.out_of_order, restarts=self.assembler.restarts,
-            interval_level=self.interval_level if self.intervals is not None else 'none',
+            forecasts_published=fc.forecasts, forecasts_not_finite=fc.not_finite,
+            ticks_skipped=fc.assembler.skipped_ticks,
+            samples_out_of_order=fc.assembler.out_of_order, restarts=fc.assembler.restarts,
+            interval_level=fc.settings.interval_level if fc.intervals is not None else 'none',
             intervals=self._interval_summary())
-        if self.rejected_forecasts:
+        if fc.not_finite:
             model.level = DiagnosticStatus.ERROR
-            model.message = f'{self.rejected_forecasts} non-finite forecasts withheld'
+            model.message = f'{fc.not_finite} non-finite forecasts withheld'
         array.status.append(model)
         self.diagnostics_pub.publish(array)
 
