@@ -535,10 +535,42 @@ def print_scores(result, prefix=''):
             print_scores(value, f'{prefix}{key}: ')
 
 
+ADAPTIVE_EXPERTS = ('convlstmpnet_d20_p20.pt', 'convlstmpnet_d20_p20_h150.pt',
+                    'convlstmpnet_d20_p20_h120.pt', 'convlstmpnet_d20_p20_h090.pt')
+
+
+def adaptive_table(result):
+    """Markdown rows: each forecaster's mean and per-step RMSE (deg), then the coverage."""
+    rows = ['| forecaster | mean RMSE (deg) | step 1 | step 10 | step p |',
+            '|---|---|---|---|---|']
+    for name, steps in result['rmse_deg_per_step'].items():
+        rows.append(f'| {name} | {np.mean(steps):.4f} | {steps[0]:.4f} | '
+                    f'{steps[min(9, len(steps) - 1)]:.4f} | {steps[-1]:.4f} |')
+    lines = [f"{result['bag']}: {result['forecasts_scored']} forecasts of the second half", '',
+             *rows]
+    if 'coverage_per_step' in result:
+        coverage = result['coverage_per_step']
+        lines += ['', f"interval coverage at level {result['interval_level']:g} per step: "
+                  + ' '.join(f'{c:.3f}' for c in coverage)
+                  + f' (min {min(coverage):.3f}, max {max(coverage):.3f})']
+    if 'final_weights_mean_over_steps' in result:
+        lines += ['', 'final weights (mean over steps): ' + ', '.join(
+            f'{k} {v:.3f}' for k, v in result['final_weights_mean_over_steps'].items())]
+    return '\n'.join(lines)
+
+
 def bag_command(args):
-    """Score a model offline over every window of a bag."""
-    from roll_forecaster.forecast import scoring
-    print_scores(scoring.score_bag_offline(args.model, args.bag))
+    """Score the live forecaster over a bag: the adaptive mixture, or one model (--model)."""
+    from roll_forecaster.forecast import live, scoring
+    if args.model:
+        print_scores(scoring.score_bag_offline(args.model, args.bag))
+        return
+    experts = args.experts or [str(SOURCE_MODELS / name) for name in ADAPTIVE_EXPERTS]
+    settings = live.Settings(rls_expert=not args.no_rls, interval_level=args.interval_level)
+    result = scoring.score_adaptive(args.bag, experts, settings)
+    print(adaptive_table(result))
+    if args.json:
+        pathlib.Path(args.json).write_text(json.dumps(result, indent=1) + '\n')
 
 
 def live_command(args):
@@ -568,9 +600,18 @@ def main(argv=None):
                                  formatter_class=parser.formatter_class)
     report.add_argument('--results', default='docs/results.json')
     report.add_argument('--out', default='docs/results.md')
-    bag = commands.add_parser('bag', help='score a model over every window of a bag')
+    bag = commands.add_parser(
+        'bag', help="run the live forecaster over a bag (the node's adaptive mixture by "
+        'default) and score its second half beside each expert, ARX fitted on the first half '
+        'and persistence; --model: one model over every window',
+        formatter_class=parser.formatter_class)
     bag.add_argument('bag', help='rosbag2 bag with the model inputs')
-    bag.add_argument('--model', default=str(SOURCE_MODELS / DEFAULT_MODELS[20]))
+    bag.add_argument('--model', help='score this one model (static) instead of the mixture')
+    bag.add_argument('--experts', nargs='+', help='expert model files (default: the shipped '
+                     'all-heading and per-heading models, as the node)')
+    bag.add_argument('--no-rls', action='store_true', help='leave the in-situ RLS expert out')
+    bag.add_argument('--interval-level', type=float, default=0.9)
+    bag.add_argument('--json', help='also write the scores here')
     live = commands.add_parser('live', help='score recorded live forecasts of the node')
     live.add_argument('recorded', help='bag recorded from the node (roll_forecast topics)')
     live.add_argument('inputs', help='the input bag replayed into the node')

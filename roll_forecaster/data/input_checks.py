@@ -12,6 +12,29 @@ from roll_forecaster.data.bagio import roll_from_quaternion
 DEFAULT_MAX_ROLL = math.radians(45.0)  # rad: beyond this the IMU is wrong, or the ship is lost
 QUATERNION_NORM_TOLERANCE = 0.01  # |q| of an orientation is 1; anything else is not a rotation
 DEFAULT_FROZEN_AFTER = 1.0  # s of a bit-identical gauge value: a live sea surface never does that
+DEFAULT_MAX_FUTURE = 1.0  # s a header stamp may be ahead of the receiving clock (skew, sim time)
+
+
+def stamp_fault(stamp, now=None, max_future=DEFAULT_MAX_FUTURE):
+    """
+    Return why a sample's header stamp (s) is rejected, or None.
+
+    Rejected: a stamp that is not a finite number, one at or before 0 (an unset header), and,
+    given the receiving clock ``now`` (s, the same clock the stamps are in; with sim time the
+    ROS clock), one more than ``max_future`` seconds ahead of it. ``now`` None, or not yet
+    positive (sim time before the first /clock message), makes no clock check.
+    """
+    try:
+        stamp = float(stamp)
+    except (TypeError, ValueError):
+        return 'stamp is not a number'
+    if not math.isfinite(stamp):
+        return 'non-finite stamp'
+    if stamp <= 0.0:
+        return f'stamp {stamp:.9g} s is not positive (header stamp unset?)'
+    if now is not None and math.isfinite(now) and now > 0.0 and stamp - now > max_future:
+        return f'stamp {stamp - now:.3g} s ahead of the clock (more than {max_future:g} s)'
+    return None
 
 
 def imu_roll(x, y, z, w, max_roll=DEFAULT_MAX_ROLL):
@@ -22,9 +45,17 @@ def imu_roll(x, y, z, w, max_roll=DEFAULT_MAX_ROLL):
     if abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
         return math.nan, f'quaternion norm {norm:.3g} is not 1'
     roll = float(roll_from_quaternion(x, y, z, w))
+    reason = roll_fault(roll, max_roll)
+    return (math.nan, reason) if reason else (roll, None)
+
+
+def roll_fault(roll, max_roll=DEFAULT_MAX_ROLL):
+    """Return why a roll angle (rad) is rejected, or None."""
+    if not math.isfinite(roll):
+        return 'non-finite roll'
     if abs(roll) > max_roll:
-        return math.nan, f'|roll| {roll:.3g} rad beyond the bound {max_roll:.3g} rad'
-    return roll, None
+        return f'|roll| {roll:.3g} rad beyond the bound {max_roll:.3g} rad'
+    return None
 
 
 def gauge_fault(elevation):

@@ -11,13 +11,14 @@ the same samples in the same order gets the same forecasts, by construction.
 
 from dataclasses import dataclass
 import math
+import pathlib
 import time
 
-from roll_forecaster import GAUGES
+import numpy as np
+from roll_forecaster import CHANNELS, GAUGES
 from roll_forecaster.cli import UserError
 from roll_forecaster.data import grid, input_checks
-from roll_forecaster.forecast import artifact, conformal, runtime
-import torch
+from roll_forecaster.forecast import artifact, conformal, online, runtime
 
 
 @dataclass
@@ -30,6 +31,15 @@ class Settings:
     max_roll: float = input_checks.DEFAULT_MAX_ROLL  # rad
     gauge_frozen_after: float = input_checks.DEFAULT_FROZEN_AFTER  # s
     interval_level: float = 0.9
+    max_future_stamp: float = input_checks.DEFAULT_MAX_FUTURE  # s ahead of ``clock()`` at most
+    # Adaptive mode (more than one model, or the RLS expert): see roll_forecaster.forecast.online.
+    rls_expert: bool = False
+    rls_forgetting: float = 0.9997
+    rls_ridge: float = 1e-3
+    mixture_discount: float = 0.999
+    mixture_eta_scale: float = 50.0
+    mixture_warmup: int = 20  # matured truths per step before the weights move off the start
+    interval_adapt_rate: float = 0.2  # quantile-tracking step, a fraction of the start quantile
 
 
 def check_intervals(intervals, p):
@@ -54,6 +64,16 @@ def check_setting(name, value, meta=None):
             return f'gauge_names {list(value)} must be distinct names from {list(GAUGES)}'
     if name == 'runtime' and value not in runtime.RUNTIMES:
         return f'runtime {value!r} is not one of {runtime.RUNTIMES}'
+    if name == 'rls_forgetting' and not 0.0 < value <= 1.0:
+        return f'rls_forgetting {value:g} is not in (0, 1]'
+    if name == 'mixture_discount' and not 0.0 < value <= 1.0:
+        return f'mixture_discount {value:g} is not in (0, 1]'
+    if name in ('rls_ridge', 'mixture_eta_scale', 'interval_adapt_rate') and not value > 0:
+        return f'{name} {value:g} must be positive'
+    if name == 'interval_level' and meta is not None and meta.get('adaptive'):
+        if not 0.0 < value < 1.0:
+            return f'interval_level {value:g} is not in (0, 1)'
+        return None
     if name == 'interval_level' and meta is not None and 'intervals' in meta:
         levels = sorted(meta['intervals']['levels'])
         if f'{value:g}' not in levels:
@@ -61,26 +81,84 @@ def check_setting(name, value, meta=None):
     return None
 
 
+class Expert:
+    """One model artifact of the set, with its runtime and where its window comes from."""
+
+    def __init__(self, path, runtime_name, assembler_channels, d_max):
+        self.path = str(path)
+        self.module, self.meta = artifact.load(self.path)
+        self.name = pathlib.Path(self.path).stem
+        self.channels = tuple(self.meta['channels'])
+        self.d, self.p, self.dt = self.meta['d'], self.meta['p'], float(self.meta['dt'])
+        try:
+            self.runner, self.runtime_note = runtime.make_runner(
+                self.module, self.meta, runtime_name)
+        except RuntimeError as error:
+            raise UserError(f'{self.path}: {error}') from None
+        self.columns = [assembler_channels.index(c) for c in self.channels]
+        self.rows = slice(d_max - self.d, d_max)
+        self.shares_window = self.d == d_max and tuple(self.channels) == assembler_channels
+        self.input = np.zeros((1, self.d, len(self.channels)), dtype=np.float32)
+
+    def __call__(self, window_input):
+        """Forecast [p] rad from the assembler's window [1, d_max, C]."""
+        if self.shares_window:
+            return self.runner(window_input)
+        self.input[0] = window_input[0][self.rows][:, self.columns]
+        return self.runner(self.input)
+
+
+def load_experts(paths, runtime_name):
+    """Load every artifact; a different dt or p than the first's is a UserError."""
+    metas = [(path, artifact.load(path)[1]) for path in paths]
+    if not metas:
+        raise UserError('no expert models given')
+    first_path, first = metas[0]
+    for path, meta in metas[1:]:
+        if float(meta['dt']) != float(first['dt']) or meta['p'] != first['p']:
+            raise UserError(
+                f"{path}: dt={meta['dt']} p={meta['p']} differ from {first_path}'s dt="
+                f"{first['dt']} p={first['p']}: every expert forecasts the same steps")
+    used = {c for _, meta in metas for c in meta['channels']}
+    channels = tuple(c for c in CHANNELS if c in used)
+    d_max = max(meta['d'] for _, meta in metas)
+    return [Expert(path, runtime_name, channels, d_max) for path, _ in metas], channels, d_max
+
+
 class LiveForecaster:
     """
     Forecast roll p steps ahead at every grid tick from IMU and gauge samples.
 
     Push samples with ``push_imu`` / ``push_gauge`` (each returns the reason a sample was
-    rejected, or None); then call ``forecast`` until it returns None: each call costs at most one
-    model call and returns the tick k whose forecast ``roll`` (p floats, rad, for
+    rejected, or None); then call ``forecast`` until it returns None: each call assembles at
+    most one window and returns the tick k whose forecast ``roll`` (p floats, rad, for
     (k+1..k+p)*dt) it made. ``interval`` gives the bounds of that forecast.
+
+    With one model and no RLS expert it is the static forecaster: that model's output and its
+    split-conformal intervals. With several models (``model_paths``) or ``rls_expert`` it is
+    adaptive: every expert forecasts each tick, the step-j forecasts made at tick k are scored
+    when the grid reaches tick k+j (against the roll the window of tick k+j holds), the
+    mixture weighs the experts per step by those scores (``online.ExponentialWeights``), the RLS
+    expert learns from them, and the intervals adapt to the mixture's misses
+    (``online.QuantileTracker``). Every piece restarts with the grid.
     """
 
-    def __init__(self, model_path, settings=None):
+    def __init__(self, model_paths, settings=None):
         self.settings = settings = settings or Settings()
-        for name in ('runtime', 'gauge_names'):
+        for name in ('runtime', 'gauge_names', 'rls_forgetting', 'rls_ridge', 'mixture_discount',
+                     'mixture_eta_scale', 'interval_adapt_rate'):
             reason = check_setting(name, getattr(settings, name))
             if reason:
                 raise UserError(reason)
-        self.model_path = str(model_path)
-        self.model, self.meta = artifact.load(self.model_path)
-        self.channels = tuple(self.meta['channels'])
-        self.d, self.p, self.dt = self.meta['d'], self.meta['p'], float(self.meta['dt'])
+        paths = [model_paths] if isinstance(model_paths, (str, pathlib.Path)) else model_paths
+        self.experts, self.channels, self.d = load_experts([str(p) for p in paths],
+                                                           settings.runtime)
+        first = self.experts[0]
+        self.model_path, self.model = first.path, first.module
+        self.p, self.dt = first.p, first.dt
+        self.adaptive = len(self.experts) > 1 or settings.rls_expert
+        self.meta = dict(first.meta, adaptive=self.adaptive)
+        self.runtime_note = first.runtime_note
         self.gauges = [c[len('wave_'):] for c in self.channels if c != 'roll']
         if 'roll' not in self.channels:
             raise UserError(f'{self.model_path}: model channels {list(self.channels)} lack roll')
@@ -88,23 +166,27 @@ class LiveForecaster:
         if missing:
             raise UserError(f'{self.model_path}: model needs gauge(s) {missing} but gauge_names '
                             f'is {list(settings.gauge_names)}')
-        self.intervals = self.meta.get('intervals')
-        reason = None if self.intervals is None else check_intervals(self.intervals, self.p)
-        reason = reason or check_setting('interval_level', settings.interval_level, self.meta)
+        calibrated = [e for e in self.experts if e.meta.get('intervals') is not None]
+        self.intervals = calibrated[0].meta['intervals'] if calibrated else None
+        for expert in calibrated:
+            reason = check_intervals(expert.meta['intervals'], self.p)
+            if reason:
+                raise UserError(f'{expert.path}: {reason}')
+        reason = check_setting('interval_level', settings.interval_level, self.meta)
         if reason:
             raise UserError(f'{self.model_path}: {reason}')
+        if self.adaptive and settings.rls_expert and self.d < self.p:
+            raise UserError(f'the RLS expert needs a look-back d >= p ({self.d} < {self.p})')
         self.assembler = grid.WindowAssembler(self.channels, self.d, self.dt,
                                               max_gap=min(settings.max_input_staleness, self.dt))
-        self.window = torch.zeros(1, self.d, len(self.channels))
-        self.window_input = self.window.numpy()  # [1, d, C] float32, filled in place
+        self.window_input = np.zeros((1, self.d, len(self.channels)), dtype=np.float32)
         self.window_array = self.window_input[0]
         self.roll_column = self.channels.index('roll')
-        try:
-            self.runner, self.runtime_note = runtime.make_runner(
-                self.model, self.meta, settings.runtime)
-        except RuntimeError as error:
-            raise UserError(str(error)) from None
-        self.runner(self.window_input)  # warm-up: the first call is the slow one
+        for expert in self.experts:
+            expert(self.window_input)  # warm-up: the first call is the slow one
+        self.names = [e.name for e in self.experts] + (['rls'] if settings.rls_expert else [])
+        if self.adaptive:
+            self._make_online()
         self.frozen = {f'wave_{g}': input_checks.FrozenDetector(settings.gauge_frozen_after)
                        for g in self.gauges}
         self.frozen_since = dict.fromkeys(self.frozen)
@@ -118,15 +200,61 @@ class LiveForecaster:
         self.tick = None
         self.roll = None
         self._forecast = None
+        self._restarts_seen = 0
+        self.clock = None  # callable giving the receiving clock (s), for the stamp check
+
+    def _make_online(self):
+        s, n = self.settings, len(self.names)
+        self.rls = None
+        if s.rls_expert:
+            self.rls = online.RecursiveLeastSquares(
+                self.d * len(self.channels), self.p, s.rls_forgetting, s.rls_ridge)
+        self.mixture = online.ExponentialWeights(n, self.p, s.mixture_discount,
+                                                 s.mixture_eta_scale, s.mixture_warmup)
+        self.tracker = None
+        if self.intervals is not None:
+            self.tracker = online.QuantileTracker(
+                self._start_quantiles(s.interval_level), s.interval_level, s.interval_adapt_rate)
+        size = self.p + 1  # the forecasts of the last p ticks are still waiting for truths
+        self.ring_tick = np.full(size, -1, dtype=np.int64)
+        self.ring_valid = np.zeros(size, dtype=bool)
+        self.ring_predictions = np.zeros((size, n, self.p))
+        self.ring_combined = np.zeros((size, self.p))
+        self.ring_scale = np.ones(size)
+        self.ring_q = np.zeros((size, self.p))  # the quantiles each interval was issued with
+        self.ring_features = np.zeros((size, self.d * len(self.channels)))
+        self.predictions = np.zeros((n, self.p))
+
+    def _start_quantiles(self, level):
+        """Return the split-conformal quantiles of the calibrated level nearest ``level``."""
+        levels = self.intervals['levels']
+        nearest = min(levels, key=lambda key: abs(float(key) - level))
+        return levels[nearest]
+
+    def set_interval_level(self, level):
+        """Coverage of the published interval (adaptive: any level in (0, 1))."""
+        self.settings.interval_level = level
+        if self.adaptive and self.tracker is not None:
+            self.tracker.start = np.asarray(self._start_quantiles(level), dtype=np.float64)
+            self.tracker.set_level(level)
+            self.tracker.reset()
+
+    def _restart_online(self):
+        self.ring_valid[:] = False
+        if self.rls is not None:
+            self.rls.reset()
+        self.mixture.reset()
+        if self.tracker is not None:
+            self.tracker.reset()
 
     # -- settings that may change at run time
     def set_max_input_staleness(self, seconds):
-        """Longest dropout bridged: never more than one grid step."""
+        """Set the longest dropout bridged (never more than one grid step)."""
         self.settings.max_input_staleness = seconds
         self.assembler.max_gap = min(seconds, self.dt)
 
     def set_gauge_frozen_after(self, seconds):
-        """Seconds of one repeated gauge value that make the gauge frozen."""
+        """Set the seconds of one repeated gauge value that make the gauge frozen."""
         self.settings.gauge_frozen_after = seconds
         for detector in self.frozen.values():
             detector.frozen_after = seconds
@@ -146,12 +274,24 @@ class LiveForecaster:
         roll, reason = input_checks.imu_roll(x, y, z, w, self.settings.max_roll)
         if reason:
             self._count_rejection('roll', reason)
-        self._add('roll', stamp, roll)
-        return reason
+        return self._add('roll', stamp, roll) or reason
+
+    def push_roll(self, stamp, roll):
+        """Take one roll angle (rad), as an IMU orientation gives it; return the reason or None."""
+        reason = input_checks.roll_fault(roll, self.settings.max_roll)
+        if reason:
+            self._count_rejection('roll', reason)
+            roll = math.nan
+        return self._add('roll', stamp, roll) or reason
 
     def push_gauge(self, channel, stamp, elevation):
         """Take one wave elevation of ``channel`` (``wave_<gauge>``); return the reason or None."""
         detector = self.frozen[channel]
+        stamp_reason = self._stamp_fault(stamp)
+        if stamp_reason:
+            self.received[channel] += 1
+            self._count_rejection(channel, stamp_reason)
+            return stamp_reason
         reason = input_checks.gauge_fault(elevation)
         since = None if reason else detector.update(stamp, elevation)
         if since is not None:
@@ -174,25 +314,43 @@ class LiveForecaster:
         self.rejected_total[channel] += 1
         self.rejected_reason[channel] = reason
 
+    def _stamp_fault(self, stamp):
+        now = self.clock() if self.clock is not None else None
+        return input_checks.stamp_fault(stamp, now, self.settings.max_future_stamp)
+
     def _add(self, channel, stamp, value):
+        """Put a sample on the grid unless its stamp is rejected; return that reason or None."""
+        if channel == 'roll':
+            reason = self._stamp_fault(stamp)
+            if reason:
+                self.received[channel] += 1
+                self._count_rejection(channel, reason)
+                return reason
         self.received[channel] += 1
         restarts = self.assembler.restarts
         self.assembler.push(channel, stamp, value)
         if self.assembler.restarts != restarts:
             self._reset_detectors()
+        return None
 
     # -- forecasts out
     def forecast(self):
         """
         Forecast the next ready tick: return k (``self.roll`` holds the p values) or None.
 
-        A non-finite model output is counted in ``not_finite`` and not returned.
+        A non-finite forecast is counted in ``not_finite`` and not returned.
         """
         tick = self.assembler.next_window(self.window_array)
         if tick is None:
             return None
         start = time.perf_counter()
-        forecast = self.runner(self.window_input)
+        if self.adaptive:
+            if self.assembler.restarts != self._restarts_seen:
+                self._restarts_seen = self.assembler.restarts
+                self._restart_online()
+            forecast = self._adapt(tick)
+        else:
+            forecast = self.experts[0](self.window_input)
         roll = forecast.tolist()
         self.latencies.append(time.perf_counter() - start)
         if not all(map(math.isfinite, roll)):
@@ -202,14 +360,57 @@ class LiveForecaster:
         self.tick, self.roll, self._forecast = tick, roll, forecast
         return tick
 
+    def _adapt(self, tick):
+        """Score the matured forecasts with this tick's roll, learn, then forecast."""
+        window = self.window_array.astype(np.float64)
+        truth = window[-1, self.roll_column]
+        size = len(self.ring_tick)
+        for step in range(1, self.p + 1):
+            slot = (tick - step) % size
+            if self.ring_valid[slot] and self.ring_tick[slot] == tick - step:
+                self.mixture.score(step - 1, self.ring_predictions[slot, :, step - 1], truth)
+                if self.tracker is not None:
+                    self.tracker.score(step - 1, abs(truth - self.ring_combined[slot, step - 1])
+                                       / self.ring_scale[slot], self.ring_q[slot, step - 1])
+        features = window.reshape(-1)
+        if self.rls is not None:
+            slot = (tick - self.p) % size
+            if self.ring_valid[slot] and self.ring_tick[slot] == tick - self.p:
+                self.rls.update(self.ring_features[slot], window[-self.p:, self.roll_column])
+        predictions = self.predictions
+        for i, expert in enumerate(self.experts):
+            predictions[i] = expert(self.window_input)
+        if self.rls is not None:
+            predictions[-1] = self.rls.predict(features)
+        combined = self.mixture.combine(predictions)
+        slot = tick % size
+        self.ring_tick[slot], self.ring_valid[slot] = tick, True
+        self.ring_predictions[slot] = predictions
+        self.ring_combined[slot] = combined
+        self.ring_features[slot] = features
+        if self.intervals is not None:
+            self.ring_q[slot] = self.tracker.q
+            self.ring_scale[slot] = conformal.window_scale(
+                window[None, :, self.roll_column], self.intervals['scale'],
+                self.intervals['scale_floor_rad'])[0]
+        return combined
+
     def interval(self):
         """Return (lower, upper), p floats each, of the last forecast; None without calibration."""
         if self.intervals is None or self._forecast is None:
             return None
+        if self.adaptive:
+            slot = self.tick % len(self.ring_tick)
+            half = self.ring_scale[slot] * self.ring_q[slot]
+            return (self._forecast - half).tolist(), (self._forecast + half).tolist()
         lower, upper = conformal.bounds(
             self._forecast[None], self.window_array[None, :, self.roll_column],
             self.intervals, self.settings.interval_level)
         return lower[0].tolist(), upper[0].tolist()
+
+    def expert_weights(self):
+        """Return the mixture weights [N, p] (adaptive), or None."""
+        return self.mixture.weights if self.adaptive else None
 
     def take_latencies(self):
         """Return the model-call durations [s] since the last call, and forget them."""
@@ -221,3 +422,25 @@ class LiveForecaster:
         counts = self.received[channel], self.rejected[channel]
         self.received[channel] = self.rejected[channel] = 0
         return counts
+
+
+def drive(forecaster, samples, on_forecast=None):
+    """
+    Feed recorded samples to ``forecaster`` as the node does; call ``on_forecast(forecaster)``.
+
+    ``samples`` maps channel to (stamps s, values): roll in rad (from the IMU quaternion, as the
+    node computes it), elevations in m. They are pushed in stamp order, one ``forecast`` call
+    after each sample, exactly as the node's callbacks do, so the forecasts equal the live ones.
+    """
+    events = []
+    for order, channel in enumerate(forecaster.channels):
+        stamps, values = samples[channel]
+        events += [(float(s), order, channel, float(v)) for s, v in zip(stamps, values)]
+    events.sort(key=lambda event: (event[0], event[1]))
+    for stamp, _, channel, value in events:
+        if channel == 'roll':
+            forecaster.push_roll(stamp, value)
+        else:
+            forecaster.push_gauge(channel, stamp, value)
+        if forecaster.forecast() is not None and on_forecast is not None:
+            on_forecast(forecaster)

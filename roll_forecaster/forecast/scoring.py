@@ -169,3 +169,76 @@ def score_live(recorded_bag, input_bag, model_path):
         'offline_on_live_ticks': _summary(*per_step_rmse(
             {t: offline[t] for t in matched}, truth, p)),
     }
+
+
+def grid_windows(bag_path, dt, channels, d):
+    """Return {tick: window [d, C]} of every window of the bag on the grid (float64)."""
+    windows = {}
+    for segment in grid.segments_from_bag(bag_path, dt, channels):
+        if len(segment.time) < d:
+            continue
+        view = np.lib.stride_tricks.sliding_window_view(segment.values, d, axis=0)
+        for tick, window in zip(_ticks(segment.time[d - 1:], dt), view.transpose(0, 2, 1)):
+            windows[int(tick)] = window
+    return windows
+
+
+def score_adaptive(bag_path, model_paths, settings=None):
+    """
+    Run the live forecaster over a bag as the node would; score its second half.
+
+    The mixture, each expert alone (its forecasts inside the same run), an ARX fitted by least
+    squares on the bag's first half and persistence are scored on the same forecasts: those made
+    at ticks in the second half whose whole horizon has truth. Returns RMSE per step (deg) and
+    the interval coverage per step.
+    """
+    from roll_forecaster.data import bagio
+    from roll_forecaster.forecast import baselines, live
+
+    forecaster = live.LiveForecaster(model_paths, settings)
+    p, dt, d = forecaster.p, forecaster.dt, forecaster.d
+    made = {}
+
+    def keep(fc):
+        bounds = fc.interval()
+        experts = fc.predictions.copy() if fc.adaptive else np.array([fc.roll])
+        made[fc.tick] = (np.array(fc.roll), experts, bounds)
+    live.drive(forecaster, bagio.read_bag(bag_path).channels, keep)
+    if not made:
+        raise UserError(f'{bag_path}: the forecaster made no forecast')
+    truth = roll_on_grid(bag_path, dt)
+    windows = grid_windows(bag_path, dt, forecaster.channels, d)
+    ticks = sorted(made)
+    half = ticks[0] + (ticks[-1] - ticks[0]) // 2
+    scored = [k for k in ticks if k > half and k in windows
+              and all(k + j in truth for j in range(1, p + 1))]
+    fit = [k for k in sorted(windows) if k + p <= half and all(
+        k + j in truth for j in range(1, p + 1))]
+    if not scored or len(fit) < 2 * d * len(forecaster.channels):
+        raise UserError(f'{bag_path}: too short to fit ARX on one half and score the other')
+    actual = np.array([[truth[k + j] for j in range(1, p + 1)] for k in scored])
+    arx = baselines.ARX().fit(np.stack([windows[k] for k in fit]),
+                              np.array([[truth[k + j] for j in range(1, p + 1)] for k in fit]))
+    test_windows = np.stack([windows[k] for k in scored])
+    forecasts = {'mixture': np.stack([made[k][0] for k in scored])}
+    expert_names = forecaster.names if forecaster.adaptive else [forecaster.experts[0].name]
+    for i, name in enumerate(expert_names):
+        forecasts[f'expert {name}'] = np.stack([made[k][1][i] for k in scored])
+    forecasts['ARX (least squares on the first half)'] = arx.predict(test_windows)
+    forecasts['persistence'] = baselines.persistence_forecast(
+        test_windows, p, forecaster.roll_column)
+
+    def rmse(forecast):
+        return np.degrees(np.sqrt(np.mean((forecast - actual) ** 2, axis=0)))
+    result = {'bag': str(bag_path), 'forecasts_scored': len(scored), 'p': p, 'dt': dt,
+              'rmse_deg_per_step': {name: rmse(f).tolist() for name, f in forecasts.items()}}
+    if made[scored[0]][2] is not None:
+        lower = np.array([made[k][2][0] for k in scored])
+        upper = np.array([made[k][2][1] for k in scored])
+        result['interval_level'] = forecaster.settings.interval_level
+        result['coverage_per_step'] = (((actual >= lower) & (actual <= upper)).mean(axis=0)
+                                       .tolist())
+    if forecaster.adaptive:
+        result['final_weights_mean_over_steps'] = dict(zip(
+            expert_names, forecaster.mixture.weights.mean(axis=1).round(4).tolist()))
+    return result

@@ -57,18 +57,30 @@ SUBSCRIPTION_EVENTS = SubscriptionEventCallbacks(use_default_callbacks=False)
 EXECUTORS = {'lean': LeanExecutor, 'rclpy': SingleThreadedExecutor}
 # Parameters that are settings of the ROS-free forecaster (roll_forecaster.forecast.live).
 SETTINGS = ('runtime', 'gauge_names', 'max_input_staleness', 'max_roll', 'gauge_frozen_after',
-            'interval_level')
+            'interval_level', 'max_future_stamp', 'rls_expert', 'rls_forgetting', 'rls_ridge',
+            'mixture_discount', 'mixture_eta_scale', 'mixture_warmup', 'interval_adapt_rate')
+# The default expert set: the all-heading model (the mixture's start) and the per-heading ones.
+DEFAULT_EXPERTS = [DEFAULT_MODEL, 'convlstmpnet_d20_p20_h150.pt', 'convlstmpnet_d20_p20_h120.pt',
+                   'convlstmpnet_d20_p20_h090.pt']
+DEFAULTS = live.Settings()
+
+
+def shipped_model(name):
+    """Resolve a model file: a path as given, else the package share's models/, else the source."""
+    if pathlib.Path(name).is_file():
+        return str(name)
+    try:
+        share = pathlib.Path(get_package_share_directory('roll_forecaster'))
+        if (share / 'models' / name).is_file():
+            return str(share / 'models' / name)
+    except PackageNotFoundError:
+        pass
+    return str(pathlib.Path(__file__).resolve().parents[2] / 'models' / name)
 
 
 def default_model_path():
-    """Return the shipped model: package share first, then the source tree."""
-    try:
-        share = pathlib.Path(get_package_share_directory('roll_forecaster'))
-        if (share / 'models' / DEFAULT_MODEL).is_file():
-            return str(share / 'models' / DEFAULT_MODEL)
-    except PackageNotFoundError:
-        pass
-    return str(pathlib.Path(__file__).resolve().parents[2] / 'models' / DEFAULT_MODEL)
+    """Return the shipped all-heading model: package share first, then the source tree."""
+    return shipped_model(DEFAULT_MODEL)
 
 
 def _descriptor(description, read_only=True, low=None, high=None):
@@ -80,7 +92,27 @@ def _descriptor(description, read_only=True, low=None, high=None):
 
 PARAMETERS = {
     'model_path': ('', _descriptor(
-        'TorchScript model artifact; empty: the shipped ' + DEFAULT_MODEL)),
+        'one TorchScript model artifact, run alone (static); empty: the adaptive mixture of '
+        'expert_models')),
+    'expert_models': (DEFAULT_EXPERTS, _descriptor(
+        'model artifacts of the adaptive mixture (paths, or names under the share models/); '
+        'the first is the start; all with one dt and p')),
+    'rls_expert': (True, _descriptor(
+        'adaptive: add the in-situ recursive-least-squares ARX expert')),
+    'rls_forgetting': (DEFAULTS.rls_forgetting, _descriptor(
+        'forgetting factor of the RLS expert, (0, 1]', low=0.9, high=1.0)),
+    'rls_ridge': (DEFAULTS.rls_ridge, _descriptor(
+        'ridge of the RLS prior (P = I / ridge)', low=1e-6, high=1e6)),
+    'mixture_discount': (DEFAULTS.mixture_discount, _descriptor(
+        "per-tick discount of the experts' squared errors, (0, 1]", low=0.9, high=1.0)),
+    'mixture_eta_scale': (DEFAULTS.mixture_eta_scale, _descriptor(
+        'learning rate of the exponential weights in units of 1 / (8 R^2)', low=1e-3,
+        high=1e4)),
+    'mixture_warmup': (DEFAULTS.mixture_warmup, _descriptor(
+        'matured truths per step before the weights leave the first expert')),
+    'interval_adapt_rate': (DEFAULTS.interval_adapt_rate, _descriptor(
+        'adaptive intervals: quantile-tracking step as a fraction of the start quantile',
+        low=1e-4, high=1.0)),
     'runtime': ('auto', _descriptor(
         'inference runtime: auto (ONNX Runtime when it reproduces the TorchScript output, '
         'else TorchScript), onnxruntime or torchscript')),
@@ -103,8 +135,13 @@ PARAMETERS = {
         's: a gauge repeating one value this long is frozen; its samples are rejected',
         read_only=False, low=0.05, high=60.0)),
     'interval_level': (0.9, _descriptor(
-        'coverage of the interval published on <forecast_topic>/interval; must be a level '
-        'the model was calibrated for', read_only=False, low=0.01, high=0.99)),
+        'coverage of the interval published on <forecast_topic>/interval; static: a level '
+        'the model was calibrated for; adaptive: any level', read_only=False, low=0.01,
+        high=0.99)),
+    'max_future_stamp': (DEFAULTS.max_future_stamp, _descriptor(
+        's: a header stamp further ahead of the node clock (sim time with use_sim_time) is '
+        'rejected; a stamp that is not positive or not finite always is', read_only=False,
+        low=0.0, high=1e9)),
     'publish_trajectory': (True, _descriptor(
         'also publish the stamped JointTrajectory', read_only=False)),
     'diagnostics_period': (1.0, _descriptor(
@@ -139,9 +176,15 @@ class RollForecaster(Node):
         value = {name: self.get_parameter(name).value for name in PARAMETERS}
         settings = live.Settings(**{name: value[name] for name in SETTINGS})
         settings.gauge_names = tuple(settings.gauge_names)
-        self.forecaster = live.LiveForecaster(
-            value['model_path'] or default_model_path(), settings)
+        if value['model_path']:
+            settings.rls_expert = False
+            models = [value['model_path']]
+        else:
+            models = [shipped_model(name) for name in value['expert_models']]
+        self.forecaster = live.LiveForecaster(models, settings)
         fc = self.forecaster
+        clock = self.get_clock()
+        fc.clock = lambda: clock.now().nanoseconds * 1e-9
         self.meta, self.p, self.dt = fc.meta, fc.p, fc.dt
         self.dt_ns = round(self.dt * 1e9)
         self.publish_trajectory = value['publish_trajectory']
@@ -156,6 +199,10 @@ class RollForecaster(Node):
         if fc.intervals is not None:
             self.interval_pub = self._publisher(
                 Float64MultiArray, value['forecast_topic'] + '/interval')
+        self.weights_pub = None
+        if fc.adaptive:
+            self.weights_pub = self._publisher(
+                Float64MultiArray, value['forecast_topic'] + '/expert_weights')
         self._make_output_messages()
         self.diagnostics_pub = self._publisher(DiagnosticArray, '/diagnostics')
         self.diagnostics_timer = self.create_timer(value['diagnostics_period'], self._diagnose)
@@ -176,6 +223,10 @@ class RollForecaster(Node):
         self.interval_msg = Float64MultiArray()
         self.interval_msg.layout.dim = [
             MultiArrayDimension(label='bound', size=2, stride=2 * self.p), horizon]
+        self.weights_msg = Float64MultiArray()
+        experts = len(self.forecaster.names)
+        self.weights_msg.layout.dim = [
+            MultiArrayDimension(label='expert', size=experts, stride=experts * self.p), horizon]
         self.trajectory_msg = JointTrajectory(joint_names=['roll'])
         self.trajectory_msg.header.frame_id = 'base_link'
         for step in range(1, self.p + 1):
@@ -244,12 +295,14 @@ class RollForecaster(Node):
                 self.diagnostics_timer.cancel()
                 self.destroy_timer(self.diagnostics_timer)
                 self.diagnostics_timer = self.create_timer(parameter.value, self._diagnose)
+            elif parameter.name == 'max_future_stamp':
+                fc.settings.max_future_stamp = parameter.value
             elif parameter.name == 'max_roll':
                 fc.settings.max_roll = parameter.value
             elif parameter.name == 'gauge_frozen_after':
                 fc.set_gauge_frozen_after(parameter.value)
             elif parameter.name == 'interval_level':
-                fc.settings.interval_level = parameter.value
+                fc.set_interval_level(parameter.value)
             elif parameter.name == 'imu_topic':
                 self._subscribe(parameter.value, self.get_parameter('wave_height_topic').value)
             elif parameter.name == 'wave_height_topic':
@@ -313,6 +366,9 @@ class RollForecaster(Node):
             for point, value in zip(self.trajectory_msg.points, roll):
                 point.positions[0] = value
             self.trajectory_pub.publish(self.trajectory_msg)
+        if self.weights_pub is not None and self.weights_pub.get_subscription_count():
+            self.weights_msg.data = self.forecaster.expert_weights().ravel().tolist()
+            self.weights_pub.publish(self.weights_msg)
 
     def _interval_summary(self):
         fc = self.forecaster
@@ -375,6 +431,14 @@ class RollForecaster(Node):
             samples_out_of_order=fc.assembler.out_of_order, restarts=fc.assembler.restarts,
             interval_level=fc.settings.interval_level if fc.intervals is not None else 'none',
             intervals=self._interval_summary())
+        if fc.adaptive:
+            model.values += _key_values(
+                experts=','.join(fc.names),
+                expert_weight_mean=','.join(
+                    f'{w:.4f}' for w in fc.expert_weights().mean(axis=1)),
+                expert_trailing_rmse_deg=','.join(
+                    f'{math.degrees(r):.4f}' for r in fc.mixture.trailing_rmse()),
+                rls_resets=fc.rls.resets if fc.rls is not None else 'none')
         if fc.not_finite:
             model.level = DiagnosticStatus.ERROR
             model.message = f'{fc.not_finite} non-finite forecasts withheld'

@@ -1,0 +1,170 @@
+"""
+Online learning from the truths that forecasts meet p steps later (ROS-free, numpy).
+
+Three small pieces that ``roll_forecaster.forecast.live`` composes, each O(1) in the length of
+the run per update:
+
+- ``RecursiveLeastSquares``: an in-situ ARX expert, y[k+1..k+p] = W^T [window, 1], fitted by
+  exponentially weighted recursive least squares (forgetting factor ``forgetting``), started
+  from a ridge prior ``P = I / ridge``; the covariance is kept symmetric, and a non-finite value
+  or a covariance that blows up resets it to the prior.
+- ``ExponentialWeights``: per horizon step, the exponentially weighted average forecaster on
+  discounted squared errors. With losses (forecast - truth)^2 for |forecast|, |truth| <= R the
+  loss is exp-concave for eta <= 1 / (8 R^2); at that eta (``eta_scale`` = 1, R the largest
+  |truth| seen) and no discount, the mixture's cumulative squared error is at most the best
+  expert's plus 8 R^2 ln(N) (Kivinen & Warmuth 1999; Cesa-Bianchi & Lugosi 2006, Thm 3.3).
+  The discount lets the weights follow a change of sea or ship.
+- ``QuantileTracker``: adaptive conformal intervals per step by online quantile tracking
+  (Angelopoulos, Candes & Tibshirani 2023, "Conformal PID control", the quantile-tracking
+  variant of adaptive conformal inference, Gibbs & Candes 2021): q <- q + rate * (miss - alpha).
+  For any rate > 0 the long-run miss frequency over T scores is within (B + rate) / (rate T) of
+  alpha, B the largest score, whatever the data; the start q is the artifact's split-conformal
+  quantile.
+"""
+
+import math
+
+import numpy as np
+
+RLS_RESET_TRACE = 1e8  # trace(P) beyond this (times the prior's) is divergence: reset
+
+
+class RecursiveLeastSquares:
+    """Multi-output exponentially weighted RLS with a shared covariance."""
+
+    def __init__(self, n_features, n_outputs, forgetting=0.999, ridge=1.0):
+        if not 0.0 < forgetting <= 1.0:
+            raise ValueError(f'forgetting factor {forgetting} is not in (0, 1]')
+        if not ridge > 0.0:
+            raise ValueError(f'ridge {ridge} must be positive')
+        self.n, self.p = int(n_features) + 1, int(n_outputs)  # + the constant
+        self.forgetting, self.ridge = float(forgetting), float(ridge)
+        self.x = np.empty(self.n)
+        self.resets = 0
+        self.reset()
+
+    def reset(self):
+        """Back to the prior: zero weights, covariance I / ridge."""
+        self.weights = np.zeros((self.n, self.p))
+        self.covariance = np.eye(self.n) / self.ridge
+        self.updates = 0
+
+    def _features(self, window_features):
+        self.x[:-1] = window_features
+        self.x[-1] = 1.0
+        return self.x
+
+    def predict(self, window_features):
+        """Forecast [p] from the flattened window."""
+        return self._features(window_features) @ self.weights
+
+    def update(self, window_features, target):
+        """Take one matured (window, truth [p]) pair."""
+        x = self._features(window_features)
+        px = self.covariance @ x
+        gain = px / (self.forgetting + x @ px)
+        error = target - x @ self.weights
+        self.weights += np.outer(gain, error)
+        covariance = (self.covariance - np.outer(gain, px)) / self.forgetting
+        self.covariance = 0.5 * (covariance + covariance.T)
+        self.updates += 1
+        if not (np.isfinite(self.weights).all() and np.isfinite(self.covariance).all()
+                and np.trace(self.covariance) < RLS_RESET_TRACE * self.n / self.ridge):
+            self.resets += 1
+            self.reset()
+
+
+class ExponentialWeights:
+    """Per-step weights over N experts from discounted squared errors."""
+
+    def __init__(self, n_experts, p, discount=0.999, eta_scale=1.0, warmup=20, start=0):
+        if not 0.0 < discount <= 1.0:
+            raise ValueError(f'mixture discount {discount} is not in (0, 1]')
+        if not eta_scale > 0.0:
+            raise ValueError(f'eta scale {eta_scale} must be positive')
+        self.n, self.p = int(n_experts), int(p)
+        self.discount, self.eta_scale, self.warmup = float(discount), float(eta_scale), int(warmup)
+        self.start = int(start)
+        self.reset()
+
+    def reset(self):
+        """Forget every loss; the weights go back to the start expert."""
+        self.loss = np.zeros((self.n, self.p))  # discounted sums of squared errors
+        self.count = np.zeros((self.n, self.p))  # discounted counts (for the trailing RMSE)
+        self.scored = np.zeros(self.p, dtype=int)
+        self.range = 0.0  # R: largest |truth| seen
+        self.active = np.ones(self.n, dtype=bool)
+        self.weights = np.zeros((self.n, self.p))
+        self.weights[self.start] = 1.0
+
+    def score(self, step, predictions, truth):
+        """Take the truth of horizon step ``step`` (0-based) for predictions [N] made for it."""
+        errors = (predictions - truth) ** 2
+        ok = np.isfinite(errors)
+        errors = np.where(ok, errors, 0.0)
+        self.loss[:, step] = self.discount * self.loss[:, step] + errors
+        self.count[:, step] = self.discount * self.count[:, step] + ok
+        self.active &= ok  # an expert that forecast NaN is out until the next reset
+        self.scored[step] += 1
+        self.range = max(self.range, abs(float(truth)))
+        if self.scored[step] >= self.warmup and self.range > 0.0:
+            eta = self.eta_scale / (8.0 * self.range ** 2)
+            loss = np.where(self.active, self.loss[:, step], np.inf)
+            exponent = -eta * (loss - loss.min())
+            weights = np.exp(exponent)
+            self.weights[:, step] = weights / weights.sum()
+
+    def combine(self, predictions):
+        """Return the mixture [p] of predictions [N, p]."""
+        return np.einsum('np,np->p', self.weights, np.nan_to_num(predictions))
+
+    def trailing_rmse(self):
+        """Return each expert's discounted RMSE over the steps [N] (NaN before any truth)."""
+        with np.errstate(invalid='ignore', divide='ignore'):
+            return np.sqrt(self.loss.sum(axis=1) / self.count.sum(axis=1))
+
+
+class QuantileTracker:
+    """Per-step interval half-width scores q, adapted to the observed misses."""
+
+    def __init__(self, start, level, rate=0.05):
+        start = np.asarray(start, dtype=np.float64)
+        if not (np.isfinite(start).all() and (start >= 0).all()):
+            raise ValueError('start quantiles must be finite and non-negative')
+        self.start = start.copy()
+        self.rate_fraction = float(rate)
+        self.set_level(level)
+        self.reset()
+
+    def set_level(self, level):
+        """Target coverage in (0, 1)."""
+        if not 0.0 < level < 1.0:
+            raise ValueError(f'interval level {level} is not in (0, 1)')
+        self.alpha = 1.0 - float(level)
+
+    def reset(self):
+        """Back to the split-conformal start."""
+        self.q = self.start.copy()
+        self.misses = np.zeros(len(self.q))
+        self.scored = np.zeros(len(self.q))
+        # Step size in score units: a fraction of the start quantile (scale-free).
+        self.rate = self.rate_fraction * np.maximum(self.start, 1e-6)
+
+    def score(self, step, score, issued):
+        """
+        Take the conformity score |truth - forecast| / scale of one matured step.
+
+        ``issued`` is the q the interval of that forecast was published with: the miss is
+        counted against the interval the user saw (feedback arrives step ticks late).
+        """
+        if not math.isfinite(score):
+            return
+        miss = float(score > issued)
+        self.misses[step] += miss
+        self.scored[step] += 1
+        self.q[step] = max(0.0, self.q[step] + self.rate[step] * (miss - self.alpha))
+
+    def coverage(self):
+        """Return the empirical coverage per step since the last reset [p] (NaN before any)."""
+        with np.errstate(invalid='ignore', divide='ignore'):
+            return 1.0 - self.misses / self.scored

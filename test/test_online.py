@@ -1,0 +1,112 @@
+"""The online pieces and the adaptive live forecaster (ROS-free): RLS, mixture, intervals."""
+import math
+
+import numpy as np
+import pytest
+from roll_forecaster import CHANNELS
+from roll_forecaster.cli import UserError
+from roll_forecaster.forecast import artifact, live, online, training
+from synthetic import oscillator_series
+
+
+def test_rls_without_forgetting_reaches_the_least_squares_solution():
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(400, 6))
+    w = rng.normal(size=(7, 3))
+    y = np.hstack([x, np.ones((400, 1))]) @ w + 0.01 * rng.normal(size=(400, 3))
+    rls = online.RecursiveLeastSquares(6, 3, forgetting=1.0, ridge=1e-6)
+    for xi, yi in zip(x, y):
+        rls.update(xi, yi)
+    design = np.hstack([x, np.ones((400, 1))])
+    exact = np.linalg.lstsq(design, y, rcond=None)[0]
+    assert np.allclose(rls.weights, exact, atol=1e-4)
+    assert np.allclose(rls.covariance, rls.covariance.T)
+
+
+def test_rls_resets_on_a_non_finite_sample():
+    rls = online.RecursiveLeastSquares(2, 1)
+    rls.update(np.array([1.0, 2.0]), np.array([1.0]))
+    rls.update(np.array([np.nan, 2.0]), np.array([1.0]))
+    assert rls.resets == 1 and rls.updates == 0 and np.all(rls.weights == 0)
+
+
+def test_exponential_weights_follow_the_better_expert_and_start_on_the_first():
+    mixture = online.ExponentialWeights(3, 2, discount=0.99, eta_scale=50.0, warmup=10)
+    assert np.all(mixture.weights[0] == 1.0)
+    rng = np.random.default_rng(1)
+    for _ in range(300):
+        truth = rng.normal(0, 0.1)
+        predictions = truth + np.array([0.05, 0.01, 0.1]) * rng.normal(size=3)
+        for step in range(2):
+            mixture.score(step, predictions, truth)
+    assert mixture.weights.argmax(axis=0).tolist() == [1, 1]
+    assert np.allclose(mixture.weights.sum(axis=0), 1.0)
+    rmse = mixture.trailing_rmse()
+    assert rmse[1] < rmse[0] < rmse[2]
+
+
+def test_quantile_tracking_covers_the_level_whatever_the_start():
+    rng = np.random.default_rng(2)
+    for start in (0.5, 5.0):  # the 0.8 quantile of |t3| is 1.64
+        tracker = online.QuantileTracker([start], level=0.8, rate=0.2)
+        for _ in range(20000):
+            score = abs(rng.standard_t(3))
+            tracker.score(0, score, tracker.q[0])
+        assert abs(tracker.coverage()[0] - 0.8) < 0.02
+
+
+def _model(tmp_path, name, seed, p=5, d=10):
+    series = oscillator_series(400, seed=seed)
+    protocol = training.Protocol(max_epochs=1)
+    splits = training.make_splits([series], CHANNELS, d, p, protocol)
+    module, _ = training.train('cnn', splits, seed, protocol)
+    meta = training.model_meta('cnn', {}, splits, 0.1, {'data': ['synthetic']})
+    artifact.save(module, meta, tmp_path / f'{name}.pt')
+    return str(tmp_path / f'{name}.pt')
+
+
+def _samples(seconds=40.0):
+    t_imu = np.arange(0, seconds, 0.01)
+    t_gauge = np.arange(0, seconds, 0.05)
+    samples = {'roll': (t_imu, 0.1 * np.sin(2 * np.pi * t_imu / 7.0))}
+    for i, channel in enumerate(CHANNELS[1:]):
+        samples[channel] = (t_gauge, 0.05 * np.sin(2 * np.pi * t_gauge / 2.0 + i))
+    return samples
+
+
+def test_the_adaptive_forecaster_is_deterministic_and_bounded_per_tick(tmp_path):
+    models = [_model(tmp_path, 'a', 0), _model(tmp_path, 'b', 1)]
+    runs = []
+    for _ in range(2):
+        forecaster = live.LiveForecaster(models, live.Settings(rls_expert=True))
+        assert forecaster.adaptive and forecaster.names == ['a', 'b', 'rls']
+        out = []
+        live.drive(forecaster, _samples(),
+                   lambda fc: out.append((fc.tick, fc.roll, fc.interval())))
+        runs.append(out)
+    assert runs[0] == runs[1] and len(runs[0]) > 300
+    assert forecaster.mixture.scored.min() > 300  # every step's forecasts met their truth
+    weights = forecaster.expert_weights()
+    assert np.allclose(weights.sum(axis=0), 1.0) and weights.shape == (3, forecaster.p)
+    for _, roll, bounds in runs[0]:
+        if bounds is not None:
+            assert all(lo <= r <= hi for lo, r, hi in zip(bounds[0], roll, bounds[1]))
+
+
+def test_a_restart_of_the_grid_restarts_the_learning(tmp_path):
+    models = [_model(tmp_path, 'a', 0), _model(tmp_path, 'b', 1)]
+    forecaster = live.LiveForecaster(models, live.Settings(rls_expert=True))
+    live.drive(forecaster, _samples(20.0))
+    before = forecaster.rls.updates
+    assert before > 100
+    forecaster.push_roll(1.0, 0.0)  # back in time by far more than a grid step
+    assert forecaster.assembler.restarts == 1
+    live.drive(forecaster, {c: (s[s > 1.0], v[s > 1.0]) for c, (s, v) in _samples(4.0).items()})
+    # 3 s of new data: at most 30 ticks, less d - 1 + p before the first truth has matured
+    assert 0 < forecaster.rls.updates <= 30 - 9 - 5 < before
+    assert forecaster.mixture.scored.max() <= 30 - 9 and not math.isnan(forecaster.mixture.range)
+
+
+def test_experts_of_another_step_count_are_refused(tmp_path):
+    with pytest.raises(UserError, match='every expert forecasts the same steps'):
+        live.LiveForecaster([_model(tmp_path, 'a', 0), _model(tmp_path, 'c', 0, p=4)])
