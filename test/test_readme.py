@@ -1,0 +1,48 @@
+"""The README usage block works from a new shell: every command --help, empty environment."""
+import pathlib
+import re
+import shlex
+import subprocess
+
+import pytest
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+
+
+def usage_block():
+    """Return the lines of the README's usage block (the one that sources the environment)."""
+    blocks = re.findall(r'```bash\n(.*?)```', (REPO / 'README.md').read_text(), re.S)
+    (block,) = [b for b in blocks if 'source install/setup.bash' in b]
+    return [line.split('  #')[0].strip() for line in block.splitlines() if line.strip()]
+
+
+def commands():
+    """Return (label, the command's --help form) of every tool line of the block."""
+    out = []
+    for line in usage_block():
+        words = shlex.split(line)
+        if words[:3] == ['ros2', 'run', 'roll_forecaster']:
+            # No ros2 CLI from PyPI: the path `ros2 run` resolves (get_package_prefix/lib/PKG).
+            out.append((line, f'install/roll_forecaster/lib/roll_forecaster/{words[3]} --help'))
+        elif words[:2] == ['python', '-m']:
+            tool = words[2].split('.')[-1]
+            sub = [words[3]] if tool == 'evaluate' and len(words) > 3 else []
+            out.append((line, shlex.join(['python', '-m', words[2], *sub, '--help'])))
+    return out
+
+
+def test_the_block_sources_the_venv_and_the_install_first():
+    lines = usage_block()
+    assert lines[:2] == ['source .venv/bin/activate', 'source install/setup.bash']
+    assert len(commands()) >= 10
+
+
+@pytest.mark.parametrize('line, command', commands(), ids=[c[1] for c in commands()])
+def test_a_readme_command_runs_from_an_empty_environment(line, command):
+    sources = ' && '.join(usage_block()[:2])
+    result = subprocess.run(
+        ['env', '-i', f'HOME={REPO}', 'PATH=/usr/bin:/bin', 'bash', '--norc', '--noprofile',
+         '-c', f'{sources} && {command}'],
+        cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, f'{line}\n{command}\n{result.stderr[-2000:]}'
+    assert result.stdout.startswith('usage:'), result.stdout[:500]
