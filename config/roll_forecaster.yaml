@@ -2,7 +2,16 @@
 # --params-file config/roll_forecaster.yaml` (matches the node in any namespace).
 /**/roll_forecaster:
   ros__parameters:
-    model_path: ''                  # empty: the shipped models/convlstmpnet_d20_p20.pt
+    model_path: ''                  # one model, static; empty: the adaptive mixture of expert_models
+    expert_models: [convlstmpnet_d20_p20.pt, convlstmpnet_d20_p20_h150.pt, convlstmpnet_d20_p20_h120.pt, convlstmpnet_d20_p20_h090.pt]
+    rls_expert: true                # in-situ recursive-least-squares ARX expert
+    rls_forgetting: 0.9997
+    rls_ridge: 0.001
+    mixture_discount: 0.999         # per tick, on each expert's squared errors
+    mixture_eta_scale: 50.0         # exponential weights' rate in units of 1/(8 R^2)
+    mixture_warmup: 20
+    interval_adapt_rate: 0.2        # quantile tracking, fraction of the start quantile
+    max_future_stamp: 1.0           # s: stamps further ahead of the node clock are rejected
     runtime: auto                   # auto | onnxruntime | torchscript (auto: ONNX Runtime if it matches)
     imu_topic: imu                  # sensor_msgs/Imu, roll from the orientation quaternion
     wave_height_topic: wave_height  # PointStamped gauges at <wave_height_topic>/<gauge>
@@ -11,7 +20,7 @@
     max_input_staleness: 0.5        # s: older than this an input is dropped out (ERROR)
     max_roll: 0.7853981633974483    # rad (45 deg): larger IMU roll is rejected as implausible
     gauge_frozen_after: 1.0         # s: a gauge value unchanged this long is a stuck gauge
-    interval_level: 0.9             # coverage of roll_forecast/interval (a calibrated level)
+    interval_level: 0.9             # coverage of roll_forecast/interval (static: a calibrated level)
     publish_trajectory: true
     diagnostics_period: 1.0         # s
     use_sim_time: false             # true when a replay publishes /clock

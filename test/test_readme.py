@@ -38,10 +38,10 @@ def test_the_block_sources_the_venv_and_the_install_first():
 
 
 @pytest.mark.parametrize('line, command', commands(), ids=[c[1] for c in commands()])
-def test_a_readme_command_runs_from_an_empty_environment(line, command):
+def test_a_readme_command_runs_from_an_empty_environment(line, command, tmp_path):
     sources = ' && '.join(usage_block()[:2])
     result = subprocess.run(
-        ['env', '-i', f'HOME={REPO}', 'PATH=/usr/bin:/bin', 'bash', '--norc', '--noprofile',
+        ['env', '-i', f'HOME={tmp_path}', 'PATH=/usr/bin:/bin', 'bash', '--norc', '--noprofile',
          '-c', f'{sources} && {command}'],
         cwd=REPO, capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, f'{line}\n{command}\n{result.stderr[-2000:]}'
