@@ -5,10 +5,12 @@
     model_path: ''                  # one model, static; empty: the adaptive mixture of expert_models
     expert_models: [convlstmpnet_d20_p20.pt, convlstmpnet_d20_p20_h150.pt, convlstmpnet_d20_p20_h120.pt, convlstmpnet_d20_p20_h090.pt]
     rls_expert: true                # in-situ recursive-least-squares ARX expert
-    rls_forgetting: 0.9997
-    rls_ridge: 0.001
+    rls_forgetting: 0.9999
+    rls_ridge: 0.000001
     mixture_discount: 0.999         # per tick, on each expert's squared errors
-    mixture_eta_scale: 50.0         # exponential weights' rate in units of 1/(8 R^2)
+    rls_warmup: 200                 # RLS updates before it joins the mixture
+    mixture_eta_scale: 1.0          # exponential weights' rate in units of 1/(8 s)
+    mixture_scale_free: true        # s: best expert's mean squared error per step (false: R^2)
     mixture_warmup: 20
     interval_adapt_rate: 0.2        # quantile tracking, fraction of the start quantile
     max_future_stamp: 1.0           # s: stamps further ahead of the node clock are rejected

@@ -140,8 +140,10 @@ def node_section(results):
              'run, in % of one core.', '',
              '| run | IMU Hz | publish → forecast p50 / p99 / max ms | missed ticks | CPU % | '
              'RSS start → end MB |', '|---|---|---|---|---|---|']
-    runs = [('this node (LeanExecutor)', 'node_100hz'),
-            ('this node (LeanExecutor)', 'node_1000hz'),
+    runs = [('this node (LeanExecutor), one model (model_path)', 'node_100hz'),
+            ('this node (LeanExecutor), one model (model_path)', 'node_1000hz'),
+            ('this node, default: adaptive mixture of 4 models + RLS', 'node_100hz_adaptive'),
+            ('this node, default: adaptive mixture of 4 models + RLS', 'node_1000hz_adaptive'),
             ('this node, all three outputs subscribed', 'node_100hz_all_outputs'),
             ("this node with `--executor rclpy` (rclpy's SingleThreadedExecutor)",
              'node_100hz_rclpy_executor'),
@@ -288,6 +290,9 @@ def main(argv=None):
         for rate in (100.0, 1000.0):
             results[f'node_{rate:g}hz'] = rig.bench_node(
                 args.install, args.model, rate, args.node_seconds)
+        for rate in (100.0, 1000.0):
+            results[f'node_{rate:g}hz_adaptive'] = rig.bench_node(
+                args.install, None, rate, args.node_seconds)
         results['node_100hz_all_outputs'] = rig.bench_node(
             args.install, args.model, 100.0, args.node_seconds, all_outputs=True)
         results['node_100hz_rclpy_executor'] = rig.bench_node(

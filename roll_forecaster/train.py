@@ -73,7 +73,9 @@ def main(argv=None):
     source = parser.add_argument_group('data (one or both)')
     source.add_argument('--data', nargs='+', default=[], help='grid-array .npz files (simulate)')
     source.add_argument('--bag', nargs='+', default=[], help='rosbag2 bags to train on')
-    parser.add_argument('--arch', choices=sorted(ARCHS), default='convlstmpnet')
+    parser.add_argument('--arch', choices=sorted(ARCHS), default='convlstmpnet_highway',
+                        help='network; the default adds a linear highway that starts at the '
+                        "validated ARX (convlstmpnet: the paper's own net)")
     parser.add_argument('--hyperparameters', default='{}',
                         help='JSON overrides of the paper\'s sizes, e.g. \'{"lstm_units": 32}\'')
     parser.add_argument('--channels', default=','.join(CHANNELS), help='input channel subset')
@@ -123,6 +125,8 @@ def main(argv=None):
     info = {'data': [str(p) for p in args.data + args.bag], 'labels': labels,
             'seed': args.seed, 'epochs_run': history['epochs_run'],
             'best_epoch': history['best_epoch'], 'protocol': history['protocol']}
+    if 'highway_arx' in history:
+        info['highway_arx'] = history['highway_arx']
     meta = training.model_meta(args.arch, hyperparameters, splits, series[0].dt, info)
     meta['validation_rmse_deg_per_step'] = validation.tolist()
     meta['test_rmse_deg_per_step_by_heading'] = by_heading
@@ -133,6 +137,11 @@ def main(argv=None):
     print(f'wrote {args.out}: {args.arch} d={args.lookback} p={args.horizon} '
           f"dt={meta['dt']} channels={','.join(channels)}; validation RMSE "
           f'{validation.mean():.4f} deg (mean over steps)')
+    if 'highway_arx' in history:
+        chosen = history['highway_arx']
+        print(f"highway ARX ridge chosen on validation: {chosen['ridge']:g} (validation RMSE "
+              f"{chosen['validation_rmse_deg']:.4f} deg); best epoch {history['best_epoch']} "
+              f"of {history['epochs_run']}")
     for label in labels:
         row = [f'{args.arch} {np.mean(by_heading[label]):.4f}']
         for name, scores in meta['baseline_test_rmse_deg_per_step_by_heading'].items():

@@ -59,9 +59,10 @@ def test_highway_starts_at_the_arx_fit():
     splits = training.make_splits([noisy_series()], CHANNELS, 20, 20)
     net = make_model('convlstmpnet_highway', 4, 20, 20)
     weights = np.ones(len(splits.fit.x))
-    training._init_highway(net, splits, weights)
+    chosen = training._init_highway(net, splits, weights)
+    assert chosen['ridge'] in training.HIGHWAY_RIDGES
     scaler = splits.scaler
-    arx = ARX(ridge=1e-6).fit(scaler.inputs(splits.fit.x), scaler.roll(splits.fit.y))
+    arx = ARX(ridge=chosen['ridge']).fit(scaler.inputs(splits.fit.x), scaler.roll(splits.fit.y))
     with torch.no_grad():
         out = net.eval()(torch.as_tensor(scaler.inputs(splits.test.x), dtype=torch.float32))
     assert np.allclose(out.numpy(), arx.predict(scaler.inputs(splits.test.x)), atol=1e-4)

@@ -110,3 +110,12 @@ def test_a_restart_of_the_grid_restarts_the_learning(tmp_path):
 def test_experts_of_another_step_count_are_refused(tmp_path):
     with pytest.raises(UserError, match='every expert forecasts the same steps'):
         live.LiveForecaster([_model(tmp_path, 'a', 0), _model(tmp_path, 'c', 0, p=4)])
+
+
+def test_a_held_out_expert_joins_level_with_the_best():
+    mixture = online.ExponentialWeights(3, 1, discount=1.0, warmup=1, held_out=(2,))
+    for truth in np.linspace(-0.1, 0.1, 50):
+        mixture.score(0, np.array([truth + 0.01, truth + 0.02, truth + 5.0]), truth)
+    assert mixture.weights[2, 0] == 0.0 and mixture.loss[2, 0] == 0.0  # out, nothing counted
+    mixture.join(2)
+    assert mixture.loss[2, 0] == mixture.loss[0, 0] and mixture.active.all()

@@ -119,6 +119,8 @@ def test_train_cli_writes_an_artifact_with_full_metadata(tmp_path):
     assert sorted(meta['test_rmse_deg_per_step_by_heading']) == ['150', '90']
     assert len(meta['validation_rmse_deg_per_step']) == 10
     assert meta['training']['protocol']['balance'] is True
+    assert meta['training']['highway_arx']['ridge'] in training.HIGHWAY_RIDGES
+    assert 'highway ARX ridge chosen on validation: ' in result.stdout
     assert (tmp_path / 'model.ckpt').is_file()
 
 

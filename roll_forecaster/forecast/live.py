@@ -21,6 +21,12 @@ from roll_forecaster.data import grid, input_checks
 from roll_forecaster.forecast import artifact, conformal, online, runtime
 
 
+# The shipped expert set: the all-heading model (where the mixture starts) and the per-heading
+# ones (files under models/, installed to share/roll_forecaster/models/).
+SHIPPED_EXPERTS = ('convlstmpnet_d20_p20.pt', 'convlstmpnet_d20_p20_h150.pt',
+                   'convlstmpnet_d20_p20_h120.pt', 'convlstmpnet_d20_p20_h090.pt')
+
+
 @dataclass
 class Settings:
     """What a user may set; every value is checked by ``check_setting``."""
@@ -34,10 +40,12 @@ class Settings:
     max_future_stamp: float = input_checks.DEFAULT_MAX_FUTURE  # s ahead of ``clock()`` at most
     # Adaptive mode (more than one model, or the RLS expert): see roll_forecaster.forecast.online.
     rls_expert: bool = False
-    rls_forgetting: float = 0.9997
-    rls_ridge: float = 1e-3
+    rls_forgetting: float = 0.9999
+    rls_ridge: float = 1e-6
+    rls_warmup: int = 200  # updates before the RLS expert joins the mixture
     mixture_discount: float = 0.999
-    mixture_eta_scale: float = 50.0
+    mixture_eta_scale: float = 1.0
+    mixture_scale_free: bool = True  # eta per step from the best expert's mean squared error
     mixture_warmup: int = 20  # matured truths per step before the weights move off the start
     interval_adapt_rate: float = 0.2  # quantile-tracking step, a fraction of the start quantile
 
@@ -210,7 +218,9 @@ class LiveForecaster:
             self.rls = online.RecursiveLeastSquares(
                 self.d * len(self.channels), self.p, s.rls_forgetting, s.rls_ridge)
         self.mixture = online.ExponentialWeights(n, self.p, s.mixture_discount,
-                                                 s.mixture_eta_scale, s.mixture_warmup)
+                                                 s.mixture_eta_scale, s.mixture_warmup,
+                                                 scale_free=s.mixture_scale_free,
+                                                 held_out=(n - 1,) if s.rls_expert else ())
         self.tracker = None
         if self.intervals is not None:
             self.tracker = online.QuantileTracker(
@@ -377,6 +387,10 @@ class LiveForecaster:
             slot = (tick - self.p) % size
             if self.ring_valid[slot] and self.ring_tick[slot] == tick - self.p:
                 self.rls.update(self.ring_features[slot], window[-self.p:, self.roll_column])
+                if self.rls.updates == self.settings.rls_warmup:
+                    self.mixture.join(len(self.names) - 1)
+                elif self.rls.updates == 0:  # it reset: out until it has warmed up again
+                    self.mixture.active[-1] = False
         predictions = self.predictions
         for i, expert in enumerate(self.experts):
             predictions[i] = expert(self.window_input)

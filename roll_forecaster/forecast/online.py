@@ -77,7 +77,8 @@ class RecursiveLeastSquares:
 class ExponentialWeights:
     """Per-step weights over N experts from discounted squared errors."""
 
-    def __init__(self, n_experts, p, discount=0.999, eta_scale=1.0, warmup=20, start=0):
+    def __init__(self, n_experts, p, discount=0.999, eta_scale=1.0, warmup=20, start=0,
+                 scale_free=False, held_out=()):
         if not 0.0 < discount <= 1.0:
             raise ValueError(f'mixture discount {discount} is not in (0, 1]')
         if not eta_scale > 0.0:
@@ -85,6 +86,8 @@ class ExponentialWeights:
         self.n, self.p = int(n_experts), int(p)
         self.discount, self.eta_scale, self.warmup = float(discount), float(eta_scale), int(warmup)
         self.start = int(start)
+        self.scale_free = bool(scale_free)
+        self.held_out = tuple(held_out)  # experts that ``join`` later (a learner warming up)
         self.reset()
 
     def reset(self):
@@ -94,25 +97,45 @@ class ExponentialWeights:
         self.scored = np.zeros(self.p, dtype=int)
         self.range = 0.0  # R: largest |truth| seen
         self.active = np.ones(self.n, dtype=bool)
+        self.active[list(self.held_out)] = False
         self.weights = np.zeros((self.n, self.p))
         self.weights[self.start] = 1.0
 
     def score(self, step, predictions, truth):
         """Take the truth of horizon step ``step`` (0-based) for predictions [N] made for it."""
         errors = (predictions - truth) ** 2
-        ok = np.isfinite(errors)
-        errors = np.where(ok, errors, 0.0)
+        self.active &= np.isfinite(errors)  # an expert that forecast NaN is out until a reset
+        errors = np.where(self.active, errors, 0.0)  # a held-out expert is not scored yet
         self.loss[:, step] = self.discount * self.loss[:, step] + errors
-        self.count[:, step] = self.discount * self.count[:, step] + ok
-        self.active &= ok  # an expert that forecast NaN is out until the next reset
+        self.count[:, step] = self.discount * self.count[:, step] + self.active
         self.scored[step] += 1
         self.range = max(self.range, abs(float(truth)))
         if self.scored[step] >= self.warmup and self.range > 0.0:
-            eta = self.eta_scale / (8.0 * self.range ** 2)
             loss = np.where(self.active, self.loss[:, step], np.inf)
+            if self.scale_free:
+                best = np.argmin(loss)
+                scale = loss[best] / max(self.count[best, step], 1e-12)  # its mean squared error
+                eta = self.eta_scale / (8.0 * max(scale, 1e-30))
+            else:
+                eta = self.eta_scale / (8.0 * self.range ** 2)
             exponent = -eta * (loss - loss.min())
             weights = np.exp(exponent)
             self.weights[:, step] = weights / weights.sum()
+
+    def join(self, expert):
+        """
+        Let ``expert`` (held out so far) compete from now on, level with the best active one.
+
+        Its losses become those of the best active expert per step, so it neither starts with
+        the advantage of the truths it skipped nor pays for its learning transient.
+        """
+        others = np.where(self.active[:, None], self.loss, np.inf)
+        others[expert] = np.inf
+        best = np.argmin(others, axis=0)
+        steps = np.arange(self.p)
+        self.loss[expert] = self.loss[best, steps]
+        self.count[expert] = self.count[best, steps]
+        self.active[expert] = True
 
     def combine(self, predictions):
         """Return the mixture [p] of predictions [N, p]."""

@@ -11,6 +11,8 @@ sample, so keeping every k-th origin loses little.
 Several series (headings, bag segments) can be trained together; ``balance`` then weights each
 series' windows by the inverse variance of its normalised roll, so a heading with small motions
 counts as much in the loss as the beam-sea run with large ones.
+A highway net starts at the ARX whose ridge validates best (plain least squares included) and
+early stopping keeps epoch 0 unless a later epoch is strictly better on validation.
 """
 
 import copy
@@ -154,20 +156,61 @@ def _tensor(array):
     return torch.as_tensor(np.asarray(array, dtype=np.float32))
 
 
-def _init_highway(net, splits, weights):
-    """
-    Start the highway at the ARX fit and the network at zero output.
+HIGHWAY_RIDGES = (0.0, 1e-8, 1e-6, 1e-4, 1e-2, 1.0)  # per-window ridge grid, 0 = plain LS
 
-    A small ridge keeps the coefficients of nearly collinear (noise-free) windows within float32.
+
+def select_arx(splits, fit_weights=None, validation_weights=None, ridges=HIGHWAY_RIDGES):
+    """
+    Fit the ARX (normalised units) whose ridge scores best on validation; return it, a report.
+
+    Each candidate is solved by ``lstsq`` on the (ridge-augmented) design in float64, never by
+    normal equations: on a smooth, collinear series plain least squares has large coefficients
+    that still forecast best, and a fixed ridge would bias them. The score is the early-stopping
+    loss (weighted mean squared error of the normalised roll), so epoch 0 of a highway net is the
+    best validated ARX. Ties go to the smaller ridge.
     """
     scaler = splits.scaler
-    arx = ARX(ridge=1e-6).fit(scaler.inputs(splits.fit.x), scaler.roll(splits.fit.y), weights)
+    x_fit, y_fit, x_val, y_val = (
+        np.asarray(transform(values), dtype=np.float64) for transform, values in (
+            (scaler.inputs, splits.fit.x), (scaler.roll, splits.fit.y),
+            (scaler.inputs, splits.validation.x), (scaler.roll, splits.validation.y)))
+    val_weights = (np.ones(len(x_val)) if validation_weights is None
+                   else np.asarray(validation_weights, dtype=np.float64))
+    best, scores = None, {}
+    for ridge in ridges:
+        arx = ARX(ridge=ridge).fit(x_fit, y_fit, fit_weights)
+        error = arx.predict(x_val) - y_val
+        loss = float(np.mean(np.mean(error ** 2, axis=1) * val_weights))
+        rmse = rmse_deg_per_step(error * scaler.roll_range, 0.0)
+        scores[ridge] = {'validation_loss': loss,
+                         'validation_rmse_deg': float(np.mean(rmse))}
+        if np.isfinite(loss) and (best is None or loss < scores[best[0]]['validation_loss']):
+            best = (ridge, arx)
+    if best is None:
+        raise ValueError('no ridge gives a finite ARX validation loss')
+    ridge, arx = best
+    report = {'ridge': ridge, 'validation_loss': scores[ridge]['validation_loss'],
+              'validation_rmse_deg': scores[ridge]['validation_rmse_deg'],
+              'max_abs_coef': float(np.max(np.abs(arx.coef))),
+              'grid': [dict(ridge=r, **score) for r, score in scores.items()]}
+    return arx, report
+
+
+def _init_highway(net, splits, weights, validation_weights=None):
+    """
+    Start the highway at the best validated ARX and the network at zero output; return a report.
+
+    The ridge is chosen on the validation slice from ``HIGHWAY_RIDGES`` (0 included), see
+    ``select_arx``; the float64 solution is copied into the float32 linear layer.
+    """
+    arx, report = select_arx(splits, weights, validation_weights)
     with torch.no_grad():
         net.linear.weight.copy_(_tensor(arx.coef.T))
         net.linear.bias.copy_(_tensor(arx.intercept))
         last = net.net.head[-1]
         last.weight.zero_()
         last.bias.zero_()
+    return report
 
 
 def _parameter_groups(net, protocol):
@@ -183,8 +226,10 @@ def train(arch, splits, seed=0, protocol=Protocol(), hyperparameters=None, progr
     """
     Train ``arch`` on ``splits``; return (ScaledForecaster, history).
 
-    Early stopping keeps the weights of the epoch with the lowest validation loss and stops after
-    ``patience`` epochs without improvement. ``progress`` is called once per epoch (for tqdm).
+    Early stopping keeps the weights of the epoch with the lowest validation loss, epoch 0 (the
+    initial weights) included, and stops after ``patience`` epochs without improvement; a
+    highway net starts at the best validated ARX (reported under ``history['highway_arx']``).
+    ``progress`` is called once per epoch (for tqdm).
     """
     torch.manual_seed(seed)
     scaler = splits.scaler
@@ -193,8 +238,9 @@ def train(arch, splits, seed=0, protocol=Protocol(), hyperparameters=None, progr
                    else np.ones(len(splits.fit.x)))
     val_weights = (series_weights(splits, splits.validation.group) if protocol.balance
                    else np.ones(len(splits.validation.x)))
+    highway_arx = None
     if isinstance(net, Highway):
-        _init_highway(net, splits, fit_weights)
+        highway_arx = _init_highway(net, splits, fit_weights, val_weights)
     x_fit, y_fit = _tensor(scaler.inputs(splits.fit.x)), _tensor(scaler.roll(splits.fit.y))
     w_fit = _tensor(fit_weights)
     x_val, y_val = (_tensor(scaler.inputs(splits.validation.x)),
@@ -208,7 +254,8 @@ def train(arch, splits, seed=0, protocol=Protocol(), hyperparameters=None, progr
         with torch.no_grad():
             return float(torch.mean(((net(x_val) - y_val) ** 2).mean(dim=1) * w_val))
 
-    # Epoch 0 is the initial state: a highway net that cannot improve on ARX stays ARX.
+    # Epoch 0 is the initial state and a later epoch replaces it only if strictly better on
+    # validation: a highway net that cannot improve on its validated ARX stays that ARX.
     best_loss, best_state, best_epoch = validation_loss(), copy.deepcopy(net.state_dict()), 0
     history = [best_loss]
     for epoch in range(1, protocol.max_epochs + 1):
@@ -232,8 +279,11 @@ def train(arch, splits, seed=0, protocol=Protocol(), hyperparameters=None, progr
     net.load_state_dict(best_state)
     module = ScaledForecaster(net.eval(), scaler.input_min, scaler.input_range,
                               scaler.roll_min, scaler.roll_range).eval()
-    return module, {'epochs_run': len(history) - 1, 'best_epoch': best_epoch,
-                    'validation_loss': history, 'protocol': asdict(protocol)}
+    info = {'epochs_run': len(history) - 1, 'best_epoch': best_epoch,
+            'validation_loss': history, 'protocol': asdict(protocol)}
+    if highway_arx is not None:
+        info['highway_arx'] = highway_arx
+    return module, info
 
 
 def predict(module, x, batch_size=4096):

@@ -58,10 +58,9 @@ EXECUTORS = {'lean': LeanExecutor, 'rclpy': SingleThreadedExecutor}
 # Parameters that are settings of the ROS-free forecaster (roll_forecaster.forecast.live).
 SETTINGS = ('runtime', 'gauge_names', 'max_input_staleness', 'max_roll', 'gauge_frozen_after',
             'interval_level', 'max_future_stamp', 'rls_expert', 'rls_forgetting', 'rls_ridge',
-            'mixture_discount', 'mixture_eta_scale', 'mixture_warmup', 'interval_adapt_rate')
-# The default expert set: the all-heading model (the mixture's start) and the per-heading ones.
-DEFAULT_EXPERTS = [DEFAULT_MODEL, 'convlstmpnet_d20_p20_h150.pt', 'convlstmpnet_d20_p20_h120.pt',
-                   'convlstmpnet_d20_p20_h090.pt']
+            'rls_warmup', 'mixture_discount', 'mixture_eta_scale', 'mixture_scale_free',
+            'mixture_warmup', 'interval_adapt_rate')
+DEFAULT_EXPERTS = list(live.SHIPPED_EXPERTS)
 DEFAULTS = live.Settings()
 
 
@@ -105,9 +104,15 @@ PARAMETERS = {
         'ridge of the RLS prior (P = I / ridge)', low=1e-6, high=1e6)),
     'mixture_discount': (DEFAULTS.mixture_discount, _descriptor(
         "per-tick discount of the experts' squared errors, (0, 1]", low=0.9, high=1.0)),
+    'rls_warmup': (DEFAULTS.rls_warmup, _descriptor(
+        'RLS updates before the RLS expert joins the mixture (level with the best expert)')),
     'mixture_eta_scale': (DEFAULTS.mixture_eta_scale, _descriptor(
-        'learning rate of the exponential weights in units of 1 / (8 R^2)', low=1e-3,
-        high=1e4)),
+        'learning rate of the exponential weights, in units of 1 / (8 s) with s the best '
+        "expert's discounted mean squared error (mixture_scale_free) or R^2 (largest roll "
+        'seen, squared)', low=1e-3, high=1e4)),
+    'mixture_scale_free': (DEFAULTS.mixture_scale_free, _descriptor(
+        "learning rate per step from the best expert's error (true) or from the roll range "
+        '(false: the exp-concave rate with its regret bound at mixture_eta_scale 1)')),
     'mixture_warmup': (DEFAULTS.mixture_warmup, _descriptor(
         'matured truths per step before the weights leave the first expert')),
     'interval_adapt_rate': (DEFAULTS.interval_adapt_rate, _descriptor(

@@ -19,7 +19,7 @@ import time
 import numpy as np
 from roll_forecaster import cli
 from roll_forecaster.data.grid import first_tick
-from roll_forecaster.forecast import artifact
+from roll_forecaster.forecast import artifact, live
 from roll_forecaster.ros.executor import LeanExecutor
 from roll_forecaster.ros.install import installed_environment
 from tqdm import tqdm
@@ -210,9 +210,10 @@ def bench_node(prefix, model_path, imu_rate, duration, node_args=(), all_outputs
     The rig subscribes to the trajectory, and with ``all_outputs`` to the other two outputs too.
     """
     env, node_exe = installed_node(prefix)
-    _, meta = artifact.load(model_path)
-    rig, result = drive([str(node_exe), *node_args, '--ros-args', '-p',
-                         f'model_path:={model_path}'], env, imu_rate, duration, all_outputs)
+    model_args = ['-p', f'model_path:={model_path}'] if model_path else []  # None: the mixture
+    _, meta = artifact.load(model_path or shipped_model(live.SHIPPED_EXPERTS[0], prefix))
+    rig, result = drive([str(node_exe), *node_args, '--ros-args', *model_args], env, imu_rate,
+                        duration, all_outputs)
     latencies, eligible, missed = rig.latencies(meta['dt'], meta['d'])
     if not latencies:
         raise cli.UserError(f"no forecast arrived from the node: {result['stderr_tail']}")
@@ -221,6 +222,11 @@ def bench_node(prefix, model_path, imu_rate, duration, node_args=(), all_outputs
                   eligible_ticks=eligible, missed_ticks=missed, node_args=list(node_args),
                   all_outputs_subscribed=all_outputs)
     return result
+
+
+def shipped_model(name, prefix):
+    """Path of a shipped model file in the install at ``prefix``."""
+    return pathlib.Path(prefix) / 'roll_forecaster' / 'share' / 'roll_forecaster' / 'models' / name
 
 
 def serve_null_node(executor):
