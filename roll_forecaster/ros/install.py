@@ -4,7 +4,10 @@ import os
 import pathlib
 import random
 
+from ament_index_python.packages import get_package_share_directory, PackageNotFoundError
 from roll_forecaster.cli import UserError
+
+SOURCE_MODELS = pathlib.Path(__file__).resolve().parents[2] / 'models'
 
 
 def installed_environment(prefix):
@@ -19,3 +22,16 @@ def installed_environment(prefix):
     env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     env.setdefault('ROS_DOMAIN_ID', str(random.randint(101, 200)))  # away from the tests' 1-100
     return env, package / 'lib' / 'roll_forecaster'
+
+
+def shipped_model(name):
+    """Resolve a model file: a path as given, else the package share's models/, else the source."""
+    if pathlib.Path(name).is_file():
+        return str(name)
+    try:
+        share = pathlib.Path(get_package_share_directory('roll_forecaster'))
+        if (share / 'models' / name).is_file():
+            return str(share / 'models' / name)
+    except PackageNotFoundError:
+        pass
+    return str(SOURCE_MODELS / name)

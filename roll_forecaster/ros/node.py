@@ -17,7 +17,6 @@ import pathlib
 import sys
 import time
 
-from ament_index_python.packages import get_package_share_directory, PackageNotFoundError
 from builtin_interfaces.msg import Duration
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PointStamped
@@ -34,6 +33,7 @@ from rclpy.validate_topic_name import validate_topic_name
 from roll_forecaster import cli, GAUGES
 from roll_forecaster.data import bagio, grid, input_checks
 from roll_forecaster.forecast import live
+from roll_forecaster.ros import install
 from roll_forecaster.ros.executor import LeanExecutor
 from rosbags.typesys import get_typestore, Stores
 from sensor_msgs.msg import Imu
@@ -64,22 +64,9 @@ DEFAULT_EXPERTS = list(live.SHIPPED_EXPERTS)
 DEFAULTS = live.Settings()
 
 
-def shipped_model(name):
-    """Resolve a model file: a path as given, else the package share's models/, else the source."""
-    if pathlib.Path(name).is_file():
-        return str(name)
-    try:
-        share = pathlib.Path(get_package_share_directory('roll_forecaster'))
-        if (share / 'models' / name).is_file():
-            return str(share / 'models' / name)
-    except PackageNotFoundError:
-        pass
-    return str(pathlib.Path(__file__).resolve().parents[2] / 'models' / name)
-
-
 def default_model_path():
     """Return the shipped all-heading model: package share first, then the source tree."""
-    return shipped_model(DEFAULT_MODEL)
+    return install.shipped_model(DEFAULT_MODEL)
 
 
 def _descriptor(description, read_only=True, low=None, high=None):
@@ -147,6 +134,10 @@ PARAMETERS = {
         's: a header stamp further ahead of the node clock (sim time with use_sim_time) is '
         'rejected; a stamp that is not positive or not finite always is', read_only=False,
         low=0.0, high=1e9)),
+    'tick_budget': (0.02, _descriptor(
+        's: a message callback (decode, checks, at most one forecast and its publication) '
+        'taking longer is counted and reported as WARN in /diagnostics', read_only=False,
+        low=1e-4, high=10.0)),
     'publish_trajectory': (True, _descriptor(
         'also publish the stamped JointTrajectory', read_only=False)),
     'diagnostics_period': (1.0, _descriptor(
@@ -185,7 +176,7 @@ class RollForecaster(Node):
             settings.rls_expert = False
             models = [value['model_path']]
         else:
-            models = [shipped_model(name) for name in value['expert_models']]
+            models = [install.shipped_model(name) for name in value['expert_models']]
         self.forecaster = live.LiveForecaster(models, settings)
         fc = self.forecaster
         clock = self.get_clock()
@@ -193,6 +184,10 @@ class RollForecaster(Node):
         self.meta, self.p, self.dt = fc.meta, fc.p, fc.dt
         self.dt_ns = round(self.dt * 1e9)
         self.publish_trajectory = value['publish_trajectory']
+        self.tick_budget = value['tick_budget']
+        self.over_budget = 0  # message callbacks (each at most one tick) over tick_budget
+        self.over_budget_total = 0
+        self.over_budget_longest = 0.0
         self.rate_since = time.monotonic()
         self.topics = {}
         self.subscriptions_by_channel = {}
@@ -271,15 +266,21 @@ class RollForecaster(Node):
         LeanExecutor used about 1.5 points less of a core at 100 Hz decoding this way.
         """
         decode = TYPESTORE.deserialize_cdr
+        clock = time.perf_counter
 
         def on_message(data):
+            start = clock()
             try:
                 message = decode(data, type_name)
             except Exception as error:  # rosbags raises several kinds on a malformed payload
                 self.forecaster.count_undecodable(channel, f'undecodable {type_name}: {error}')
                 self._warn_rejected(channel, f'undecodable {type_name}: {error}')
-                return
-            callback(message)
+            else:
+                callback(message)
+            elapsed = clock() - start
+            if elapsed > self.tick_budget:  # the watchdog: counted, reported as WARN
+                self.over_budget += 1
+                self.over_budget_longest = max(self.over_budget_longest, elapsed)
         return on_message
 
     def _on_set_parameters(self, parameters):
@@ -294,6 +295,8 @@ class RollForecaster(Node):
                 break  # still declaring: __init__ reads the values itself
             if parameter.name == 'max_input_staleness':
                 fc.set_max_input_staleness(parameter.value)
+            elif parameter.name == 'tick_budget':
+                self.tick_budget = parameter.value
             elif parameter.name == 'publish_trajectory':
                 self.publish_trajectory = parameter.value
             elif parameter.name == 'diagnostics_period':
@@ -444,6 +447,16 @@ class RollForecaster(Node):
                 expert_trailing_rmse_deg=','.join(
                     f'{math.degrees(r):.4f}' for r in fc.mixture.trailing_rmse()),
                 rls_resets=fc.rls.resets if fc.rls is not None else 'none')
+        over, self.over_budget = self.over_budget, 0
+        self.over_budget_total += over
+        model.values += _key_values(
+            callbacks_over_budget=self.over_budget_total, tick_budget_ms=1e3 * self.tick_budget,
+            longest_callback_ms=1e3 * self.over_budget_longest)
+        if over:
+            model.level = DiagnosticStatus.WARN
+            model.message = (f'{over} message callbacks over the {1e3 * self.tick_budget:.3g} ms '
+                             f'budget in the last period (longest so far '
+                             f'{1e3 * self.over_budget_longest:.3g} ms)')
         if fc.not_finite:
             model.level = DiagnosticStatus.ERROR
             model.message = f'{fc.not_finite} non-finite forecasts withheld'
