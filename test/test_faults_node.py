@@ -49,9 +49,9 @@ def models(tmp_path_factory):
     return {'plain': base / 'plain.pt', 'intervals': base / 'intervals.pt', 'dir': base}
 
 
-@pytest.fixture(scope='module')
+@pytest.fixture
 def rig():
-    """Spin a node in this process (in a thread) that publishes faults and collects answers."""
+    """Spin a node in this process (in a thread, in this test's domain): faults out, answers in."""
     with spinning_node('fault_injector') as node:
         node.imu_pub = node.create_publisher(Imu, '/imu', RELIABLE)
         node.gauge_pubs = {g: node.create_publisher(PointStamped, f'/wave_height/{g}', RELIABLE)
@@ -81,7 +81,10 @@ def reap():
 
 def start_node(install, model, *ros_args):
     process = subprocess.Popen(
-        [str(install['lib'] / 'node'), '--ros-args', '-p', f'model_path:={model}', *ros_args],
+        [str(install['lib'] / 'node'), '--ros-args', '-p', f'model_path:={model}',
+         # The rig publishes faster than the wall clock (its stamps run ahead of the node's
+         # clock); the stamp-ahead check has tests of its own (test_stamps, test_clock_sync).
+         '-p', 'max_future_stamp:=1000000.0', *ros_args],
         env=install['env'], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     STARTED.append(process)
     return process
@@ -431,7 +434,6 @@ def test_intervals_bracket_the_forecast_and_equal_the_offline_bounds(
 
 def test_without_calibration_nothing_is_published_on_interval_and_diagnostics_say_so(
         colcon_install, models, rig):
-    wait_for(lambda: rig.count_publishers('/roll_forecast/interval') == 0)  # earlier nodes gone
     diagnostics, subscription = collect(rig, DiagnosticArray, '/diagnostics')
     node = start_node(colcon_install, models['plain'], '-p', 'diagnostics_period:=0.2')
     wait_for(lambda: rig.count_publishers('/roll_forecast') > 0 and len(diagnostics) > 0, node)

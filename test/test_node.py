@@ -72,9 +72,9 @@ def data(tmp_path_factory):
             'roll_model': make_model(base / 'roll.pt', ['roll']), 'dir': base}
 
 
-@pytest.fixture(scope='module')
+@pytest.fixture
 def probe():
-    """Spin a node in this process (in a thread) that collects what it subscribes to."""
+    """Spin a node in this process (in a thread, in this test's domain) that collects answers."""
     with spinning_node('test_probe') as node:
         yield node
 

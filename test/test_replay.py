@@ -30,7 +30,7 @@ def bag(tmp_path_factory):
     return path
 
 
-@pytest.fixture(scope='module')
+@pytest.fixture
 def probe():
     with spinning_node('replay_probe') as node:
         yield node

@@ -2,7 +2,6 @@
 
 import os
 import pathlib
-import random
 
 from ament_index_python.packages import get_package_share_directory, PackageNotFoundError
 from roll_forecaster.cli import UserError
@@ -20,7 +19,9 @@ def installed_environment(prefix):
     for name, path in (('AMENT_PREFIX_PATH', package), ('PYTHONPATH', sites[0])):
         env[name] = os.pathsep.join([str(path)] + [p for p in [env.get(name)] if p])
     env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
-    env.setdefault('ROS_DOMAIN_ID', str(random.randint(101, 200)))  # away from the tests' 1-100
+    # 101: the highest domain whose DDS ports stay below Linux's ephemeral range, and one the
+    # tests never take (test/conftest.py).
+    env.setdefault('ROS_DOMAIN_ID', '101')
     return env, package / 'lib' / 'roll_forecaster'
 
 
