@@ -21,25 +21,30 @@ import numpy as np
 
 from roll_forecaster import cli
 from roll_forecaster.cli import UserError
-from roll_forecaster.forecast import artifact, scoring
+from roll_forecaster.forecast import artifact, live, scoring
 from roll_forecaster.ros import install
 import torch
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 STARTUP_TIMEOUT = 60.0  # s the replay waits for the node's subscriptions
+DEFAULT_EXPERTS = live.SHIPPED_EXPERTS  # the node's default
+RECORD_TOPICS = ('roll_forecast', 'roll_forecast/trajectory', 'roll_forecast/interval',
+                 'roll_forecast/expert_weights')
 
 
 def run_live(lib, env, model, bag, rate, recording):
     """Run node and replay as processes; return once the recording is closed."""
     config = pathlib.Path(env['AMENT_PREFIX_PATH'].split(os.pathsep)[0]) / 'share' / \
         'roll_forecaster' / 'config' / 'roll_forecaster.yaml'
+    model_args = ['-p', f'model_path:={model}'] if model else []  # none: the adaptive mixture
     node = subprocess.Popen(
         [str(lib / 'node'), '--ros-args', '--params-file', str(config),
-         '-p', 'use_sim_time:=true', '-p', f'model_path:={model}'], env=env)
+         '-p', 'use_sim_time:=true', *model_args], env=env)
     try:
         replay = subprocess.Popen(
             [str(lib / 'replay'), str(bag), '--clock', '--rate', str(rate), '--record',
-             str(recording), '--wait-for-subscribers', str(STARTUP_TIMEOUT)], env=env)
+             str(recording), '--record-topics', *RECORD_TOPICS,
+             '--wait-for-subscribers', str(STARTUP_TIMEOUT)], env=env)
         while replay.poll() is None:
             if node.poll() is not None:
                 replay.send_signal(signal.SIGINT)
@@ -55,47 +60,78 @@ def run_live(lib, env, model, bag, rate, recording):
     return node.returncode
 
 
-def plot(path, recording, bag, model, score):
-    """Write the PNG: actual roll with the live forecasts 1 step and p steps ahead; RMSE."""
+def read_weights(recording):
+    """Return (receive times s, weights [n, N, p]) of the recorded expert_weights topic."""
+    from roll_forecaster.data import bagfile
+    from rosbags.typesys import get_typestore, Stores
+    typestore = get_typestore(Stores.ROS2_JAZZY)
+    times, weights = [], []
+    with bagfile.open_bag(recording) as reader:
+        for connection, log_time, data in reader.messages():
+            if connection.topic.endswith('roll_forecast/expert_weights'):
+                msg = typestore.deserialize_cdr(data, connection.msgtype)
+                experts, p = msg.layout.dim[0].size, msg.layout.dim[1].size
+                times.append(log_time * 1e-9)
+                weights.append(np.asarray(msg.data).reshape(experts, p))
+    return np.array(times), np.array(weights)
+
+
+def plot(path, recording, bag, score, dt, p, title, names=None):
+    """Write the PNG: roll, live forecasts 1 and p steps ahead, the p-step band; weights; RMSE."""
     import matplotlib
     matplotlib.use('Agg')
     from matplotlib import pyplot
 
-    meta = artifact.load(model)[1]
-    dt, p = float(meta['dt']), meta['p']
-    live = scoring.read_recording(recording, dt)[0]
+    live, received, _ = scoring.read_recording(recording, dt)
+    intervals = scoring.read_live_intervals(recording, live, received)
     truth = scoring.roll_on_grid(bag, dt)
     ticks = np.array(sorted(truth))
-    figure, (top, bottom) = pyplot.subplots(2, 1, figsize=(11, 7), height_ratios=(3, 2))
+    times, weights = read_weights(recording) if names else (np.array([]), None)
+    rows = 3 if weights is not None and len(weights) else 2
+    figure, axes = pyplot.subplots(rows, 1, figsize=(11, 3.2 * rows),
+                                   height_ratios=(3, 2, 2)[:rows])
+    top, bottom = axes[0], axes[-1]
     origin = ticks[0] * dt
+    made = np.array(sorted(live))
+    if intervals:
+        band = np.array([intervals[t] for t in made if t in intervals])
+        at = np.array([t for t in made if t in intervals])
+        top.fill_between((at + p) * dt - origin, np.degrees(band[:, 0, -1]),
+                         np.degrees(band[:, 1, -1]), color='tab:red', alpha=0.15, lw=0,
+                         label=f'live 90 % interval {p * dt:g} s ahead')
     top.plot(ticks * dt - origin, np.degrees([truth[t] for t in ticks]), 'k', lw=1.2,
              label='actual roll')
     for step, style in ((1, 'tab:blue'), (p, 'tab:red')):
-        made = np.array(sorted(live))
         top.plot((made + step) * dt - origin, np.degrees([live[t][step - 1] for t in made]),
                  color=style, lw=0.9, label=f'live forecast {step * dt:g} s ahead')
     top.set_xlim(0, (ticks[-1] - ticks[0]) * dt)
-    top.set(xlabel='bag time [s]', ylabel='roll [deg]',
-            title=f"{pathlib.Path(bag).name}: {meta['arch']} d={meta['d']} p={p} live")
-    top.legend(loc='upper right')
+    top.set(xlabel='bag time [s]', ylabel='roll [deg]', title=title)
+    top.legend(loc='upper right', fontsize=8)
+    if rows == 3:
+        middle = axes[1]
+        span = max(times[-1] - times[0], 1e-9)
+        elapsed = (times - times[0]) * (ticks[-1] - ticks[0]) * dt / span
+        for i, name in enumerate(names):
+            middle.plot(elapsed, weights[:, i, :].mean(axis=1), lw=1.0, label=name)
+        middle.set(xlabel='bag time [s] (receive time, rescaled)',
+                   ylabel='weight (mean over steps)',
+                   ylim=(-0.02, 1.02), xlim=top.get_xlim())
+        middle.legend(loc='center right', fontsize=8)
     steps = np.arange(1, p + 1) * dt
-    bottom.plot(steps, score['live']['rmse_deg_per_step'], 'o-', label='live (node)')
-    bottom.plot(steps, score['offline']['rmse_deg_per_step'], 'x--', label='offline')
-    bottom.set(xlabel='lead time [s]', ylabel='RMSE [deg]')
-    bottom.legend()
+    for name, rmse in score['rmse_deg_per_step'].items():
+        if name.startswith('live') or name in ('mixture', 'ARX (least squares on the first half)',
+                                               'persistence') or not names:
+            bottom.plot(steps, rmse, 'o-' if name.startswith('live') else 'x--', label=name)
+    bottom.set(xlabel='lead time [s]', ylabel='RMSE [deg] (second half)', yscale='log')
+    bottom.legend(fontsize=8)
     figure.tight_layout()
     figure.savefig(path, dpi=110)
     pyplot.close(figure)
 
 
-def report(score, dt):
-    """Print the live vs offline table and the live figures."""
-    print(f"\n{'step':>4} {'lead [s]':>8} {'live RMSE [deg]':>16} {'offline RMSE [deg]':>19}")
-    for step, (live, offline) in enumerate(zip(score['live']['rmse_deg_per_step'],
-                                               score['offline']['rmse_deg_per_step']), start=1):
-        print(f'{step:>4} {step * dt:>8.1f} {live:>16.4f} {offline:>19.4f}')
-    print(f"{'mean':>4} {'':>8} {score['live']['rmse_deg_mean']:>16.4f} "
-          f"{score['offline']['rmse_deg_mean']:>19.4f}")
+def report(score):
+    """Print the live and offline table and the live figures."""
+    print(scoring.adaptive_table(score))
     print(f"ticks forecast: {score['fraction_forecast']:.2%} "
           f"({score['live_forecasts']} of {score['eligible_ticks']} eligible grid ticks)")
     print(f"median publish-to-forecast latency: {score['latency_ms_median']:.2f} ms")
@@ -107,8 +143,8 @@ def main(argv=None):
     """Replay a shipped bag through the installed node and score it live vs offline."""
     parser = cli.parser(__doc__.strip().splitlines()[0])
     parser.add_argument('--bag', default=str(REPO / 'bags' / 'paper_150'), help='bag to replay')
-    parser.add_argument('--model', default=str(REPO / 'models' / 'convlstmpnet_d20_p20.pt'),
-                        help='model the node runs')
+    parser.add_argument('--model', help='one model the node runs alone (model_path); default: '
+                        "the node's adaptive mixture of the shipped models")
     parser.add_argument('--rate', type=float, default=1.0, help='replay speed (1: real time)')
     parser.add_argument('--install', default=str(REPO / 'install'),
                         help='colcon install base holding roll_forecaster')
@@ -117,7 +153,11 @@ def main(argv=None):
     torch.set_num_threads(1)  # scoring shares the machine with the node it just measured
     if args.rate <= 0:
         raise UserError('--rate must be > 0: the demo measures real-time latency')
-    meta = artifact.load(args.model)[1]
+    if args.model:
+        models, settings = [args.model], live.Settings(rls_expert=False)
+    else:
+        models = [str(REPO / 'models' / name) for name in DEFAULT_EXPERTS]
+        settings = live.Settings(rls_expert=True)
     if not (pathlib.Path(args.bag) / 'metadata.yaml').is_file():
         raise UserError(f'{args.bag}: no such bag (metadata.yaml missing)')
     env, lib = install.installed_environment(args.install)
@@ -125,17 +165,23 @@ def main(argv=None):
     out.mkdir(parents=True, exist_ok=True)
     recording = out / 'live'
     shutil.rmtree(recording, ignore_errors=True)
-    print(f'node: {lib / "node"} with {args.model}\nreplay: {args.bag} at rate {args.rate:g} '
-          f'with --clock, recording to {recording}', flush=True)
+    print(f'node: {lib / "node"} with {args.model or "the adaptive mixture"}\nreplay: '
+          f'{args.bag} at rate {args.rate:g} with --clock, recording to {recording}', flush=True)
     started = time.monotonic()
     node_exit = run_live(lib, env, args.model, args.bag, args.rate, recording)
     if node_exit != 0:
         raise UserError(f'the node exited with {node_exit} on SIGINT')
-    score = scoring.score_live(recording, args.bag, args.model)
+    score = scoring.score_live_adaptive(recording, args.bag, models, settings)
     score['node_exit_code'] = node_exit
-    report(score, float(meta['dt']))
+    report(score)
     (out / 'score.json').write_text(json.dumps(score, indent=1))
-    plot(out / 'forecast_vs_actual.png', recording, args.bag, args.model, score)
+    meta = artifact.load(models[0])[1]
+    title = (f'{pathlib.Path(args.bag).name}: live, '
+             + (f"{meta['arch']} d={meta['d']} p={meta['p']}" if args.model else
+                'adaptive mixture of ' + ', '.join(n[:-3] for n in DEFAULT_EXPERTS) + ' + RLS'))
+    names = None if args.model else [n[:-3] for n in DEFAULT_EXPERTS] + ['rls']
+    plot(out / 'forecast_vs_actual.png', recording, args.bag, score, float(meta['dt']),
+         meta['p'], title, names)
     print(f"wrote {out / 'forecast_vs_actual.png'} and {out / 'score.json'} "
           f'(live part {time.monotonic() - started:.0f} s)')
     return 0

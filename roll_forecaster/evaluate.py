@@ -17,6 +17,7 @@ from roll_forecaster import cli, intervals
 from roll_forecaster.data.dataset import load_series
 from roll_forecaster.forecast import artifact, studies, training
 from roll_forecaster.forecast.models import hyperparameters_of, make_config
+from roll_forecaster.ros import install
 import torch
 from tqdm import tqdm
 
@@ -535,48 +536,37 @@ def print_scores(result, prefix=''):
             print_scores(value, f'{prefix}{key}: ')
 
 
-ADAPTIVE_EXPERTS = ('convlstmpnet_d20_p20.pt', 'convlstmpnet_d20_p20_h150.pt',
-                    'convlstmpnet_d20_p20_h120.pt', 'convlstmpnet_d20_p20_h090.pt')
-
-
-def adaptive_table(result):
-    """Markdown rows: each forecaster's mean and per-step RMSE (deg), then the coverage."""
-    rows = ['| forecaster | mean RMSE (deg) | step 1 | step 10 | step p |',
-            '|---|---|---|---|---|']
-    for name, steps in result['rmse_deg_per_step'].items():
-        rows.append(f'| {name} | {np.mean(steps):.4f} | {steps[0]:.4f} | '
-                    f'{steps[min(9, len(steps) - 1)]:.4f} | {steps[-1]:.4f} |')
-    lines = [f"{result['bag']}: {result['forecasts_scored']} forecasts of the second half", '',
-             *rows]
-    if 'coverage_per_step' in result:
-        coverage = result['coverage_per_step']
-        lines += ['', f"interval coverage at level {result['interval_level']:g} per step: "
-                  + ' '.join(f'{c:.3f}' for c in coverage)
-                  + f' (min {min(coverage):.3f}, max {max(coverage):.3f})']
-    if 'final_weights_mean_over_steps' in result:
-        lines += ['', 'final weights (mean over steps): ' + ', '.join(
-            f'{k} {v:.3f}' for k, v in result['final_weights_mean_over_steps'].items())]
-    return '\n'.join(lines)
-
-
 def bag_command(args):
     """Score the live forecaster over a bag: the adaptive mixture, or one model (--model)."""
     from roll_forecaster.forecast import live, scoring
     if args.model:
         print_scores(scoring.score_bag_offline(args.model, args.bag))
         return
-    experts = args.experts or [str(SOURCE_MODELS / name) for name in ADAPTIVE_EXPERTS]
+    experts = args.experts or [install.shipped_model(name) for name in live.SHIPPED_EXPERTS]
     settings = live.Settings(rls_expert=not args.no_rls, interval_level=args.interval_level)
     result = scoring.score_adaptive(args.bag, experts, settings)
-    print(adaptive_table(result))
+    print(scoring.adaptive_table(result))
     if args.json:
         pathlib.Path(args.json).write_text(json.dumps(result, indent=1) + '\n')
 
 
 def live_command(args):
     """Compare a node's recorded forecasts with the offline run over the same inputs."""
-    from roll_forecaster.forecast import scoring
-    print_scores(scoring.score_live(args.recorded, args.inputs, args.model))
+    from roll_forecaster.forecast import live, scoring
+    if args.model:
+        print_scores(scoring.score_live(args.recorded, args.inputs, args.model))
+        return
+    experts = args.experts or [install.shipped_model(name) for name in live.SHIPPED_EXPERTS]
+    settings = live.Settings(rls_expert=not args.no_rls, interval_level=args.interval_level)
+    result = scoring.score_live_adaptive(args.recorded, args.inputs, experts, settings)
+    print(scoring.adaptive_table(result))
+    print(f"live forecasts {result['live_forecasts']} of {result['eligible_ticks']} eligible "
+          f"ticks ({100 * result['fraction_forecast']:.1f} %); largest |live - offline| "
+          f"{result['max_abs_diff_rad']:.3g} rad; median publish-to-forecast latency "
+          f"{result['latency_ms_median']:.2f} ms; intervals recorded: "
+          f"{result['intervals_recorded']}")
+    if args.json:
+        pathlib.Path(args.json).write_text(json.dumps(result, indent=1) + '\n')
 
 
 @cli.run_main
@@ -607,15 +597,17 @@ def main(argv=None):
         formatter_class=parser.formatter_class)
     bag.add_argument('bag', help='rosbag2 bag with the model inputs')
     bag.add_argument('--model', help='score this one model (static) instead of the mixture')
-    bag.add_argument('--experts', nargs='+', help='expert model files (default: the shipped '
-                     'all-heading and per-heading models, as the node)')
-    bag.add_argument('--no-rls', action='store_true', help='leave the in-situ RLS expert out')
-    bag.add_argument('--interval-level', type=float, default=0.9)
-    bag.add_argument('--json', help='also write the scores here')
     live = commands.add_parser('live', help='score recorded live forecasts of the node')
     live.add_argument('recorded', help='bag recorded from the node (roll_forecast topics)')
     live.add_argument('inputs', help='the input bag replayed into the node')
-    live.add_argument('--model', default=str(SOURCE_MODELS / DEFAULT_MODELS[20]))
+    live.add_argument('--model', help='the node ran this one model (model_path); default: '
+                      'the adaptive mixture, as the node by default')
+    for sub in (bag, live):
+        sub.add_argument('--experts', nargs='+', help='expert model files (default: the '
+                         'shipped all-heading and per-heading models, as the node)')
+        sub.add_argument('--no-rls', action='store_true', help='without the RLS expert')
+        sub.add_argument('--interval-level', type=float, default=0.9)
+        sub.add_argument('--json', help='also write the scores here')
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     args.command_line = 'evaluate ' + ' '.join(sys.argv[1:] if argv is None else argv)

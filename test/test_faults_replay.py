@@ -1,7 +1,9 @@
 """
 Bad bags given to the installed replay: one line on stderr and exit 2; extra topics stay quiet.
 
-Every bag here is a real rosbag2 directory, damaged the way disks and copies damage them.
+Every bag here is a real rosbag2 directory, damaged the way disks and copies damage them. What a
+crash leaves (no metadata.yaml, a stale one, an MCAP cut off after some chunks) is no bad bag:
+the replay plays every complete message the MCAP holds and says so in one warning line each.
 """
 import pathlib
 import shutil
@@ -9,7 +11,7 @@ import shutil
 from geometry_msgs.msg import PointStamped
 import numpy as np
 import pytest
-from roll_forecaster.data import bagio
+from roll_forecaster.data import bagfile, bagio
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import get_types_from_msg, get_typestore, Stores
 from sensor_msgs.msg import CameraInfo
@@ -39,8 +41,9 @@ def copy_of(bag, path):
 
 
 def truncated(bag, path):
+    """Cut inside the bag's only chunk: not one complete message left (a later cut plays)."""
     mcap = mcap_of(copy_of(bag, path))
-    mcap.write_bytes(mcap.read_bytes()[:len(mcap.read_bytes()) // 2])
+    mcap.write_bytes(mcap.read_bytes()[:200])
     return path
 
 
@@ -145,3 +148,43 @@ def test_extra_and_unknown_topics_are_ignored_unless_selected(colcon_install, tm
     result = replay(colcon_install, tmp_path / 'camera', '--rate', '4', '--topics', '/extra')
     assert result.returncode == 0, result.stderr
     wait_for(lambda: len(extra) == 2)
+
+
+def crashed(path, count=40, flush_every=10):
+    """Write a recording whose process died: chunks of ``flush_every`` messages, then a cut."""
+    typestore = get_typestore(Stores.ROS2_JAZZY)
+    types = typestore.types
+    writer = bagfile.BagWriter(path, flush_period=3600)
+    gauge = writer.add_connection('/wave_height/bow', bagio.POINT_TYPE, typestore)
+    for i in range(count):
+        point = types[bagio.POINT_TYPE](
+            header=types['std_msgs/msg/Header'](
+                stamp=types['builtin_interfaces/msg/Time'](sec=i, nanosec=0), frame_id='b'),
+            point=types['geometry_msgs/msg/Point'](x=0.0, y=0.0, z=float(i)))
+        writer.write(gauge, 10**9 + i * 10**7, typestore.serialize_cdr(point, bagio.POINT_TYPE))
+        if i % flush_every == flush_every - 1:
+            writer.flush()
+    writer.file.stream.write(b'\x06' + b'\xff' * 20)  # the start of a chunk it never finished
+    writer.file.stream.close()  # and never closed it
+    return path
+
+
+def test_a_crashed_recording_plays_every_complete_message_with_a_warning(
+        colcon_install, tmp_path, probe):
+    received = collect(probe, PointStamped, '/wave_height/bow', raw=True)
+    bag = crashed(tmp_path / 'crashed')
+    (bag / 'metadata.yaml').unlink()
+    result = replay(colcon_install, bag, '--rate', '0')
+    assert result.returncode == 0, result.stderr
+    warnings = [line for line in result.stderr.splitlines() if 'warning' in line]
+    assert any('crashed.mcap ends without its summary' in line and '40 complete' in line
+               for line in warnings), result.stderr
+    assert any('no metadata.yaml' in line for line in warnings)
+    wait_for(lambda: len(received) == 40)
+    with bagfile.open_bag(bag, warn=None) as reader:
+        assert received == [bytes(raw) for _, _, raw in reader.messages()]
+    result = replay(colcon_install, '--reindex', bag, wait=False)
+    assert result.returncode == 0 and 'reindexed' in result.stdout, result.stderr
+    result = replay(colcon_install, bag, '--rate', '0')
+    assert result.returncode == 0 and 'warning' not in result.stderr, result.stderr
+    wait_for(lambda: len(received) == 80)

@@ -17,6 +17,7 @@ import numpy as np
 
 from roll_forecaster import GAUGES
 from roll_forecaster.cli import UserError
+from roll_forecaster.data import bagfile
 
 STAMP_ORIGIN = 1_700_000_000  # s since the epoch, the default origin of simulated stamps
 FRAME_ID = 'base_link'
@@ -206,28 +207,23 @@ def read_bag(path):
     Read a bag of the contract into a BagSeries.
 
     Roll comes from the IMU quaternion (Z-Y-X), stamps from header stamps (s); channels present
-    only. A missing, corrupt or empty bag raises UserError with one line.
+    only. The MCAP is read itself (``bagfile.open_bag``): a missing or stale metadata.yaml, or a
+    recording cut off by a crash, still gives every complete message. A missing, corrupt or
+    empty bag raises UserError with one line.
     """
-    from rosbags.rosbag2 import Reader
-
     path = pathlib.Path(path)
-    if not path.exists():
-        raise UserError(f'{path}: no such bag')
-    if path.is_dir() and not (path / 'metadata.yaml').is_file():
-        raise UserError(f'{path}: not a rosbag2 directory (no metadata.yaml)')
     ts = _typestore()
     stamps, values = {}, {}
-    try:
-        with Reader(path) as reader:
-            custom = getattr(getattr(reader, 'storage', None), 'metadata', None)
-            custom = getattr(custom, 'custom', None) or {}
+    with bagfile.open_bag(path) as bag:
+        custom = bag.custom
+        try:
             wanted = []
-            for conn in reader.connections:
+            for conn in bag.connections:
                 channel = _channel_of(conn.topic)
                 expected = IMU_TYPE if channel == 'roll' else POINT_TYPE
                 if channel is not None and conn.msgtype == expected:
                     wanted.append(conn)
-            for conn, _, raw in reader.messages(connections=wanted):
+            for conn, _, raw in bag.messages(connections=wanted) if wanted else ():
                 channel = _channel_of(conn.topic)
                 msg = ts.deserialize_cdr(raw, conn.msgtype)
                 stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
@@ -238,11 +234,10 @@ def read_bag(path):
                     value = msg.point.z
                 stamps.setdefault(channel, []).append(stamp)
                 values.setdefault(channel, []).append(value)
-    except UserError:
-        raise
-    except Exception as error:  # rosbags, mcap and CDR errors all mean an unreadable bag
-        reason = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
-        raise UserError(f'{path}: cannot read bag ({reason})') from None
+        except Exception as error:  # rosbags, mcap and CDR errors all mean an unreadable bag
+            reason = (str(error).strip().splitlines()[0] if str(error).strip()
+                      else type(error).__name__)
+            raise UserError(f'{path}: cannot read bag ({reason})') from None
     if not stamps:
         raise UserError(f'{path}: bag holds no /imu or /wave_height/* messages')
     order = ('roll', 'wave_bow', 'wave_port', 'wave_starboard')

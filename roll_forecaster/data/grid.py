@@ -7,6 +7,12 @@ computes from the same bag. Each grid value is the linear interpolation between 
 (by header stamp) either side of t_k; a grid time whose neighbouring samples are further apart
 than ``max_gap`` (default: one grid step) is not used (a dropout is never bridged by a straight
 line). A rejected sample is kept as NaN: no window whose span holds one is ever built.
+
+Whatever the stamps (NaN, inf, 0, negative, 1e18, repeats, jumps of any size either way), the
+work per ``push`` and per ``next_window`` call is bounded by the buffer sizes, never by the length
+of a time jump: a refused window moves the grid straight past the dropout or rejected sample that
+refused it (computed, not walked tick by tick), and the offline ``segments_from_channels`` builds
+grid times only where every channel has samples.
 """
 
 import math
@@ -20,6 +26,12 @@ from roll_forecaster.data.dataset import Series
 DEFAULT_MAX_GAP = 0.5  # s: the node's default input staleness limit (never above one grid step)
 BUFFER_MARGIN = 1.0  # s kept beyond the d*dt window, for the bracketing samples and late ticks
 MAX_SAMPLE_RATE = 1000.0  # Hz: sizes the ring buffers; faster inputs keep a shorter history
+MAX_TICKS = 2 ** 44  # |stamp| / dt beyond this is no usable grid time (float spacing > dt / 256)
+
+
+def usable_stamp(stamp, dt):
+    """Return True if ``stamp`` (s) is a finite time the grid of step ``dt`` can resolve."""
+    return math.isfinite(stamp) and abs(stamp) <= MAX_TICKS * dt
 
 
 def first_tick(t, dt):
@@ -129,6 +141,11 @@ class ChannelBuffer:
             self._start += 1
         return True
 
+    def pop(self):
+        """Forget the newest sample."""
+        if self._end > self._start:
+            self._end -= 1
+
     def invalidate_since(self, stamp):
         """Mark the held samples stamped at or after ``stamp`` as rejected (NaN)."""
         first = self._start + np.searchsorted(self._stamps[self._start:self._end], stamp)
@@ -148,7 +165,17 @@ class WindowAssembler:
     between are more than ``max_gap`` apart (default one grid step) and no sample in its span is
     NaN (a rejected sample). A stamp not newer than its channel's newest is dropped; one that
     goes back by more than ``max_gap`` (a looping bag, a clock reset) restarts every channel, and
-    so does a channel's first sample if it is that far behind the others.
+    so does a channel's first sample if it is that far behind the others. One more than the
+    look-back (``jump_after``: ``history``, at least ``max_gap``) ahead of every sample held (a
+    clock jump forward, or every input silent that long) restarts the grid at the new time too.
+    ``restarts`` counts every restart (``last_restart_channel`` names the input that caused the
+    last one, None for a ``restart()`` call), ``jumps_forward`` and ``last_jump_channel`` the
+    forward ones. A stamp that is no usable time (NaN, inf, beyond ``MAX_TICKS`` grid steps) is
+    dropped and counted in ``bad_stamps``, and no window interpolates across the place where
+    that sample was (``reject``).
+
+    ``assembly_attempts`` counts the windows tried: each ``next_window`` call tries at most one
+    more than the dropouts and rejected samples its buffers hold, whatever the stamps.
     """
 
     def __init__(self, channels, d, dt, max_gap=None, margin=BUFFER_MARGIN,
@@ -163,27 +190,86 @@ class WindowAssembler:
         self.next_tick = None
         self.out_of_order = 0
         self.restarts = 0
+        self.last_restart_channel = None
+        self.jumps_forward = 0
+        self.last_jump_channel = None
+        self.bad_stamps = 0
         self.skipped_ticks = 0
+        self.assembly_attempts = 0
+        self._max_stamp = MAX_TICKS * self.dt
+        self._unplaced = set()  # channels whose last arrival was a sample without a usable stamp
 
     def push(self, channel, stamp, value):
-        """Add one sample (NaN: a rejected one); return False if it was dropped as out of order."""
+        """
+        Add one sample (NaN value: a rejected one); return False if it was dropped.
+
+        Dropped: a stamp not newer than the channel's newest (``out_of_order``), or one that is no
+        usable time (``bad_stamps``, see ``reject``).
+        """
         buffer = self.buffers[channel]
-        newest = buffer.newest
+        try:
+            usable = abs(stamp) <= self._max_stamp  # False for NaN and inf too
+        except TypeError:
+            usable = False
+        if not usable:
+            self.bad_stamps += 1
+            self.reject(channel)
+            return False
+        previous = newest = buffer.newest
         if newest is None:  # a channel's first sample: compare it with the other channels
             newest = max((b.newest for b in self.buffers.values() if len(b)), default=None)
         if newest is not None and stamp < newest - self.max_gap:
             self.restart()
-        if buffer.push(stamp, value):
-            return True
-        self.out_of_order += 1
-        return False
+            self.last_restart_channel = channel
+            previous = None
+        elif (newest is not None and stamp - newest > self.history
+              and stamp - newest > self.max_gap):  # the cheap test first: far ahead of one
+            latest = max(b.newest for b in self.buffers.values() if len(b))
+            if stamp > latest + self.jump_after:  # ahead of every sample held
+                self.restart()
+                self.jumps_forward += 1
+                self.last_restart_channel = self.last_jump_channel = channel
+                previous = None
+        if not buffer.push(stamp, value):
+            self.out_of_order += 1
+            return False
+        if self._unplaced and channel in self._unplaced:
+            self._unplaced.discard(channel)
+            if previous is not None:  # a rejected sample between the last two: block windows
+                self._block_between(buffer, previous, stamp, value)
+        return True
+
+    @property
+    def jump_after(self):
+        """Seconds ahead of every sample held that make a stamp a jump forward (a restart)."""
+        return max(self.history, self.max_gap)
+
+    def reject(self, channel):
+        """
+        Take a sample of ``channel`` whose stamp cannot be used (unknown time, or refused).
+
+        Nothing enters the buffer, but no window will interpolate between the channel's newest
+        sample and its next one: the rejected sample was somewhere in between.
+        """
+        self._unplaced.add(channel)
+
+    def _block_between(self, buffer, previous, stamp, value):
+        middle = previous + 0.5 * (stamp - previous)
+        if previous < middle < stamp:  # a rejected sample there blocks each window over the gap
+            buffer.pop()
+            buffer.push(middle, math.nan)
+            buffer.push(stamp, value)
+        else:  # neighbouring floats: nothing fits between, refuse the new sample instead
+            buffer.invalidate_since(stamp)
 
     def restart(self):
-        """Drop all samples and start the grid again (time went backwards)."""
+        """Drop all samples and start the grid again (time jumped, or a new input source)."""
         for buffer in self.buffers.values():
             buffer.clear()
         self.next_tick = None
+        self._unplaced.clear()
         self.restarts += 1
+        self.last_restart_channel = None
 
     def fill(self, channel):
         """Return the seconds of history held for ``channel`` as a fraction of d*dt."""
@@ -227,22 +313,106 @@ class WindowAssembler:
             if self.next_tick > latest:
                 return None
             tick = self.next_tick
-            self.next_tick += 1
             times = tick_times(tick - self.d + 1, tick, self.dt)
-            if self._assemble(times, out):
+            self.assembly_attempts += 1
+            resume = self._assemble(times, out)
+            if resume is None:
+                self.next_tick = tick + 1
                 return tick
-            self.skipped_ticks += 1
+            # Every tick before ``resume`` has the refusing dropout or sample in its window.
+            self.next_tick = resume
+            self.skipped_ticks += resume - tick
 
     def _assemble(self, times, out):
+        """Fill ``out``; return None, or the first tick whose window avoids what refused this."""
+        resume = None
         for column, channel in enumerate(self.channels):
             stamps, values = self.buffers[channel].arrays()
             first = np.searchsorted(stamps, times[0], side='right') - 1
             last = np.searchsorted(stamps, times[-1], side='left')
-            stamps, values = stamps[first:last + 1], values[first:last + 1]
-            if bracket_gaps(stamps, times).max() > self.max_gap or not np.isfinite(values).all():
-                return False
-            place(stamps, values, times, out[:, column])
-        return True
+            span_stamps, span_values = stamps[first:last + 1], values[first:last + 1]
+            left, right = bracket_indices(span_stamps, times)
+            spacing = span_stamps[right] - span_stamps[left]
+            if spacing.max() > self.max_gap or not np.isfinite(span_values).all():
+                gap_ends = first + right[spacing > self.max_gap]
+                rejected = first + np.flatnonzero(~np.isfinite(span_values))
+                start = self._resume_start(stamps, gap_ends, rejected)
+                resume = start if resume is None else max(resume, start)
+            elif resume is None:
+                place(span_stamps, span_values, times, out[:, column])
+        return None if resume is None else resume + self.d - 1
+
+    def _resume_start(self, stamps, gap_ends, rejected):
+        """
+        Return the first grid index a window may start at to leave these faults behind.
+
+        A dropout ending at sample r is behind a window starting at or after stamps[r]; a
+        rejected sample m once the window starts at or after the next sample, stamps[m + 1]
+        (after the newest: any grid time past it, tried again when more samples came).
+        """
+        start = -math.inf
+        if len(gap_ends):
+            start = first_tick(stamps[gap_ends.max()], self.dt)
+        if len(rejected):
+            m = rejected.max()
+            after = (first_tick(stamps[m + 1], self.dt) if m + 1 < len(stamps)
+                     else last_tick(stamps[m], self.dt) + 1)
+            start = max(start, after)
+        return start
+
+
+def covered_ticks(stamps, dt, max_gap):
+    """
+    Return [k_first, k_last] tick ranges at which ``stamps`` (increasing) bracket within max_gap.
+
+    The samples are split wherever two neighbours are more than ``max_gap`` apart; each run
+    covers the grid times from its first to its last sample. Cost: the number of samples.
+    """
+    if len(stamps) == 0:
+        return np.empty((0, 2), np.int64)
+    cuts = np.flatnonzero(np.diff(stamps) > max_gap)
+    starts = np.concatenate([[0], cuts + 1])
+    ends = np.concatenate([cuts, [len(stamps) - 1]])
+    ranges = np.array([(first_tick(stamps[a], dt), last_tick(stamps[b], dt))
+                       for a, b in zip(starts, ends)], np.int64).reshape(-1, 2)
+    return ranges[ranges[:, 0] <= ranges[:, 1]]
+
+
+def intersect_ranges(a, b):
+    """Return the tick ranges (inclusive pairs, sorted, disjoint) in both ``a`` and ``b``."""
+    out = []
+    i = j = 0
+    while i < len(a) and j < len(b):
+        low, high = max(a[i, 0], b[j, 0]), min(a[i, 1], b[j, 1])
+        if low <= high:
+            out.append((low, high))
+        if a[i, 1] < b[j, 1]:
+            i += 1
+        else:
+            j += 1
+    return np.array(out, np.int64).reshape(-1, 2)
+
+
+def merge_touching(ranges):
+    """Join sorted disjoint tick ranges that touch (one ends at k, the next starts at k + 1)."""
+    merged = []
+    for low, high in ranges:
+        if merged and low <= merged[-1][1] + 1:
+            merged[-1][1] = max(merged[-1][1], high)
+        else:
+            merged.append([low, high])
+    return merged
+
+
+def _clean(stamps, values, dt):
+    """Drop unusable stamps, then each sample not newer than those before it (as live does)."""
+    stamps, values = np.asarray(stamps, float), np.asarray(values, float)
+    usable = np.isfinite(stamps) & (np.abs(stamps) <= MAX_TICKS * dt)
+    stamps, values = stamps[usable], values[usable]
+    if np.any(np.diff(stamps) <= 0):
+        keep = np.concatenate([[True], np.diff(np.maximum.accumulate(stamps)) > 0])
+        stamps, values = stamps[keep], values[keep]
+    return stamps, values
 
 
 def segments_from_channels(samples, dt, channels, max_gap=None, scenario=None):
@@ -253,27 +423,37 @@ def segments_from_channels(samples, dt, channels, max_gap=None, scenario=None):
     times both ends of which every channel covers; the grid is cut wherever a channel has a
     dropout longer than ``max_gap`` (default one grid step) or a NaN sample, exactly where the
     live ``WindowAssembler`` refuses windows. Segments shorter than two ticks are left out.
+    Grid times are made only where every channel has samples (a jump from 10 s to 1.7e9 s
+    costs nothing); samples whose stamp is no usable time (NaN, inf, beyond ``MAX_TICKS`` grid
+    steps) are left out.
     """
     max_gap = dt if max_gap is None else max_gap
     channels = tuple(channels)
     missing = [c for c in channels if c not in samples or len(samples[c][0]) == 0]
     if missing:
         raise UserError(f'recording has no samples for channel(s) {missing}')
-    arrays = {c: (np.asarray(samples[c][0], float), np.asarray(samples[c][1], float))
-              for c in channels}
-    k_first = max(first_tick(s[0], dt) for s, _ in arrays.values())
-    k_last = min(last_tick(s[-1], dt) for s, _ in arrays.values())
-    if k_last < k_first:
-        return []
+    arrays = {c: _clean(*samples[c], dt) for c in channels}
+    ranges = None
+    for stamps, _ in arrays.values():
+        covered = covered_ticks(stamps, dt, max_gap)
+        ranges = covered if ranges is None else intersect_ranges(ranges, covered)
+    segments = []
+    for k_first, k_last in merge_touching(ranges):
+        for start, stop, times, grid in _segments_in(arrays, channels, k_first, k_last, dt,
+                                                     max_gap):
+            segments.append(Series(time=times[start:stop], values=grid[start:stop],
+                                   channels=channels, dt=dt, scenario=dict(scenario or {})))
+    return segments
+
+
+def _segments_in(arrays, channels, k_first, k_last, dt, max_gap):
+    """Yield (start, stop, times, grid) of the segments between ticks k_first and k_last."""
     times = tick_times(k_first, k_last, dt)
     grid = np.empty((len(times), len(channels)))
     usable = np.ones(len(times), bool)
     cut_before = np.zeros(len(times), bool)  # a rejected sample strictly between t_{i-1} and t_i
     for column, channel in enumerate(channels):
         stamps, values = arrays[channel]
-        if np.any(np.diff(stamps) <= 0):
-            keep = np.concatenate([[True], np.diff(np.maximum.accumulate(stamps)) > 0])
-            stamps, values = stamps[keep], values[keep]
         usable &= bracket_gaps(stamps, times) <= max_gap
         place(stamps, values, times, grid[:, column])
         left, right = bracket_indices(stamps, times)
@@ -283,16 +463,13 @@ def segments_from_channels(samples, dt, channels, max_gap=None, scenario=None):
         between = (after > 0) & (after < len(times))
         between[between] &= times[after[between]] != rejected[between]
         cut_before[after[between]] = True
-    segments = []
     ends = np.flatnonzero(~usable | cut_before)
     continues = np.concatenate([[False], usable[:-1] & ~cut_before[1:]])
     for start in np.flatnonzero(usable & ~continues):
         following = ends[np.searchsorted(ends, start, side='right'):]
         stop = following[0] if len(following) else len(times)
         if stop - start >= 2:
-            segments.append(Series(time=times[start:stop], values=grid[start:stop],
-                                   channels=channels, dt=dt, scenario=dict(scenario or {})))
-    return segments
+            yield start, stop, times, grid
 
 
 def segments_from_bag(path, dt, channels, max_gap=None):

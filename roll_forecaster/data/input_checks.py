@@ -12,6 +12,8 @@ from roll_forecaster.data.bagio import roll_from_quaternion
 DEFAULT_MAX_ROLL = math.radians(45.0)  # rad: beyond this the IMU is wrong, or the ship is lost
 QUATERNION_NORM_TOLERANCE = 0.01  # |q| of an orientation is 1; anything else is not a rotation
 DEFAULT_FROZEN_AFTER = 1.0  # s of a bit-identical gauge value: a live sea surface never does that
+# m: no sea surface is this far from calm water at a gauge (a 30 m full-scale crest is extreme)
+DEFAULT_MAX_ELEVATION = 50.0
 DEFAULT_MAX_FUTURE = 1.0  # s a header stamp may be ahead of the receiving clock (skew, sim time)
 
 
@@ -58,9 +60,13 @@ def roll_fault(roll, max_roll=DEFAULT_MAX_ROLL):
     return None
 
 
-def gauge_fault(elevation):
-    """Return why a wave elevation sample is rejected, or None."""
-    return None if math.isfinite(elevation) else 'non-finite elevation'
+def gauge_fault(elevation, max_elevation=DEFAULT_MAX_ELEVATION):
+    """Return why a wave elevation sample (m) is rejected, or None."""
+    if not math.isfinite(elevation):
+        return 'non-finite elevation'
+    if abs(elevation) > max_elevation:
+        return f'|elevation| {elevation:.3g} m beyond the bound {max_elevation:.3g} m'
+    return None
 
 
 class FrozenDetector:

@@ -35,6 +35,7 @@ class Settings:
     gauge_names: tuple = tuple(GAUGES)
     max_input_staleness: float = grid.DEFAULT_MAX_GAP  # s; the grid bridges min(this, dt)
     max_roll: float = input_checks.DEFAULT_MAX_ROLL  # rad
+    max_wave_elevation: float = input_checks.DEFAULT_MAX_ELEVATION  # m
     gauge_frozen_after: float = input_checks.DEFAULT_FROZEN_AFTER  # s
     interval_level: float = 0.9
     max_future_stamp: float = input_checks.DEFAULT_MAX_FUTURE  # s ahead of ``clock()`` at most
@@ -301,8 +302,9 @@ class LiveForecaster:
         if stamp_reason:
             self.received[channel] += 1
             self._count_rejection(channel, stamp_reason)
+            self.assembler.reject(channel)  # no window spans where that sample was
             return stamp_reason
-        reason = input_checks.gauge_fault(elevation)
+        reason = input_checks.gauge_fault(elevation, self.settings.max_wave_elevation)
         since = None if reason else detector.update(stamp, elevation)
         if since is not None:
             if self.frozen_since[channel] is None:
@@ -335,6 +337,7 @@ class LiveForecaster:
             if reason:
                 self.received[channel] += 1
                 self._count_rejection(channel, reason)
+                self.assembler.reject(channel)  # no window spans where that sample was
                 return reason
         self.received[channel] += 1
         restarts = self.assembler.restarts

@@ -10,9 +10,8 @@ k+1..k+p; forecasts whose horizon runs past the data are not scored.
 import numpy as np
 
 from roll_forecaster.cli import UserError
-from roll_forecaster.data import bagio, grid
+from roll_forecaster.data import bagfile, bagio, grid
 from roll_forecaster.forecast import artifact
-from rosbags.rosbag2 import Reader
 from rosbags.typesys import get_typestore, Stores
 import torch
 
@@ -85,15 +84,15 @@ def score_bag_offline(model_path, bag_path):
 
 def read_recording(recorded_bag, dt):
     """
-    Read what ``replay --record`` wrote.
+    Read what ``replay --record`` wrote, also when the recording process was killed.
 
     Returns ({tick: live forecast [p]}, {tick: receive time ns}, {channel: (stamps_s,
     publish times ns)}) from the ``roll_forecast/trajectory`` and input topics.
     """
     typestore = get_typestore(Stores.ROS2_JAZZY)
     forecasts, received, inputs = {}, {}, {}
-    try:
-        with Reader(recorded_bag) as reader:
+    with bagfile.open_bag(recorded_bag) as reader:
+        try:
             for connection, log_time, data in reader.messages():
                 topic, msgtype = connection.topic, connection.msgtype
                 if topic.endswith('roll_forecast/trajectory'):
@@ -110,9 +109,10 @@ def read_recording(recorded_bag, dt):
                     inputs.setdefault(channel, ([], []))
                     inputs[channel][0].append(stamp)
                     inputs[channel][1].append(log_time)
-    except Exception as error:
-        reason = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
-        raise UserError(f'{recorded_bag}: cannot read recording ({reason})') from None
+        except Exception as error:
+            reason = (str(error).strip().splitlines()[0] if str(error).strip()
+                      else type(error).__name__)
+            raise UserError(f'{recorded_bag}: cannot read recording ({reason})') from None
     if not forecasts:
         raise UserError(f'{recorded_bag}: holds no roll_forecast/trajectory messages')
     inputs = {c: (np.array(s), np.array(t)) for c, (s, t) in inputs.items()}
@@ -192,11 +192,16 @@ def score_adaptive(bag_path, model_paths, settings=None):
     at ticks in the second half whose whole horizon has truth. Returns RMSE per step (deg) and
     the interval coverage per step.
     """
+    forecaster, made = run_live_forecaster(bag_path, model_paths, settings)
+    return _score_second_half(bag_path, forecaster, made)
+
+
+def run_live_forecaster(bag_path, model_paths, settings=None):
+    """Drive a ``LiveForecaster`` over a bag: (forecaster, {tick: (roll, experts, bounds)})."""
     from roll_forecaster.data import bagio
-    from roll_forecaster.forecast import baselines, live
+    from roll_forecaster.forecast import live
 
     forecaster = live.LiveForecaster(model_paths, settings)
-    p, dt, d = forecaster.p, forecaster.dt, forecaster.d
     made = {}
 
     def keep(fc):
@@ -206,11 +211,20 @@ def score_adaptive(bag_path, model_paths, settings=None):
     live.drive(forecaster, bagio.read_bag(bag_path).channels, keep)
     if not made:
         raise UserError(f'{bag_path}: the forecaster made no forecast')
+    return forecaster, made
+
+
+def _score_second_half(bag_path, forecaster, made, live_made=None):
+    """Score ``made`` (and ``live_made``, a recording's) on the second half of the bag."""
+    from roll_forecaster.forecast import baselines
+
+    p, dt, d = forecaster.p, forecaster.dt, forecaster.d
     truth = roll_on_grid(bag_path, dt)
     windows = grid_windows(bag_path, dt, forecaster.channels, d)
     ticks = sorted(made)
     half = ticks[0] + (ticks[-1] - ticks[0]) // 2
     scored = [k for k in ticks if k > half and k in windows
+              and (live_made is None or k in live_made)
               and all(k + j in truth for j in range(1, p + 1))]
     fit = [k for k in sorted(windows) if k + p <= half and all(
         k + j in truth for j in range(1, p + 1))]
@@ -220,7 +234,10 @@ def score_adaptive(bag_path, model_paths, settings=None):
     arx = baselines.ARX().fit(np.stack([windows[k] for k in fit]),
                               np.array([[truth[k + j] for j in range(1, p + 1)] for k in fit]))
     test_windows = np.stack([windows[k] for k in scored])
-    forecasts = {'mixture': np.stack([made[k][0] for k in scored])}
+    forecasts = {}
+    if live_made is not None:
+        forecasts['live (recorded from the node)'] = np.stack([live_made[k][0] for k in scored])
+    forecasts['mixture'] = np.stack([made[k][0] for k in scored])
     expert_names = forecaster.names if forecaster.adaptive else [forecaster.experts[0].name]
     for i, name in enumerate(expert_names):
         forecasts[f'expert {name}'] = np.stack([made[k][1][i] for k in scored])
@@ -232,9 +249,10 @@ def score_adaptive(bag_path, model_paths, settings=None):
         return np.degrees(np.sqrt(np.mean((forecast - actual) ** 2, axis=0)))
     result = {'bag': str(bag_path), 'forecasts_scored': len(scored), 'p': p, 'dt': dt,
               'rmse_deg_per_step': {name: rmse(f).tolist() for name, f in forecasts.items()}}
-    if made[scored[0]][2] is not None:
-        lower = np.array([made[k][2][0] for k in scored])
-        upper = np.array([made[k][2][1] for k in scored])
+    source = live_made if live_made is not None else made
+    if source[scored[0]][2] is not None:
+        lower = np.array([source[k][2][0] for k in scored])
+        upper = np.array([source[k][2][1] for k in scored])
         result['interval_level'] = forecaster.settings.interval_level
         result['coverage_per_step'] = (((actual >= lower) & (actual <= upper)).mean(axis=0)
                                        .tolist())
@@ -242,3 +260,68 @@ def score_adaptive(bag_path, model_paths, settings=None):
         result['final_weights_mean_over_steps'] = dict(zip(
             expert_names, forecaster.mixture.weights.mean(axis=1).round(4).tolist()))
     return result
+
+
+def read_live_intervals(recorded_bag, forecasts, received):
+    """
+    Pair the recorded ``roll_forecast/interval`` messages with the trajectories, in order.
+
+    The node publishes a tick's interval just before its trajectory, on reliable topics; an
+    interval message carries no stamp, so the k-th interval belongs to the k-th trajectory.
+    Returns {tick: (lower [p], upper [p])}, or None when the counts differ.
+    """
+    typestore = get_typestore(Stores.ROS2_JAZZY)
+    bounds = []
+    with bagfile.open_bag(recorded_bag) as reader:
+        for connection, _, data in reader.messages():
+            if connection.topic.endswith('roll_forecast/interval'):
+                values = np.array(typestore.deserialize_cdr(data, connection.msgtype).data)
+                bounds.append((values[:len(values) // 2], values[len(values) // 2:]))
+    ticks = sorted(forecasts, key=lambda tick: received[tick])
+    return dict(zip(ticks, bounds)) if len(bounds) == len(ticks) else None
+
+
+def score_live_adaptive(recorded_bag, input_bag, model_paths, settings=None):
+    """
+    Score a node's recorded adaptive forecasts: parity with the offline run, second half.
+
+    The offline run is the same ``LiveForecaster`` driven over the input bag; the live
+    forecasts must equal it tick by tick. RMSE and coverage are those of the recorded
+    forecasts and intervals, beside the offline mixture, each expert, the in-situ ARX and
+    persistence on the same ticks.
+    """
+    forecaster, made = run_live_forecaster(input_bag, model_paths, settings)
+    live, received, inputs = read_recording(recorded_bag, forecaster.dt)
+    intervals = read_live_intervals(recorded_bag, live, received)
+    live_made = {k: (v, None, intervals.get(k) if intervals else None) for k, v in live.items()}
+    matched = sorted(set(live) & set(made))
+    result = _score_second_half(input_bag, forecaster, made, live_made)
+    latency = publish_to_forecast_latency(received, inputs, forecaster.channels, forecaster.dt)
+    result.update(
+        recording=str(recorded_bag), eligible_ticks=len(made), live_forecasts=len(live),
+        fraction_forecast=len(matched) / len(made),
+        max_abs_diff_rad=max((float(np.max(np.abs(live[k] - made[k][0]))) for k in matched),
+                             default=float('nan')),
+        intervals_recorded=intervals is not None,
+        latency_ms_median=float(np.median(latency) * 1e3) if len(latency) else float('nan'))
+    return result
+
+
+def adaptive_table(result):
+    """Markdown rows: each forecaster's mean and per-step RMSE (deg), then the coverage."""
+    rows = ['| forecaster | mean RMSE (deg) | step 1 | step 10 | step p |',
+            '|---|---|---|---|---|']
+    for name, steps in result['rmse_deg_per_step'].items():
+        rows.append(f'| {name} | {np.mean(steps):.4f} | {steps[0]:.4f} | '
+                    f'{steps[min(9, len(steps) - 1)]:.4f} | {steps[-1]:.4f} |')
+    lines = [f"{result['bag']}: {result['forecasts_scored']} forecasts of the second half", '',
+             *rows]
+    if 'coverage_per_step' in result:
+        coverage = result['coverage_per_step']
+        lines += ['', f"interval coverage at level {result['interval_level']:g} per step: "
+                  + ' '.join(f'{c:.3f}' for c in coverage)
+                  + f' (min {min(coverage):.3f}, max {max(coverage):.3f})']
+    if 'final_weights_mean_over_steps' in result:
+        lines += ['', 'final weights (mean over steps): ' + ', '.join(
+            f'{k} {v:.3f}' for k, v in result['final_weights_mean_over_steps'].items())]
+    return '\n'.join(lines)

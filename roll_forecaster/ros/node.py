@@ -13,6 +13,7 @@ forecast is ever made from a window that holds one; ``/diagnostics`` says what w
 """
 
 import math
+import os
 import pathlib
 import sys
 import time
@@ -25,6 +26,7 @@ import rclpy
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.exceptions import InvalidParameterValueException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+import rclpy.logging
 from rclpy.node import Node
 from rclpy.qos import qos_profile_sensor_data, QoSProfile, ReliabilityPolicy
 from rclpy.qos_overriding_options import QoSOverridingOptions
@@ -56,7 +58,8 @@ SUBSCRIPTION_EVENTS = SubscriptionEventCallbacks(use_default_callbacks=False)
 
 EXECUTORS = {'lean': LeanExecutor, 'rclpy': SingleThreadedExecutor}
 # Parameters that are settings of the ROS-free forecaster (roll_forecaster.forecast.live).
-SETTINGS = ('runtime', 'gauge_names', 'max_input_staleness', 'max_roll', 'gauge_frozen_after',
+SETTINGS = ('runtime', 'gauge_names', 'max_input_staleness', 'max_roll', 'max_wave_elevation',
+            'gauge_frozen_after',
             'interval_level', 'max_future_stamp', 'rls_expert', 'rls_forgetting', 'rls_ridge',
             'rls_warmup', 'mixture_discount', 'mixture_eta_scale', 'mixture_scale_free',
             'mixture_warmup', 'interval_adapt_rate')
@@ -123,6 +126,9 @@ PARAMETERS = {
     'max_roll': (input_checks.DEFAULT_MAX_ROLL, _descriptor(
         'rad: an IMU roll beyond this is rejected as physically impossible', read_only=False,
         low=0.1, high=math.pi)),
+    'max_wave_elevation': (input_checks.DEFAULT_MAX_ELEVATION, _descriptor(
+        'm: a gauge elevation beyond this is rejected as physically impossible',
+        read_only=False, low=0.01, high=1000.0)),
     'gauge_frozen_after': (input_checks.DEFAULT_FROZEN_AFTER, _descriptor(
         's: a gauge repeating one value this long is frozen; its samples are rejected',
         read_only=False, low=0.05, high=60.0)),
@@ -188,6 +194,7 @@ class RollForecaster(Node):
         self.over_budget = 0  # message callbacks (each at most one tick) over tick_budget
         self.over_budget_total = 0
         self.over_budget_longest = 0.0
+        self.jumps_reported = 0
         self.rate_since = time.monotonic()
         self.topics = {}
         self.subscriptions_by_channel = {}
@@ -305,6 +312,8 @@ class RollForecaster(Node):
                 self.diagnostics_timer = self.create_timer(parameter.value, self._diagnose)
             elif parameter.name == 'max_future_stamp':
                 fc.settings.max_future_stamp = parameter.value
+            elif parameter.name == 'max_wave_elevation':
+                fc.settings.max_wave_elevation = parameter.value
             elif parameter.name == 'max_roll':
                 fc.settings.max_roll = parameter.value
             elif parameter.name == 'gauge_frozen_after':
@@ -447,6 +456,16 @@ class RollForecaster(Node):
                 expert_trailing_rmse_deg=','.join(
                     f'{math.degrees(r):.4f}' for r in fc.mixture.trailing_rmse()),
                 rls_resets=fc.rls.resets if fc.rls is not None else 'none')
+        jumps = fc.assembler.jumps_forward - self.jumps_reported
+        self.jumps_reported = fc.assembler.jumps_forward
+        channel = fc.assembler.last_jump_channel
+        model.values += _key_values(
+            clock_jumps_forward=fc.assembler.jumps_forward,
+            last_jump_input=self.topics.get(channel, 'none') if channel else 'none')
+        if jumps:
+            model.level = DiagnosticStatus.WARN
+            model.message = (f'{jumps} forward clock jump(s) in the last period, the last on '
+                             f'{self.topics.get(channel, channel)}: the grid restarted there')
         over, self.over_budget = self.over_budget, 0
         self.over_budget_total += over
         model.values += _key_values(
@@ -502,6 +521,21 @@ def main(argv=None):
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
+    exit_now(0)
+
+
+def exit_now(code):
+    """
+    End the process once the node is shut down and its logs are flushed, without teardown.
+
+    Everything ROS is released in a few ms; the interpreter's own teardown (the finalizers of
+    torch and ONNX Runtime) took another 1.0-1.3 s here, which a supervisor that stops the node
+    with SIGINT or SIGTERM should not wait for (issue 13: exit 0 within 1 s in every state).
+    """
+    rclpy.logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
 
 
 if __name__ == '__main__':

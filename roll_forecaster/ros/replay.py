@@ -7,6 +7,10 @@ time, scaled by ``--rate`` (0: as fast as possible), on publishers with the reco
 ``use_sim_time`` follow the bag. ``--record OUT`` writes an MCAP bag of the played messages (log
 time = wall-clock publish time) and of ``--record-topics`` (log time = wall-clock receive time),
 which is what ``evaluate live`` scores and what the publish-to-forecast latency is measured on.
+The recording is flushed to disk at least once a second and its metadata.yaml kept current, so
+a replay killed at any moment leaves a bag every reader opens (``data.bagfile``);
+``--reindex DIR`` makes such a bag whole again (like ``ros2 bag reindex``). A bag whose
+metadata.yaml is missing or stale, or whose MCAP was cut off, is played from the MCAP itself.
 """
 
 import importlib
@@ -18,7 +22,7 @@ import rclpy
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from roll_forecaster import cli
-from rosbags.rosbag2 import Reader, StoragePlugin, Writer
+from roll_forecaster.data import bagfile
 from rosbags.typesys import get_typestore, Stores
 from tqdm import tqdm
 
@@ -71,32 +75,32 @@ def _parse_remaps(pairs):
 
 
 class Recorder:
-    """Write played and received messages to an MCAP bag; thread-safe."""
+    """Write played and received messages to a crash-safe MCAP bag (``bagfile.BagWriter``)."""
 
-    def __init__(self, node, path, topics):
+    def __init__(self, node, path, topics, custom_data=None):
         self.node = node
         self.typestore = get_typestore(Stores.ROS2_JAZZY)
         self.lock = threading.Lock()
         try:
-            self.writer = Writer(path, version=9, storage_plugin=StoragePlugin.MCAP)
-            self.writer.open()
-        except Exception as error:
-            raise cli.UserError(f'--record {path}: cannot write bag ({error})') from None
+            self.writer = bagfile.BagWriter(path, custom_data=custom_data)
+        except FileExistsError:
+            raise cli.UserError(f'--record {path}: exists already, not overwriting') from None
+        except OSError as error:
+            raise cli.UserError(f'--record {path}: cannot write bag ({error.strerror})') from None
+        self.writer.start_flushing()
         self.connections = {}
         self.wanted = {node.resolve_topic_name(t) for t in topics}
         self.subscriptions = {}
 
     def connection(self, topic, msgtype):
         if topic not in self.connections:
-            self.connections[topic] = self.writer.add_connection(
-                topic, msgtype, typestore=self.typestore)
+            self.connections[topic] = self.writer.add_connection(topic, msgtype, self.typestore)
         return self.connections[topic]
 
     def write(self, topic, msgtype, data):
-        stamp = time.time_ns()
         with self.lock:
             if self.writer is not None:
-                self.writer.write(self.connection(topic, msgtype), stamp, data)
+                self.writer.write(self.connection(topic, msgtype), time.time_ns(), data)
 
     def subscribe_new(self):
         """Subscribe to the wanted topics that have appeared in the graph since the last look."""
@@ -112,7 +116,7 @@ class Recorder:
     def close(self):
         with self.lock:
             writer, self.writer = self.writer, None
-            writer.close()
+        writer.close()
 
 
 def _reason(error):
@@ -121,12 +125,20 @@ def _reason(error):
 
 
 def _open_bag(path):
-    try:
-        reader = Reader(path)
-        reader.open()
-    except Exception as error:
-        raise cli.UserError(f'{path}: cannot read bag ({_reason(error)})') from None
-    return reader
+    """Open the bag to play from its MCAP itself; what was recovered is one warning line each."""
+    return bagfile.open_bag(path)
+
+
+def reindex(path):
+    """``--reindex DIR``: rewrite a cut-off MCAP whole, then metadata.yaml; print one line."""
+    info = bagfile.reindex(path)
+    meta = info['rosbag2_bagfile_information']
+    repaired = ''.join(f'; {name} was cut off: rewritten whole, the original kept as '
+                       f'{name}{bagfile.CUT_SUFFIX}' for name in info['repaired'])
+    print(f'replay: reindexed {path}: {meta["message_count"]} messages on '
+          f'{len(meta["topics_with_message_count"])} topic(s) in '
+          f'{len(meta["relative_file_paths"])} file(s), metadata.yaml written{repaired}')
+    return 0
 
 
 def _messages(reader, connections, start):
@@ -191,7 +203,12 @@ def main(argv=None):
     """Replay a bag; exit 0 at its end (or on SIGINT with --loop)."""
     argv = sys.argv if argv is None else ['replay', *argv]
     parser = cli.parser(__doc__.strip().splitlines()[0])
-    parser.add_argument('bag', help='rosbag2 directory (metadata.yaml + .mcap)')
+    parser.add_argument('bag', nargs='?',
+                        help='rosbag2 directory (metadata.yaml + .mcap; metadata.yaml may be '
+                        'missing or stale) or one .mcap file')
+    parser.add_argument('--reindex', metavar='DIR',
+                        help='only rewrite DIR/metadata.yaml from its MCAP (a cut-off MCAP is '
+                        'rewritten whole first) and exit')
     parser.add_argument('--rate', type=float, default=1.0,
                         help='playback speed factor; 0 plays as fast as possible')
     parser.add_argument('--loop', action='store_true', help='play again and again until SIGINT')
@@ -212,6 +229,12 @@ def main(argv=None):
     # FROM:=TO outside --ros-args would be taken by rcl as a (deprecated) remap: split by hand.
     ros_start = argv.index('--ros-args') if '--ros-args' in argv else len(argv)
     args = parser.parse_args(argv[1:ros_start])
+    if args.reindex is not None:
+        if args.bag is not None:
+            parser.error('--reindex DIR takes no bag to play')
+        return reindex(args.reindex)
+    if args.bag is None:
+        parser.error('the following arguments are required: bag')
     if args.rate < 0 or args.start_offset < 0 or args.wait_for_subscribers < 0:
         raise cli.UserError('--rate, --start-offset and --wait-for-subscribers must be >= 0')
     remaps = _parse_remaps(args.remap)
@@ -225,6 +248,10 @@ def main(argv=None):
                 raise cli.UserError(f'{args.bag}: bag has no topic(s) {sorted(unknown)}')
             connections = [c for c in connections if c.topic in wanted]
         if not sum(c.msgcount for c in connections):
+            cut = [s.path.name for s in reader.sources if s.recovered]
+            if cut and not reader.message_count:
+                raise cli.UserError(f'{args.bag}: cannot read bag ({", ".join(cut)} ends without '
+                                    'its summary and holds no complete message)')
             raise cli.UserError(f'{args.bag}: bag holds no messages'
                                 + (' on the selected topics' if args.topics else ''))
         for connection in connections:
@@ -256,7 +283,8 @@ def _run(argv, args, reader, connections, remaps):
             clock_pub = node.create_publisher(message_class('rosgraph_msgs/msg/Clock'),
                                               '/clock', CLOCK_QOS)
         if args.record:
-            recorder = Recorder(node, args.record, args.record_topics)
+            recorder = Recorder(node, args.record, args.record_topics,
+                                {'recorded_by': 'roll_forecaster replay', 'played': args.bag})
         spinner.start()
         deadline = time.monotonic() + args.wait_for_subscribers
         while (time.monotonic() < deadline and rclpy.ok()
