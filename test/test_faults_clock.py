@@ -28,7 +28,17 @@ def timed(rig, msg_type, topic):
     return received
 
 
-def stop_within(process, seconds=1.0):
+def start_and_listen(install, models, rig):
+    """Start the node with the default stamp policy; return (trajectories, diagnostics, node)."""
+    trajectories = timed(rig, JointTrajectory, '/roll_forecast/trajectory')
+    diagnostics = timed(rig, DiagnosticArray, '/diagnostics')
+    node = start_node(install, models['plain'], '-p', f'diagnostics_period:={PERIOD}',
+                      '-p', 'max_future_stamp:=1.0')
+    wait_until_connected(rig, node)
+    return trajectories, diagnostics, node
+
+
+def stop_within(process):
     """SIGINT the node; return (exit code, seconds it took)."""
     start = time.monotonic()
     process.send_signal(signal.SIGINT)
@@ -42,11 +52,7 @@ def model_values(array):
 
 
 def test_a_sensor_clock_that_syncs_to_wall_time(colcon_install, models, rig):
-    trajectories = timed(rig, JointTrajectory, '/roll_forecast/trajectory')
-    diagnostics = timed(rig, DiagnosticArray, '/diagnostics')
-    node = start_node(colcon_install, models['plain'], '-p', f'diagnostics_period:={PERIOD}',
-                      '-p', 'max_future_stamp:=1.0')
-    wait_until_connected(rig, node)
+    trajectories, diagnostics, node = start_and_listen(colcon_install, models, rig)
     publish(rig, clean_stream(0.01, 2.0), pace=1.0)  # 2 s stamped from boot (t = 0.01 s on)
     synced = time.time()
     synced_mono = time.monotonic()
@@ -83,11 +89,7 @@ def fuzzed(rng, now, count):
 
 
 def test_a_flood_of_fuzzed_messages_then_valid_data_with_faults(colcon_install, models, rig):
-    trajectories = timed(rig, JointTrajectory, '/roll_forecast/trajectory')
-    diagnostics = timed(rig, DiagnosticArray, '/diagnostics')
-    node = start_node(colcon_install, models['plain'], '-p', f'diagnostics_period:={PERIOD}',
-                      '-p', 'max_future_stamp:=1.0')
-    wait_until_connected(rig, node)
+    trajectories, diagnostics, node = start_and_listen(colcon_install, models, rig)
     rng = np.random.default_rng(13)
     flood = fuzzed(rng, time.time(), 10000)
     flood_wall = time.time()  # a fuzzed stamp up to here + max_future_stamp is taken in

@@ -298,12 +298,9 @@ class LiveForecaster:
     def push_gauge(self, channel, stamp, elevation):
         """Take one wave elevation of ``channel`` (``wave_<gauge>``); return the reason or None."""
         detector = self.frozen[channel]
-        stamp_reason = self._stamp_fault(stamp)
+        stamp_reason = self._refuse_stamp(channel, stamp)
         if stamp_reason:
-            self.received[channel] += 1
-            self._count_rejection(channel, stamp_reason)
-            self.assembler.reject(channel)  # no window spans where that sample was
-            return stamp_reason
+            return stamp_reason  # before the frozen check: an untrusted stamp says nothing
         reason = input_checks.gauge_fault(elevation, self.settings.max_wave_elevation)
         since = None if reason else detector.update(stamp, elevation)
         if since is not None:
@@ -326,18 +323,21 @@ class LiveForecaster:
         self.rejected_total[channel] += 1
         self.rejected_reason[channel] = reason
 
-    def _stamp_fault(self, stamp):
+    def _refuse_stamp(self, channel, stamp):
+        """Return why the stamp is refused (counted; the grid blocks its place), or None."""
         now = self.clock() if self.clock is not None else None
-        return input_checks.stamp_fault(stamp, now, self.settings.max_future_stamp)
+        reason = input_checks.stamp_fault(stamp, now, self.settings.max_future_stamp)
+        if reason:
+            self.received[channel] += 1
+            self._count_rejection(channel, reason)
+            self.assembler.reject(channel)  # no window spans where that sample was
+        return reason
 
     def _add(self, channel, stamp, value):
-        """Put a sample on the grid unless its stamp is rejected; return that reason or None."""
+        """Put a sample on the grid unless its stamp is refused; return that reason or None."""
         if channel == 'roll':
-            reason = self._stamp_fault(stamp)
+            reason = self._refuse_stamp(channel, stamp)
             if reason:
-                self.received[channel] += 1
-                self._count_rejection(channel, reason)
-                self.assembler.reject(channel)  # no window spans where that sample was
                 return reason
         self.received[channel] += 1
         restarts = self.assembler.restarts
