@@ -33,6 +33,6 @@ def shipped_model(name):
         share = pathlib.Path(get_package_share_directory('roll_forecaster'))
         if (share / 'models' / name).is_file():
             return str(share / 'models' / name)
-    except PackageNotFoundError:
+    except (PackageNotFoundError, OSError):  # not installed, or no AMENT_PREFIX_PATH at all
         pass
     return str(SOURCE_MODELS / name)
