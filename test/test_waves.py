@@ -112,8 +112,7 @@ def test_gauge_phase_lags_as_theory_predicts():
 
 def test_gauges_with_diffraction_keep_the_order():
     """The simulated gauges (incident + diffracted + radiated waves) lead as the wave travels."""
-    from roll_forecaster import simulate
-    from roll_forecaster.sim import hydro
+    from roll_forecaster.sim import hydro, scenarios
 
     model = hydro.HullModel()
     t = np.arange(0, 120, 0.05)
@@ -121,7 +120,7 @@ def test_gauges_with_diffraction_keep_the_order():
     for heading, lead, lag, distance in ((90.0, 1, 2, GAUGES['port'][1] - GAUGES['starboard'][1]),
                                          (180.0, 0, 1, GAUGES['bow'][0])):
         field = single_component(heading, 1.6, KCS_MODEL.speed)
-        z = simulate.gauge_series(model, field, t)
+        z = scenarios.gauge_series(model, field, t)
         basis = np.exp(-1j * abs(field.omega_e[0]) * t)
         phase = np.angle(np.sum(z[:, lag] * basis.conj()) / np.sum(z[:, lead] * basis.conj()))
         assert 0.5 * k * distance < phase < 1.5 * k * distance
