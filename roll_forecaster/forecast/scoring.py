@@ -221,7 +221,10 @@ def _score_second_half(bag_path, forecaster, made, live_made=None):
     p, dt, d = forecaster.p, forecaster.dt, forecaster.d
     truth = roll_on_grid(bag_path, dt)
     windows = grid_windows(bag_path, dt, forecaster.channels, d)
-    ticks = sorted(made)
+    # A recording that ends early (a killed recorder) is scored on the span it covers.
+    ticks = sorted(k for k in made if live_made is None or k <= max(live_made, default=-1))
+    if not ticks:
+        raise UserError(f'{bag_path}: the recording holds no forecast of this bag')
     half = ticks[0] + (ticks[-1] - ticks[0]) // 2
     scored = [k for k in ticks if k > half and k in windows
               and (live_made is None or k in live_made)
