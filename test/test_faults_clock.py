@@ -69,6 +69,7 @@ def test_a_sensor_clock_that_syncs_to_wall_time(colcon_install, models, rig):
     assert max(np.diff(arrivals)) <= 2 * PERIOD, np.diff(arrivals).max()
     values = model_values(diagnostics[-1][1])
     assert int(values['clock_jumps_forward']) >= 1
+    assert int(values['callbacks_over_budget']) >= 0 and float(values['tick_budget_ms']) == 20.0
     assert values['last_jump_input'] in ('imu', *(f'wave_height/{g}' for g in GAUGE_NAMES)) \
         or values['last_jump_input'].startswith('/')
 
