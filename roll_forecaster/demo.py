@@ -178,7 +178,7 @@ def main(argv=None):
     meta = artifact.load(models[0])[1]
     title = (f'{pathlib.Path(args.bag).name}: live, '
              + (f"{meta['arch']} d={meta['d']} p={meta['p']}" if args.model else
-                'adaptive mixture of ' + ', '.join(n[:-3] for n in DEFAULT_EXPERTS) + ' + RLS'))
+                f'adaptive mixture of the {len(DEFAULT_EXPERTS)} shipped models + RLS'))
     names = None if args.model else [n[:-3] for n in DEFAULT_EXPERTS] + ['rls']
     plot(out / 'forecast_vs_actual.png', recording, args.bag, score, float(meta['dt']),
          meta['p'], title, names)
