@@ -174,7 +174,9 @@ def test_a_crashed_recording_plays_every_complete_message_with_a_warning(
     received = collect(probe, PointStamped, '/wave_height/bow', raw=True)
     bag = crashed(tmp_path / 'crashed')
     (bag / 'metadata.yaml').unlink()
-    result = replay(colcon_install, bag, '--rate', '0')
+    # At the bag's own pace (10 ms apart): at --rate 0 the 40 messages outran the publisher's
+    # depth-10 history under load, and the probe missed some (1 full run in 4 failed here).
+    result = replay(colcon_install, bag, '--rate', '1')
     assert result.returncode == 0, result.stderr
     warnings = [line for line in result.stderr.splitlines() if 'warning' in line]
     assert any('crashed.mcap ends without its summary' in line and '40 complete' in line
@@ -185,6 +187,6 @@ def test_a_crashed_recording_plays_every_complete_message_with_a_warning(
         assert received == [bytes(raw) for _, _, raw in reader.messages()]
     result = replay(colcon_install, '--reindex', bag, wait=False)
     assert result.returncode == 0 and 'reindexed' in result.stdout, result.stderr
-    result = replay(colcon_install, bag, '--rate', '0')
+    result = replay(colcon_install, bag, '--rate', '1')
     assert result.returncode == 0 and 'warning' not in result.stderr, result.stderr
     wait_for(lambda: len(received) == 80)
