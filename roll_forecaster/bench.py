@@ -5,8 +5,11 @@ Benchmarks of the forecast path and of training, beside the physical floor and t
 command that made it. Parts: ``model`` (network latency, TorchScript vs eager, and the
 multiply-add floor at this machine's measured GEMM throughput), ``node`` (end to end over DDS on
 loopback: the node in its own process, the sensors and the forecast subscriber in this one),
-``replay`` (timing fidelity at rate 1), ``train`` (windows per second of one ``train`` run) and,
-as a separate longer mode, ``soak`` (RSS growth of the node over 10 minutes at 100 Hz).
+``replay`` (timing fidelity at rate 1), ``train`` (windows per second of one ``train`` run, and
+the fleet figures of the stream engine: windows/s for 1..cores processes under ``torchrun``, on
+a GPU when there is one, peak RSS against the number of bags, the epoch of a fleet-year
+extrapolated; docs/fleet.md) and, as a separate longer mode, ``soak`` (RSS growth of the node
+over 10 minutes at 100 Hz).
 """
 
 import argparse
@@ -15,7 +18,9 @@ import os
 import pathlib
 import platform
 import shlex
+import subprocess
 import sys
+import tempfile
 import time
 
 import numpy as np
@@ -33,6 +38,8 @@ GOALS = {
     'node_cpu_percent_100hz': 5.0,
     'soak_rss_growth_mb': 5.0,
 }
+FLEET_GOALS = {'rss_ratio_band': 0.10, 'process_efficiency': 0.8}
+FLEET_YEAR_WINDOWS = 50 * 365.25 * 24 * 3600 * 10  # 50 ships, a year at 10 Hz: 1.58e10 windows
 ARCHS = ('convlstmpnet', 'lstm', 'cnn')
 PARTS = ('model', 'node', 'replay', 'train', 'soak')
 
@@ -109,7 +116,7 @@ def bench_model(calls):
     return result
 
 
-def bench_train(data, epochs):
+def bench_train(data, epochs, arch='convlstmpnet'):
     """Wall time and windows per second of one `train` run on ``data``."""
     from roll_forecaster.data import dataset
     from roll_forecaster.forecast import training
@@ -118,12 +125,184 @@ def bench_train(data, epochs):
     protocol = training.Protocol(max_epochs=epochs, patience=epochs)
     splits = training.make_splits(series, list(series[0].channels), 20, 20, protocol)
     start = time.perf_counter()
-    _, history = training.train('convlstmpnet', splits, seed=0, protocol=protocol)
+    _, history = training.train(arch, splits, seed=0, protocol=protocol)
     wall = time.perf_counter() - start
     windows = len(splits.fit.y) * history['epochs_run']
-    return {'data': [str(p) for p in data], 'arch': 'convlstmpnet',
+    return {'data': [str(p) for p in data], 'arch': arch,
             'epochs': history['epochs_run'], 'train_windows': int(len(splits.fit.y)),
             'wall_s': wall, 'windows_per_s': windows / wall}
+
+
+def ensure_fleet(fleet_dir, ships, hours):
+    """Simulate the benchmark fleet (``simulate --preset fleet``) unless it is there already."""
+    fleet_dir = pathlib.Path(fleet_dir)
+    stamp = fleet_dir / 'bench_fleet.json'
+    wanted = {'ships': ships, 'hours': hours, 'jobs': os.cpu_count()}
+    if stamp.is_file():
+        made = json.loads(stamp.read_text())
+        if {k: made.get(k) for k in ('ships', 'hours')} == {'ships': ships, 'hours': hours}:
+            return made
+    command = [sys.executable, '-m', 'roll_forecaster.simulate', '--preset', 'fleet',
+               '--ships', str(ships), '--hours', f'{hours:g}', '--quiet', '--out', str(fleet_dir)]
+    start = time.perf_counter()
+    result = subprocess.run(command, capture_output=True, text=True, env=os.environ.copy())
+    if result.returncode:
+        raise cli.UserError(f'fleet simulation failed: {result.stderr.strip()[-300:]}')
+    made = dict(wanted, wall_s=time.perf_counter() - start,
+                command='python -m roll_forecaster.simulate ' + shlex.join(command[3:]),
+                bags=[str(fleet_dir / f'ship_{k:03d}') for k in range(ships)])
+    stamp.write_text(json.dumps(made, indent=1))
+    return made
+
+
+def _tree_pids(pid):
+    """Return ``pid`` and its descendants (from /proc/PID/task/*/children)."""
+    pids, todo = [], [pid]
+    while todo:
+        current = todo.pop()
+        pids.append(current)
+        for task in pathlib.Path(f'/proc/{current}/task').glob('*'):
+            try:
+                todo += [int(c) for c in (task / 'children').read_text().split()]
+            except OSError:
+                pass
+    return pids
+
+
+def _vm_hwm_mb(pid):
+    try:
+        for line in pathlib.Path(f'/proc/{pid}/status').read_text().splitlines():
+            if line.startswith('VmHWM:'):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return 0.0
+
+
+def start_train(train_args, out, log, processes=None):
+    """Start ``train`` (under ``torchrun`` with ``processes``) writing ``out``; the Popen."""
+    if processes is None:
+        command = [sys.executable, '-m', 'roll_forecaster.train']
+    else:
+        command = [str(pathlib.Path(sys.executable).with_name('torchrun')), '--standalone',
+                   '--nproc-per-node', str(processes), '-m', 'roll_forecaster.train']
+    env = dict(os.environ, OMP_NUM_THREADS='1')
+    return subprocess.Popen(command + list(train_args) + ['--out', str(out)],
+                            stdout=log, stderr=subprocess.STDOUT, env=env)
+
+
+def run_train(train_args, processes=None, timeout=3600):
+    """
+    Run ``train`` (under ``torchrun`` with ``processes``); return (meta, peak RSS MB, wall s).
+
+    The peak RSS is the largest VmHWM (high-water mark of a process's own address space) among
+    the processes of the run, polled every 20 ms; ``ru_maxrss`` would include the bench's own
+    RSS, which a child inherits as its high-water mark when it is forked.
+    """
+    from roll_forecaster.forecast import artifact
+
+    with tempfile.TemporaryDirectory(prefix='bench_train_') as tmp:
+        out = pathlib.Path(tmp) / 'model.pt'
+        start = time.perf_counter()
+        peaks = {}
+        with open(pathlib.Path(tmp) / 'log', 'w+') as log:
+            child = start_train(train_args, out, log, processes)
+            try:
+                while child.poll() is None:
+                    for pid in _tree_pids(child.pid):
+                        peaks[pid] = max(peaks.get(pid, 0.0), _vm_hwm_mb(pid))
+                    if time.perf_counter() - start > timeout:
+                        raise cli.UserError(f'train ran over {timeout} s')
+                    time.sleep(0.02)
+            except BaseException:
+                child.kill()
+                child.wait()
+                raise
+            wall = time.perf_counter() - start
+            if child.returncode:
+                log.seek(0)
+                raise cli.UserError(f'train failed ({shlex.join(list(train_args))}): '
+                                    f'{log.read().strip()[-500:]}')
+        _, meta = artifact.load(out)
+    recorded = meta['training'].get('timing', {}).get('peak_rss_mb_by_rank', [])
+    return meta, max([*peaks.values(), *recorded, 0.0]), wall
+
+
+def run_independent(train_args, count):
+    """Run ``count`` one-process ``train`` runs at once; return their summed windows/s."""
+    with tempfile.TemporaryDirectory(prefix='bench_train_') as tmp:
+        children = []
+        for k in range(count):
+            log = open(pathlib.Path(tmp) / f'log{k}', 'w')
+            children.append((start_train(train_args, pathlib.Path(tmp) / f'{k}.pt', log), log))
+        rates = []
+        for k, (child, log) in enumerate(children):
+            child.wait()
+            log.close()
+            if child.returncode:
+                raise cli.UserError(f'independent train run {k} failed: '
+                                    f'{(pathlib.Path(tmp) / f"log{k}").read_text()[-500:]}')
+            from roll_forecaster.forecast import artifact
+            rates.append(_epoch_rate(artifact.load(pathlib.Path(tmp) / f'{k}.pt')[1]))
+    return float(sum(rates)), rates
+
+
+def _epoch_rate(meta):
+    """Median over epochs of the windows per second of the stream engine (steps + validation)."""
+    run, timing = meta['training']['distributed'], meta['training']['timing']
+    return float(np.median([run['windows_per_epoch'] / s for s in timing['epoch_s']]))
+
+
+def bench_fleet(fleet_dir, bag_counts, hours, epochs, batches, max_processes):
+    """Measure the stream engine on a simulated fleet: throughput, GPU, peak RSS, fleet-year."""
+    made = ensure_fleet(fleet_dir, max(bag_counts), hours)
+    bags = made['bags']
+    small = bags[:min(bag_counts)]
+    cache = pathlib.Path(fleet_dir) / 'train_cache'
+    common = ['--max-epochs', str(epochs), '--patience', str(epochs), '--cache', str(cache)]
+    result = {'fleet': {k: made[k] for k in ('ships', 'hours', 'wall_s', 'command', 'jobs')},
+              'throughput_bags': len(small), 'epochs': epochs, 'throughput': [],
+              'memory_rss': []}
+    runs = [(batch, n) for batch in batches for n in range(1, max_processes + 1)]
+    for batch, n in tqdm(runs, desc='fleet throughput', file=sys.stderr):
+        meta, rss, wall = run_train(['--bag', *small, '--batch-size', str(batch), *common], n)
+        run = meta['training']['distributed']
+        result['throughput'].append({
+            'processes': n, 'device': run['device'], 'batch_per_process': batch,
+            'global_batch': run['global_batch'], 'learning_rate': run['learning_rate'],
+            'windows_per_epoch': run['windows_per_epoch'],
+            'epoch_s': meta['training']['timing']['epoch_s'], 'windows_per_s': _epoch_rate(meta),
+            'fit_windows': meta['training']['data_seen']['windows']['fit'], 'wall_s': wall,
+            'peak_rss_mb_largest_process': rss})
+        if n > 1:  # right after: n trainings at once without gradient exchange (the ceiling)
+            total, rates = run_independent(['--bag', *small, '--batch-size', str(batch),
+                                            *common], n)
+            result.setdefault('independent', []).append(
+                {'processes': n, 'batch_per_process': batch, 'windows_per_s': total,
+                 'each': rates})
+    if torch.cuda.is_available():
+        result['gpu'] = []
+        for batch in sorted(set(batches) | {4096}):
+            meta, rss, wall = run_train(['--bag', *small, '--device', 'cuda', '--batch-size',
+                                         str(batch), *common], 1)
+            run = meta['training']['distributed']
+            result['gpu'].append({'processes': 1, 'device': run['device_name'],
+                                  'batch_per_process': batch, 'windows_per_s': _epoch_rate(meta),
+                                  'wall_s': wall})
+    else:
+        result['gpu'] = 'none: no CUDA device is visible to this torch ' + torch.__version__
+    npz = [f'{bag}.npz' for bag in small]
+    result['memory_engine'] = bench_train(npz, epochs, arch='convlstmpnet_highway')
+    for count in tqdm(bag_counts, desc='fleet peak RSS', file=sys.stderr):
+        for engine in ('stream', 'memory'):
+            meta, rss, wall = run_train(['--bag', *bags[:count], '--engine', engine,
+                                         '--max-epochs', '1', '--patience', '1'])
+            windows = (meta['training']['data_seen']['windows'] if engine == 'stream'
+                       else None)
+            result['memory_rss'].append({'bags': count, 'engine': engine, 'peak_rss_mb': rss,
+                                         'windows': windows, 'wall_s': wall})
+    result['fleet_year_windows'] = FLEET_YEAR_WINDOWS
+    return result
 
 
 def node_section(results):
@@ -175,6 +354,69 @@ def node_section(results):
               f"{first['latency_ms']['p99']:.2f}); CPU ≤ {GOALS['node_cpu_percent_100hz']} % "
               f"at 100 Hz (measured {first['cpu_percent_of_one_core']:.1f}){soak_note}; no "
               f"missed tick at 1 kHz (missed {at_1khz.get('missed_ticks', '–')}).", '']
+    return lines
+
+
+def fleet_section(results):
+    """Markdown of the stream engine's figures (``train`` part)."""
+    f = results['fleet_train']
+    fleet = f['fleet']
+    lines = ['## Fleet training (stream engine, `torchrun`)', '',
+             f"Data: `{fleet['command']}` ({fleet['ships']} ships x {fleet['hours']:g} h, "
+             'KG, heading, Hs, Tp and seed varied per ship), simulated in '
+             f"{fleet['wall_s']:.0f} s wall over {fleet['jobs']} processes. Throughput on the "
+             f"first {f['throughput_bags']} bags, convlstmpnet_highway d = p = 20, "
+             f"{f['epochs']} epochs per run, one thread per process; windows/s = windows per "
+             'epoch / epoch time (steps and the validation pass), median over the epochs. '
+             'Fleet-year epoch: 50 ships x 1 year at 10 Hz = '
+             f"{f['fleet_year_windows']:.3g} windows at that rate.", '',
+             '| processes | device | batch per process (global) | lr | windows/s | '
+             'x one process, same batch | per-process efficiency | fleet-year epoch |',
+             '|---|---|---|---|---|---|---|---|']
+    single = {r['batch_per_process']: r['windows_per_s'] for r in f['throughput']
+              if r['processes'] == 1}
+    ceilings = {(r['processes'], r['batch_per_process']): r for r in f.get('independent', [])}
+    for r in f['throughput']:
+        speedup = r['windows_per_s'] / single[r['batch_per_process']]
+        days = f['fleet_year_windows'] / r['windows_per_s'] / 86400
+        how = 'torchrun, DDP' if r['processes'] > 1 else 'torchrun'
+        lines.append(f"| {r['processes']} ({how}) | {r['device']} | {r['batch_per_process']} "
+                     f"({r['global_batch']}) | {r['learning_rate']:.3g} | "
+                     f"{r['windows_per_s']:.0f} | {speedup:.2f} | "
+                     f"{speedup / r['processes']:.2f} | {days:.0f} days |")
+        ceiling = ceilings.get((r['processes'], r['batch_per_process']))
+        if ceiling:
+            speedup = ceiling['windows_per_s'] / single[r['batch_per_process']]
+            lines.append(f"| {r['processes']} independent runs at once, right after (no "
+                         f"gradient exchange: the machine's ceiling) | cpu | "
+                         f"{r['batch_per_process']} | | {ceiling['windows_per_s']:.0f} | "
+                         f"{speedup:.2f} | {speedup / r['processes']:.2f} | |")
+    for r in f['gpu'] if isinstance(f['gpu'], list) else []:
+        days = f['fleet_year_windows'] / r['windows_per_s'] / 86400
+        lines.append(f"| 1 | {r['device']} | {r['batch_per_process']} | | "
+                     f"{r['windows_per_s']:.0f} | | | {days:.1f} days |")
+    m = f['memory_engine']
+    lines += ['', f"GPU: {f['gpu'] if isinstance(f['gpu'], str) else 'rows above'}. The memory "
+              f"engine (one process, all windows in memory, batch 50) on the same ships' grid "
+              f"arrays: {m['windows_per_s']:.0f} windows/s ({m['epochs']} epochs over "
+              f"{m['train_windows']} windows in {m['wall_s']:.1f} s). Goal: N processes >= "
+              f"{FLEET_GOALS['process_efficiency']} N x one process, up to the "
+              f'{os.cpu_count()} cores here.', '',
+              '| bags | engine | fit / validation / test windows | peak RSS MB | wall s |',
+              '|---|---|---|---|---|']
+    for r in f['memory_rss']:
+        w = r['windows']
+        windows = f"{w['fit']} / {w['validation']} / {w['test']}" if w else 'same'
+        lines.append(f"| {r['bags']} | {r['engine']} | {windows} | {r['peak_rss_mb']:.0f} | "
+                     f"{r['wall_s']:.0f} |")
+    stream = {r['bags']: r['peak_rss_mb'] for r in f['memory_rss'] if r['engine'] == 'stream'}
+    if len(stream) > 1:
+        low, high = min(stream), max(stream)
+        change = stream[high] / stream[low] - 1
+        lines += ['', f'Peak RSS of `train --bag` (one process, one epoch; VmHWM, the high-water '
+                  f'mark of its own address space) from {low} to {high} bags: '
+                  f"{100 * change:+.1f} % (goal within ±{100 * FLEET_GOALS['rss_ratio_band']:.0f}"
+                  ' %).', '']
     return lines
 
 
@@ -237,6 +479,8 @@ def write_report(results, out_dir):
             lines += ['Full reproduction (`evaluate studies`): '
                       f"{results['full_reproduction_wall_s'] / 60:.1f} min, from "
                       'docs/results.json.', '']
+    if 'fleet_train' in results:
+        lines += fleet_section(results)
     (out_dir / 'benchmarks.md').write_text('\n'.join(lines))
     return out_dir / 'benchmarks.md'
 
@@ -259,6 +503,19 @@ def main(argv=None):
     parser.add_argument('--data', nargs='+',
                         default=[str(REPO / 'datasets' / 'paper' / 'paper_090.npz')])
     parser.add_argument('--epochs', type=int, default=5)
+    parser.add_argument('--fleet-dir', default=str(REPO / 'datasets' / 'bench_fleet'),
+                        help='train: the simulated fleet (made once by simulate --preset fleet)')
+    parser.add_argument('--fleet-bags', type=int, nargs='+', default=[10, 100],
+                        help='train: bag counts for peak RSS (the smallest: throughput)')
+    parser.add_argument('--fleet-hours', type=float, default=0.05, help='train: hours per bag')
+    parser.add_argument('--fleet-epochs', type=int, default=3,
+                        help='train: epochs per throughput run')
+    parser.add_argument('--fleet-batches', type=int, nargs='+', default=[50, 500],
+                        help='train: batch sizes per process for the throughput runs')
+    parser.add_argument('--max-processes', type=int, default=os.cpu_count(),
+                        help='train: throughput for 1..this many processes (torchrun)')
+    parser.add_argument('--no-fleet', action='store_true',
+                        help='train: only the one-process run on --data')
     parser.add_argument('--baseline-install', metavar='PREFIX',
                         help='also run the node of this colcon install (an earlier commit) at '
                         '100 Hz, for before/after figures in the same run')
@@ -310,6 +567,12 @@ def main(argv=None):
         results['replay'] = rig.bench_replay(args.install, args.bag, 20.0)
     if 'train' in args.parts:
         results['train'] = bench_train(args.data, args.epochs)
+        if not args.no_fleet:
+            if min(args.fleet_bags) < 1 or args.fleet_epochs < 1 or args.max_processes < 1:
+                raise cli.UserError('need --fleet-bags, --fleet-epochs, --max-processes >= 1')
+            results['fleet_train'] = bench_fleet(
+                args.fleet_dir, sorted(set(args.fleet_bags)), args.fleet_hours,
+                args.fleet_epochs, args.fleet_batches, args.max_processes)
         summary = REPO / 'docs' / 'results.json'
         if summary.is_file():
             results['full_reproduction_wall_s'] = json.loads(summary.read_text()).get(

@@ -13,12 +13,18 @@ roll restoring), not CFD. Presets:
 - ``--preset intervals``: per heading three noisy calibration runs (``calib_150_0.npz`` ...) and
   three noisy check runs (``check_150_0.npz`` ...), 600 s each, with seeds of their own: the data
   on which forecast intervals are calibrated and their coverage checked (``intervals``).
+- ``--preset fleet``: ``--ships N`` noisy runs of ``--hours H`` each (``ship_000/`` bags and
+  ``ship_000.npz`` ...), loading (KG), heading, Hs, Tp and seed drawn per ship and recorded in
+  each bag's scenario; simulated in parallel over ``--jobs`` processes (default: every core).
 
 Without a preset, one scenario from the options (``--name`` sets the file names).
 """
 
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
 import json
+import multiprocessing
+import os
 import pathlib
 import shutil
 import sys
@@ -115,12 +121,49 @@ def produce(out, runs, bags, truth=False, quiet=False):
     return done
 
 
+def _produce_one(out, scenario, bags):
+    """Simulate and write one scenario (a worker of ``produce_parallel``); return its summary."""
+    try:
+        run = scenarios.run_scenario(scenario)
+    except FloatingPointError as error:
+        raise UserError(f"{scenario['name']}: {error}") from None
+    _write_outputs(out, scenario, run, bags)
+    return _summary(scenario, run)
+
+
+def produce_parallel(out, runs, bags, jobs, quiet=False):
+    """Simulate the scenarios over ``jobs`` processes; returns [(scenario, None)] in order."""
+    jobs = max(1, min(jobs, len(runs)))
+    done = []
+    bar = None
+    if not quiet:
+        from tqdm import tqdm
+        bar = tqdm(total=len(runs), desc=f'fleet ({jobs} processes)', unit='ship',
+                   file=sys.stderr, leave=False, disable=None)
+    context = multiprocessing.get_context('fork')
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=context) as pool:
+        futures = [pool.submit(_produce_one, out, scenario, bags) for scenario in runs]
+        for scenario, future in zip(runs, futures):
+            summary = future.result()
+            if bar is not None:
+                bar.update(1)
+                bar.write(summary)
+            done.append((scenario, None))
+    if bar is not None:
+        bar.close()
+    return done
+
+
 def build_parser():
     """Build the command-line interface."""
     p = make_parser(__doc__.strip().splitlines()[0])
     p.add_argument('--out', type=pathlib.Path, help='output directory (created)')
-    p.add_argument('--preset', choices=('paper', 'benchmark', 'intervals'),
+    p.add_argument('--preset', choices=('paper', 'benchmark', 'intervals', 'fleet'),
                    help='a predefined dataset set')
+    p.add_argument('--ships', type=int, default=10, help='fleet preset: number of ships (bags)')
+    p.add_argument('--hours', type=float, default=1.0, help='fleet preset: hours per ship')
+    p.add_argument('--jobs', type=int, default=os.cpu_count() or 1,
+                   help='fleet preset: parallel simulation processes')
     p.add_argument('--heading', type=float, default=90.0,
                    help='wave heading, deg (180 head seas, 90 from port; 0..360)')
     p.add_argument('--duration', type=float, default=None,
@@ -211,6 +254,11 @@ def _validate_args(args):
         if args.dt > 0.05:
             raise UserError(
                 f'--dt {args.dt:g} s is too large for RK4 on this model (at most 0.05)')
+    if args.preset == 'fleet' and not (args.ships >= 1 and args.jobs >= 1 and
+                                       np.isfinite(args.hours) and args.hours > 0):
+        raise UserError('--preset fleet needs --ships >= 1, --hours > 0 and --jobs >= 1')
+    if args.preset == 'fleet' and (args.validate or args.figures or args.report):
+        raise UserError('--preset fleet has no validation report (use a single scenario)')
     if args.out is None and (args.preset or not (args.validate or args.figures or args.report)):
         raise UserError('--out DIR is required')
 
@@ -238,6 +286,10 @@ def main(argv=None):
         elif args.preset == 'intervals':
             runs = scenarios.interval_scenarios(args, _noise_from_args(args, sensors.SEA_SENSORS))
             done = produce(out, runs, bags=args.bags and not args.no_bags, quiet=args.quiet)
+        elif args.preset == 'fleet':
+            runs = scenarios.fleet_scenarios(args, _noise_from_args(args, sensors.SEA_SENSORS))
+            done = produce_parallel(out, runs, bags=not args.no_bags, jobs=args.jobs,
+                                    quiet=args.quiet)
         else:
             noise = _noise_from_args(args, sensors.NO_NOISE)
             duration = args.duration if args.duration_given else scenarios.DEFAULTS['duration']

@@ -2,19 +2,27 @@
 Train one configuration (model, channels, d, p, data, seed) and write its TorchScript artifact.
 
 Data come from the simulator's grid arrays (``--data``) or from rosbag2 bags of a real ship
-(``--bag``), placed on the model grid by the node's own grid code; each contiguous bag segment
-is split chronologically like a simulated run.
+(``--bag``: bags, directories of bags, globs), placed on the model grid by the node's own grid
+code; each contiguous bag segment is split chronologically like a simulated run.
+
+Two engines (``--engine``): ``memory`` holds every window in memory (grid arrays in one process:
+the paper's studies); ``stream`` (bags, ``torchrun``, CUDA) forms windows on the fly from a
+first pass's cache, so memory stays flat in the data size, and runs PyTorch DDP when started by
+``torchrun --nproc-per-node N -m roll_forecaster.train ...`` (docs/fleet.md). The artifact is
+always the CPU TorchScript file the node loads, written by rank 0.
 """
 
 import json
+import os
 import pathlib
 import sys
+import time
 
 import numpy as np
 from roll_forecaster import CHANNELS, cli
 from roll_forecaster.data.dataset import load_series
 from roll_forecaster.data.grid import segments_from_bag
-from roll_forecaster.forecast import training
+from roll_forecaster.forecast import fleet, training
 from roll_forecaster.forecast.artifact import save
 from roll_forecaster.forecast.artifact import save_checkpoint
 from roll_forecaster.forecast.baselines import ARX, persistence_forecast
@@ -66,13 +74,18 @@ def baseline_rmse(splits, labels):
     return rows
 
 
-@cli.run_main
-def main(argv=None):
-    """Command line: see ``train --help``."""
+ENGINES = ('auto', 'memory', 'stream')
+
+
+def build_parser():
+    """Build the command-line interface."""
     parser = cli.parser(__doc__.strip().splitlines()[0])
     source = parser.add_argument_group('data (one or both)')
-    source.add_argument('--data', nargs='+', default=[], help='grid-array .npz files (simulate)')
-    source.add_argument('--bag', nargs='+', default=[], help='rosbag2 bags to train on')
+    source.add_argument('--data', nargs='+', default=[],
+                        help='grid-array .npz files (simulate), or globs of them')
+    source.add_argument('--bag', nargs='+', default=[],
+                        help='rosbag2 bags to train on: bags, directories holding bags (all '
+                        "levels), globs ('fleet/ship_*', 'fleet/**')")
     parser.add_argument('--arch', choices=sorted(ARCHS), default='convlstmpnet_highway',
                         help='network; the default adds a linear highway that starts at the '
                         "validated ARX (convlstmpnet: the paper's own net)")
@@ -92,23 +105,64 @@ def main(argv=None):
     parser.add_argument('--quick', action='store_true', help='3 epochs (tests)')
     parser.add_argument('--out', required=True, help='TorchScript model file to write')
     parser.add_argument('--checkpoint', help='also save the eager weights here (for export)')
+    fleet_group = parser.add_argument_group('streaming and distributed training (docs/fleet.md)')
+    fleet_group.add_argument('--engine', choices=ENGINES, default='auto',
+                             help='auto: stream for bags, under torchrun or on CUDA; memory for '
+                             'grid arrays in one process (as before)')
+    fleet_group.add_argument('--device', choices=fleet.DEVICES, default='auto',
+                             help='auto: CUDA if available (stream engine), else CPU')
+    fleet_group.add_argument('--batch-size', type=int, default=training.Protocol.batch_size,
+                             help='windows per step per process (global batch: x world size)')
+    fleet_group.add_argument('--lr-scaling', choices=fleet.LR_SCALINGS, default='sqrt',
+                             help='learning rate 1e-3 x sqrt (or x, or 1) of global batch / 50')
+    fleet_group.add_argument('--workers', type=int, default=0,
+                             help='DataLoader worker processes per process (0: in process)')
+    fleet_group.add_argument('--shuffle-buffer', type=int, default=fleet.SHUFFLE_BUFFER,
+                             help='windows in the bounded shuffle buffer of each stream')
+    fleet_group.add_argument('--cache', help="keep the first pass's grid cache here (reused "
+                             'for unchanged bags; default: a temporary folder, removed)')
+    fleet_group.add_argument('--threads', type=int, default=1,
+                             help='torch threads per process')
+    return parser
+
+
+@cli.run_main
+def main(argv=None):
+    """Command line: see ``train --help``."""
+    parser = build_parser()
     args = parser.parse_args(argv)
     if not args.data and not args.bag:
         parser.error('give --data and/or --bag')
     if args.lookback < 1 or args.horizon < 1:
         raise cli.UserError('d and p must be positive')
-    torch.set_num_threads(1)
+    if args.batch_size < 1 or args.workers < 0 or args.threads < 1 or args.shuffle_buffer < 1:
+        raise cli.UserError('--batch-size, --threads and --shuffle-buffer must be positive, '
+                            '--workers >= 0')
+    torch.set_num_threads(args.threads)
     try:
         config = make_config(args.arch, **json.loads(args.hyperparameters))
     except (ValueError, TypeError) as error:
         raise cli.UserError(f'bad --hyperparameters: {error}') from None
     hyperparameters = hyperparameters_of(config)
     channels = parse_channels(args.channels)
+    engine = args.engine
+    if engine == 'auto':
+        stream = (args.bag or fleet.launched_by_torchrun()
+                  or fleet.resolve_device(args.device) == 'cuda')
+        engine = 'stream' if stream else 'memory'
+    if engine == 'stream':
+        return main_stream(args, channels, hyperparameters)
+    if fleet.launched_by_torchrun() and int(os.environ['WORLD_SIZE']) > 1:
+        raise cli.UserError('--engine memory runs in one process; under torchrun use stream')
+    if args.device == 'cuda':
+        raise cli.UserError('--engine memory trains on the CPU; use --engine stream for CUDA')
     dt = args.dt if args.dt is not None else (0.1 if args.bag and not args.data else None)
-    series, labels = read_data(args.data, args.bag, dt, channels)
+    bags = fleet.expand_bags(args.bag) if args.bag else []
+    series, labels = read_data(fleet.expand_data(args.data), bags, dt, channels)
     protocol = training.Protocol(max_epochs=3 if args.quick else args.max_epochs,
                                  patience=args.patience, balance=args.balance,
-                                 max_fit_windows=args.max_fit_windows)
+                                 max_fit_windows=args.max_fit_windows,
+                                 batch_size=args.batch_size)
     splits = training.make_splits(series, channels, args.lookback, args.horizon, protocol)
     with tqdm(total=protocol.max_epochs, desc=f'train {args.arch}', unit='epoch') as bar:
         def progress(epoch, loss):
@@ -134,19 +188,120 @@ def main(argv=None):
     save(module, meta, args.out)
     if args.checkpoint:
         save_checkpoint(module, meta, args.checkpoint)
+    report(args, meta, history, labels, validation)
+
+
+def report(args, meta, history, labels, validation, pooled=None, limit=None):
+    """Print what was written: the artifact, the validation RMSE, the ARX ridge, test RMSE."""
+    channels = meta['channels']
     print(f'wrote {args.out}: {args.arch} d={args.lookback} p={args.horizon} '
           f"dt={meta['dt']} channels={','.join(channels)}; validation RMSE "
-          f'{validation.mean():.4f} deg (mean over steps)')
+          f'{np.mean(validation):.4f} deg (mean over steps)')
     if 'highway_arx' in history:
         chosen = history['highway_arx']
         print(f"highway ARX ridge chosen on validation: {chosen['ridge']:g} (validation RMSE "
               f"{chosen['validation_rmse_deg']:.4f} deg); best epoch {history['best_epoch']} "
               f"of {history['epochs_run']}")
-    for label in labels:
+    by_heading = meta['test_rmse_deg_per_step_by_heading']
+    shown = labels if limit is None else labels[:limit]
+    for label in shown:
+        if label not in by_heading:
+            continue
         row = [f'{args.arch} {np.mean(by_heading[label]):.4f}']
         for name, scores in meta['baseline_test_rmse_deg_per_step_by_heading'].items():
             row.append(f'{name} {np.mean(scores[label]):.4f}')
         print(f"test RMSE deg, {label}: {', '.join(row)}")
+    if len(shown) < len(labels):
+        print(f'... {len(labels) - len(shown)} more series in the artifact metadata')
+    if pooled is not None:
+        row = [f"{args.arch if name == 'model' else name} {np.mean(scores):.4f}"
+               for name, scores in pooled.items()]
+        print(f"test RMSE deg, all {len(labels)} series: {', '.join(row)}")
+
+
+def main_stream(args, channels, hyperparameters):
+    """Run the stream engine (one process, or every rank under torchrun); rank 0 writes."""
+    context = fleet.start(args.device)
+    try:
+        return _stream(context, args, channels, hyperparameters)
+    except cli.UserError:
+        if context.rank == 0:
+            raise
+        return 2  # rank 0 prints the one line
+    finally:
+        fleet.stop(context)
+
+
+def _stream(context, args, channels, hyperparameters):
+    started = time.perf_counter()
+    data = fleet.expand_data(args.data) if args.data else []
+    bags = fleet.expand_bags(args.bag) if args.bag else []
+    sources = [fleet.Source(str(p), 'data', i) for i, p in enumerate(data)]
+    sources += [fleet.Source(str(p), 'bag', len(sources) + i) for i, p in enumerate(bags)]
+    dt = args.dt
+    if dt is None:
+        dt = load_series(data[0]).dt if data else 0.1
+    layout = fleet.Layout(list(dict.fromkeys(['roll'] + channels)), channels, args.lookback,
+                          args.horizon)
+    protocol = training.Protocol(max_epochs=3 if args.quick else args.max_epochs,
+                                 patience=args.patience, balance=args.balance,
+                                 max_fit_windows=args.max_fit_windows)
+    options = fleet.Options(batch_size=args.batch_size, workers=args.workers,
+                            lr_scaling=args.lr_scaling, shuffle_buffer=args.shuffle_buffer)
+    cache, temporary = fleet.make_cache_dir(context, args.cache)
+    failed = True
+    try:
+        plan = fleet.prepare(context, sources, layout, protocol, dt, cache, args.workers)
+        if args.dt is not None and abs(plan.dt - args.dt) > 1e-9:
+            raise cli.UserError(f'data are on dt={plan.dt}, not --dt {args.dt}')
+        rank0 = context.rank == 0
+        with tqdm(total=protocol.max_epochs, desc=f'train {args.arch}', unit='epoch',
+                  disable=not rank0 or None) as bar:
+            def progress(epoch, loss):
+                bar.update(1)
+                bar.set_postfix(val_loss=f'{loss:.3g}')
+            try:
+                module, history = fleet.fit(context, plan, args.arch, hyperparameters,
+                                            args.seed, protocol, options, progress=progress)
+            except ValueError as error:
+                raise cli.UserError(str(error)) from None
+        validation, by_label, pooled = fleet.evaluate(context, plan, module,
+                                                      fleet.baseline_arx(plan))
+        failed = False
+    finally:
+        fleet.remove_cache_dir(context, cache, temporary, failed)
+    peaks = context.gather_objects(fleet.peak_rss_mb())
+    if context.rank != 0:
+        return 0
+    labels = plan.labels
+    history['timing']['peak_rss_mb_by_rank'] = peaks
+    history['timing'].update(evaluation_s=plan.timing['evaluation_s'],
+                             total_s=time.perf_counter() - started)
+    arguments = args.data + args.bag
+    info = {'data': [str(p) for p in arguments], 'labels': labels[:fleet.DETAIL_LIMIT],
+            'seed': args.seed, **history, 'data_seen': fleet.data_summary(plan, arguments)}
+    splits = training.Splits(fit=None, validation=None, test=None, scaler=plan.scaler,
+                             channels=tuple(channels), d=args.lookback, p=args.horizon)
+    meta = training.model_meta(args.arch, hyperparameters, splits, plan.dt, info)
+    meta['validation_rmse_deg_per_step'] = validation
+    kept = labels[:fleet.DETAIL_LIMIT]
+    meta['test_rmse_deg_per_step_by_heading'] = {k: by_label[k]['model'] for k in kept
+                                                 if k in by_label}
+    meta['baseline_test_rmse_deg_per_step_by_heading'] = {
+        name: {k: by_label[k][name] for k in kept if k in by_label}
+        for name in pooled if name != 'model'}
+    meta['test_rmse_deg_per_step'] = pooled
+    save(module, meta, args.out)
+    if args.checkpoint:
+        save_checkpoint(module, meta, args.checkpoint)
+    report(args, meta, history, kept, validation, pooled, limit=20)
+    timing, run = history['timing'], history['distributed']
+    print(f"stream engine: {run['world_size']} process(es) on {run['device']}, batch "
+          f"{run['batch_size_per_process']} x {run['world_size']}, lr {run['learning_rate']:.3g}; "
+          f"{timing['windows_per_s']:.0f} windows/s over {history['epochs_run']} epoch(s); "
+          f"first pass {timing['catalogue_s'] + timing['arx_statistics_s']:.1f} s, "
+          f"total {timing['total_s']:.1f} s")
+    return 0
 
 
 if __name__ == '__main__':

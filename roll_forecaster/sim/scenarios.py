@@ -179,3 +179,32 @@ def interval_scenarios(args, noise):
             out.append(make_scenario(f'check_{h}_{i}', heading, 2100 + 10 * k + i, duration,
                                      noise, *common))
     return out
+
+
+FLEET_RANGES = {'kg': (0.21, 0.29), 'heading_deg': (60.0, 180.0), 'hs': (0.13, 0.28),
+                'tp': (1.8, 2.5)}  # model scale: Hs 4-9 m, Tp 10-14 s at full scale (1:31.6)
+FLEET_SEED = 3000  # seeds of the fleet preset: 3000 + ship, apart from every other preset
+
+
+def fleet_scenarios(args, noise):
+    """
+    One noisy run per ship: loading (KG), heading, sea state (Hs, Tp) and seed vary by ship.
+
+    The draws are uniform over ``FLEET_RANGES`` from a generator seeded by ``args.seed`` (so a
+    fleet is reproducible and ship k is the same ship in a fleet of any size); every scenario
+    records its ship (``fleet_ship``, ``fleet_index``) beside kg, heading_deg, hs, tp and seed.
+    """
+    out = []
+    duration = args.hours * 3600.0
+    for ship in range(args.ships):
+        rng = np.random.default_rng([args.seed, ship])
+        draw = {key: float(rng.uniform(*bounds)) for key, bounds in FLEET_RANGES.items()}
+        name = f'ship_{ship:03d}'
+        scenario = make_scenario(
+            name, round(draw['heading_deg'], 1), FLEET_SEED + ship, duration, noise,
+            round(draw['hs'], 4), round(draw['tp'], 3), args.speed, round(draw['kg'], 3), None,
+            args.dt, args.imu_rate, args.gauge_rate, None)
+        scenario.update(fleet_ship=name, fleet_index=ship, fleet_size=args.ships,
+                        fleet_seed=args.seed)
+        out.append(scenario)
+    return out
