@@ -138,6 +138,14 @@ def main(argv=None):
     if args.batch_size < 1 or args.workers < 0 or args.threads < 1 or args.shuffle_buffer < 1:
         raise cli.UserError('--batch-size, --threads and --shuffle-buffer must be positive, '
                             '--workers >= 0')
+    for path in filter(None, (args.out, args.checkpoint)):
+        folder = pathlib.Path(path).resolve().parent
+        try:  # before any training: an unwritable --out must not cost a run
+            folder.mkdir(parents=True, exist_ok=True)
+            if not os.access(folder, os.W_OK):
+                raise OSError(f'{folder} is not writable')
+        except OSError as error:
+            raise cli.UserError(f'cannot write {path}: {error}') from None
     torch.set_num_threads(args.threads)
     try:
         config = make_config(args.arch, **json.loads(args.hyperparameters))

@@ -28,6 +28,10 @@ def commands():
             tool = words[2].split('.')[-1]
             sub = [words[3]] if tool == 'evaluate' and len(words) > 3 else []
             out.append((line, shlex.join(['python', '-m', words[2], *sub, '--help'])))
+        elif words[0] == 'torchrun':
+            # torchrun (from the pinned torch) is on PATH, and its -m module's --help works.
+            module = words[words.index('-m') + 1]
+            out.append((line, f'torchrun --help >/dev/null && python -m {module} --help'))
     return out
 
 

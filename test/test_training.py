@@ -102,11 +102,11 @@ def test_train_cli_writes_an_artifact_with_full_metadata(tmp_path):
     for heading, seed in (('150', 1), ('090', 2)):
         paths.append(tmp_path / f'bench_{heading}.npz')
         save_series(paths[-1], oscillator_series(500, seed=seed, heading=float(heading)))
-    out = tmp_path / 'model.pt'
+    out = tmp_path / 'new' / 'model.pt'  # a folder that does not exist yet is made
     result = run_tool('roll_forecaster.train', '--data', *map(str, paths), '--arch',
                       'convlstmpnet_highway', '-d', '10', '-p', '10', '--balance', '--quick',
                       '--hyperparameters', '{"lstm_units": 16, "filters": [8, 16]}',
-                      '--out', str(out), '--checkpoint', str(tmp_path / 'model.ckpt'))
+                      '--out', str(out), '--checkpoint', str(tmp_path / 'ckpt' / 'model.ckpt'))
     assert result.returncode == 0, result.stderr
     assert 'arx' in result.stdout and 'persistence' in result.stdout
     module, meta = artifact.load(out)
@@ -121,7 +121,7 @@ def test_train_cli_writes_an_artifact_with_full_metadata(tmp_path):
     assert meta['training']['protocol']['balance'] is True
     assert meta['training']['highway_arx']['ridge'] in training.HIGHWAY_RIDGES
     assert 'highway ARX ridge chosen on validation: ' in result.stdout
-    assert (tmp_path / 'model.ckpt').is_file()
+    assert (tmp_path / 'ckpt' / 'model.ckpt').is_file()
 
 
 def test_train_cli_reads_a_bag_with_some_gauges(tmp_path):
@@ -150,6 +150,7 @@ def test_train_cli_reads_a_bag_with_some_gauges(tmp_path):
     (['--out', 'x.pt'], '--data'),
     (['--data', 'x.npz', '--hyperparameters', '{"units": 8}', '--out', 'x.pt'],
      'bad --hyperparameters'),
+    (['--data', 'x.npz', '--out', '/dev/null/x.pt'], 'cannot write /dev/null/x.pt'),
 ])
 def test_train_cli_fails_with_one_line(args, message):
     result = run_tool('roll_forecaster.train', *args)

@@ -235,6 +235,7 @@ class LiveForecaster:
         self.ring_q = np.zeros((size, self.p))  # the quantiles each interval was issued with
         self.ring_features = np.zeros((size, self.d * len(self.channels)))
         self.predictions = np.zeros((n, self.p))
+        self.steps = np.arange(1, self.p + 1)  # the step-j forecast of tick k matures at k + j
 
     def _start_quantiles(self, level):
         """Return the split-conformal quantiles of the calibrated level nearest ``level``."""
@@ -378,13 +379,15 @@ class LiveForecaster:
         window = self.window_array.astype(np.float64)
         truth = window[-1, self.roll_column]
         size = len(self.ring_tick)
-        for step in range(1, self.p + 1):
-            slot = (tick - step) % size
-            if self.ring_valid[slot] and self.ring_tick[slot] == tick - step:
-                self.mixture.score(step - 1, self.ring_predictions[slot, :, step - 1], truth)
-                if self.tracker is not None:
-                    self.tracker.score(step - 1, abs(truth - self.ring_combined[slot, step - 1])
-                                       / self.ring_scale[slot], self.ring_q[slot, step - 1])
+        slots = (tick - self.steps) % size
+        matured = self.ring_valid[slots] & (self.ring_tick[slots] == tick - self.steps)
+        if matured.any():
+            slots, columns = slots[matured], self.steps[matured] - 1
+            self.mixture.score_steps(columns, self.ring_predictions[slots, :, columns].T, truth)
+            if self.tracker is not None:
+                misses = np.abs(truth - self.ring_combined[slots, columns])
+                self.tracker.score_steps(columns, misses / self.ring_scale[slots],
+                                         self.ring_q[slots, columns])
         features = window.reshape(-1)
         if self.rls is not None:
             slot = (tick - self.p) % size

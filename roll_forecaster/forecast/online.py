@@ -22,8 +22,6 @@ the run per update:
   quantile.
 """
 
-import math
-
 import numpy as np
 
 RLS_RESET_TRACE = 1e8  # trace(P) beyond this (times the prior's) is divergence: reset
@@ -103,24 +101,39 @@ class ExponentialWeights:
 
     def score(self, step, predictions, truth):
         """Take the truth of horizon step ``step`` (0-based) for predictions [N] made for it."""
+        self.score_steps(np.array([step]), np.asarray(predictions, dtype=np.float64)[:, None],
+                         truth)
+
+    def score_steps(self, steps, predictions, truth):
+        """
+        Take one truth for the distinct horizon steps ``steps`` [m] (0-based) at once.
+
+        ``predictions`` [N, m]: what each expert forecast for it at each of those steps (the
+        step-j forecasts of the tick j ticks ago all meet the same roll). An expert with a
+        non-finite forecast at any of them is out until a reset.
+        """
         errors = (predictions - truth) ** 2
-        self.active &= np.isfinite(errors)  # an expert that forecast NaN is out until a reset
-        errors = np.where(self.active, errors, 0.0)  # a held-out expert is not scored yet
-        self.loss[:, step] = self.discount * self.loss[:, step] + errors
-        self.count[:, step] = self.discount * self.count[:, step] + self.active
-        self.scored[step] += 1
+        self.active &= np.isfinite(errors).all(axis=1)
+        errors = np.where(self.active[:, None], errors, 0.0)  # a held-out expert is not scored
+        self.loss[:, steps] = self.discount * self.loss[:, steps] + errors
+        self.count[:, steps] = self.discount * self.count[:, steps] + self.active[:, None]
+        self.scored[steps] += 1
         self.range = max(self.range, abs(float(truth)))
-        if self.scored[step] >= self.warmup and self.range > 0.0:
-            loss = np.where(self.active, self.loss[:, step], np.inf)
-            if self.scale_free:
-                best = np.argmin(loss)
-                scale = loss[best] / max(self.count[best, step], 1e-12)  # its mean squared error
-                eta = self.eta_scale / (8.0 * max(scale, 1e-30))
-            else:
-                eta = self.eta_scale / (8.0 * self.range ** 2)
-            exponent = -eta * (loss - loss.min())
-            weights = np.exp(exponent)
-            self.weights[:, step] = weights / weights.sum()
+        if self.range <= 0.0:
+            return
+        ready = steps[self.scored[steps] >= self.warmup]
+        if not len(ready):
+            return
+        loss = np.where(self.active[:, None], self.loss[:, ready], np.inf)
+        if self.scale_free:
+            best = np.argmin(loss, axis=0)
+            columns = np.arange(len(ready))
+            scale = loss[best, columns] / np.maximum(self.count[best, ready], 1e-12)  # its MSE
+            eta = self.eta_scale / (8.0 * np.maximum(scale, 1e-30))
+        else:
+            eta = self.eta_scale / (8.0 * self.range ** 2)
+        weights = np.exp(-eta * (loss - loss.min(axis=0)))
+        self.weights[:, ready] = weights / weights.sum(axis=0)
 
     def join(self, expert):
         """
@@ -180,12 +193,17 @@ class QuantileTracker:
         ``issued`` is the q the interval of that forecast was published with: the miss is
         counted against the interval the user saw (feedback arrives step ticks late).
         """
-        if not math.isfinite(score):
-            return
-        miss = float(score > issued)
-        self.misses[step] += miss
-        self.scored[step] += 1
-        self.q[step] = max(0.0, self.q[step] + self.rate[step] * (miss - self.alpha))
+        self.score_steps(np.array([step]), np.array([score], dtype=np.float64),
+                         np.array([issued], dtype=np.float64))
+
+    def score_steps(self, steps, scores, issued):
+        """Take the scores [m] of the distinct steps ``steps`` [m] at once (as ``score``)."""
+        finite = np.isfinite(scores)
+        steps, scores, issued = steps[finite], scores[finite], issued[finite]
+        miss = (scores > issued).astype(np.float64)
+        self.misses[steps] += miss
+        self.scored[steps] += 1
+        self.q[steps] = np.maximum(0.0, self.q[steps] + self.rate[steps] * (miss - self.alpha))
 
     def coverage(self):
         """Return the empirical coverage per step since the last reset [p] (NaN before any)."""
