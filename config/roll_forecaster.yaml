@@ -5,6 +5,7 @@
     model_path: ''                  # one model, static; empty: the adaptive mixture of expert_models
     expert_models: [convlstmpnet_d20_p20.pt, convlstmpnet_d20_p20_h150.pt, convlstmpnet_d20_p20_h120.pt, convlstmpnet_d20_p20_h090.pt]
     rls_expert: true                # in-situ recursive-least-squares ARX expert
+    rls_stacked: true               # in-situ RLS on the window and the models' forecasts
     rls_forgetting: 0.9999
     rls_ridge: 0.000001
     mixture_discount: 0.999         # per tick, on each expert's squared errors

@@ -543,7 +543,8 @@ def bag_command(args):
         print_scores(scoring.score_bag_offline(args.model, args.bag))
         return
     experts = args.experts or [install.shipped_model(name) for name in live.SHIPPED_EXPERTS]
-    settings = live.Settings(rls_expert=not args.no_rls, interval_level=args.interval_level)
+    settings = live.Settings(rls_expert=not args.no_rls, rls_stacked=not args.no_rls,
+                             interval_level=args.interval_level)
     result = scoring.score_adaptive(args.bag, experts, settings)
     print(scoring.adaptive_table(result))
     if args.json:
@@ -557,7 +558,8 @@ def live_command(args):
         print_scores(scoring.score_live(args.recorded, args.inputs, args.model))
         return
     experts = args.experts or [install.shipped_model(name) for name in live.SHIPPED_EXPERTS]
-    settings = live.Settings(rls_expert=not args.no_rls, interval_level=args.interval_level)
+    settings = live.Settings(rls_expert=not args.no_rls, rls_stacked=not args.no_rls,
+                             interval_level=args.interval_level)
     result = scoring.score_live_adaptive(args.recorded, args.inputs, experts, settings)
     print(scoring.adaptive_table(result))
     print(f"live forecasts {result['live_forecasts']} of {result['eligible_ticks']} eligible "
@@ -605,7 +607,7 @@ def main(argv=None):
     for sub in (bag, live):
         sub.add_argument('--experts', nargs='+', help='expert model files (default: the '
                          'shipped all-heading and per-heading models, as the node)')
-        sub.add_argument('--no-rls', action='store_true', help='without the RLS expert')
+        sub.add_argument('--no-rls', action='store_true', help='without the two RLS experts')
         sub.add_argument('--interval-level', type=float, default=0.9)
         sub.add_argument('--json', help='also write the scores here')
     args = parser.parse_args(argv)

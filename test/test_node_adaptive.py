@@ -1,7 +1,7 @@
 """
 The installed node in its default, adaptive mode, replayed live: it equals the offline mirror.
 
-The node runs the shipped experts and the in-situ RLS expert (no model_path); ``evaluate
+The node runs the shipped experts and the two in-situ RLS experts (no model_path); ``evaluate
 live``'s scoring drives the same ``LiveForecaster`` over the bag and must find every live
 forecast, interval and expert weight the offline run makes, number for number.
 """
@@ -17,6 +17,8 @@ from test_node import collect, make_bag, reliable, replay, REPO, start_node, sto
 from test_node import wait_for
 
 EXPERTS = [str(REPO / 'models' / name) for name in live.SHIPPED_EXPERTS]
+# The node's defaults: both in-situ least-squares experts (rls_expert, rls_stacked).
+NODE_DEFAULTS = live.Settings(rls_expert=True, rls_stacked=True)
 INPUTS = ('/imu', '/wave_height/bow', '/wave_height/port', '/wave_height/starboard')
 
 
@@ -41,18 +43,18 @@ def test_the_adaptive_node_equals_its_offline_mirror(colcon_install, voyage, pro
     record = tmp_path / 'live'
     replay(colcon_install, voyage, '--clock', '--rate', '2', '--record', record, '--linger',
            '2', '--record-topics', 'roll_forecast/trajectory', 'roll_forecast/interval')
-    forecaster, made = scoring.run_live_forecaster(voyage, EXPERTS, live.Settings(
-        rls_expert=True))
+    forecaster, made = scoring.run_live_forecaster(voyage, EXPERTS, NODE_DEFAULTS)
     wait_for(lambda: len(weights) >= len(made) - 5, node)
     stop(node)
 
-    score = scoring.score_live_adaptive(record, voyage, EXPERTS, live.Settings(rls_expert=True))
+    score = scoring.score_live_adaptive(record, voyage, EXPERTS, NODE_DEFAULTS)
     assert score['fraction_forecast'] >= 0.99
     assert score['max_abs_diff_rad'] <= 1e-5
     assert score['intervals_recorded']
     rmse = score['rmse_deg_per_step']
     np.testing.assert_allclose(rmse['live (recorded from the node)'], rmse['mixture'], atol=1e-4)
     assert 'ARX (least squares on the first half)' in rmse and 'expert rls' in rmse
+    assert 'expert rls_stacked' in rmse
     # The weights topic: one [N, p] array per forecast, rows summing to one; the last equals
     # the offline mixture's final weights.
     last = np.array(weights[-1].data).reshape(len(forecaster.names), forecaster.p)
@@ -71,7 +73,8 @@ def test_evaluate_bag_prints_the_mixture_beside_every_baseline(colcon_install, v
          str(tmp_path / 's.json')], env=colcon_install['env'], capture_output=True, text=True,
         timeout=TIMEOUT * 3)
     assert result.returncode == 0, result.stderr
-    for row in ('| mixture |', '| expert rls |', '| expert convlstmpnet_d20_p20_h090 |',
+    for row in ('| mixture |', '| expert rls |', '| expert rls_stacked |',
+                '| expert convlstmpnet_d20_p20_h090 |',
                 '| ARX (least squares on the first half) |', '| persistence |',
                 'interval coverage at level 0.9 per step'):
         assert row in result.stdout, result.stdout

@@ -78,8 +78,9 @@ def test_the_adaptive_forecaster_is_deterministic_and_bounded_per_tick(tmp_path)
     models = [_model(tmp_path, 'a', 0), _model(tmp_path, 'b', 1)]
     runs = []
     for _ in range(2):
-        forecaster = live.LiveForecaster(models, live.Settings(rls_expert=True))
-        assert forecaster.adaptive and forecaster.names == ['a', 'b', 'rls']
+        forecaster = live.LiveForecaster(models, live.Settings(rls_expert=True,
+                                                               rls_stacked=True))
+        assert forecaster.adaptive and forecaster.names == ['a', 'b', 'rls', 'rls_stacked']
         out = []
         live.drive(forecaster, _samples(),
                    lambda fc: out.append((fc.tick, fc.roll, fc.interval())))
@@ -87,7 +88,12 @@ def test_the_adaptive_forecaster_is_deterministic_and_bounded_per_tick(tmp_path)
     assert runs[0] == runs[1] and len(runs[0]) > 300
     assert forecaster.mixture.scored.min() > 300  # every step's forecasts met their truth
     weights = forecaster.expert_weights()
-    assert np.allclose(weights.sum(axis=0), 1.0) and weights.shape == (3, forecaster.p)
+    assert np.allclose(weights.sum(axis=0), 1.0) and weights.shape == (4, forecaster.p)
+    # Both least-squares experts learnt from every matured window; the stacked one's regressors
+    # are the window and the two models' p-step forecasts.
+    (_, rls, _), (_, stacked, _) = forecaster.learners
+    assert rls.updates == stacked.updates > 200 and forecaster.mixture.active.all()
+    assert stacked.n == forecaster.d * len(forecaster.channels) + 2 * forecaster.p + 1
     for _, roll, bounds in runs[0]:
         if bounds is not None:
             assert all(lo <= r <= hi for lo, r, hi in zip(bounds[0], roll, bounds[1]))
@@ -95,7 +101,7 @@ def test_the_adaptive_forecaster_is_deterministic_and_bounded_per_tick(tmp_path)
 
 def test_a_restart_of_the_grid_restarts_the_learning(tmp_path):
     models = [_model(tmp_path, 'a', 0), _model(tmp_path, 'b', 1)]
-    forecaster = live.LiveForecaster(models, live.Settings(rls_expert=True))
+    forecaster = live.LiveForecaster(models, live.Settings(rls_expert=True, rls_stacked=True))
     live.drive(forecaster, _samples(20.0))
     before = forecaster.rls.updates
     assert before > 100
@@ -104,6 +110,7 @@ def test_a_restart_of_the_grid_restarts_the_learning(tmp_path):
     live.drive(forecaster, {c: (s[s > 1.0], v[s > 1.0]) for c, (s, v) in _samples(4.0).items()})
     # 3 s of new data: at most 30 ticks, less d - 1 + p before the first truth has matured
     assert 0 < forecaster.rls.updates <= 30 - 9 - 5 < before
+    assert forecaster.learners[1][1].updates == forecaster.rls.updates
     assert forecaster.mixture.scored.max() <= 30 - 9 and not math.isnan(forecaster.mixture.range)
 
 

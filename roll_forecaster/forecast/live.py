@@ -40,7 +40,8 @@ class Settings:
     interval_level: float = 0.9
     max_future_stamp: float = input_checks.DEFAULT_MAX_FUTURE  # s ahead of ``clock()`` at most
     # Adaptive mode (more than one model, or the RLS expert): see roll_forecaster.forecast.online.
-    rls_expert: bool = False
+    rls_expert: bool = False  # RLS ARX on the window
+    rls_stacked: bool = False  # RLS on the window and the model experts' forecasts
     rls_forgetting: float = 0.9999
     rls_ridge: float = 1e-6
     rls_warmup: int = 200  # updates before the RLS expert joins the mixture
@@ -165,7 +166,7 @@ class LiveForecaster:
         first = self.experts[0]
         self.model_path, self.model = first.path, first.module
         self.p, self.dt = first.p, first.dt
-        self.adaptive = len(self.experts) > 1 or settings.rls_expert
+        self.adaptive = len(self.experts) > 1 or settings.rls_expert or settings.rls_stacked
         self.meta = dict(first.meta, adaptive=self.adaptive)
         self.runtime_note = first.runtime_note
         self.gauges = [c[len('wave_'):] for c in self.channels if c != 'roll']
@@ -184,7 +185,7 @@ class LiveForecaster:
         reason = check_setting('interval_level', settings.interval_level, self.meta)
         if reason:
             raise UserError(f'{self.model_path}: {reason}')
-        if self.adaptive and settings.rls_expert and self.d < self.p:
+        if self.adaptive and (settings.rls_expert or settings.rls_stacked) and self.d < self.p:
             raise UserError(f'the RLS expert needs a look-back d >= p ({self.d} < {self.p})')
         self.assembler = grid.WindowAssembler(self.channels, self.d, self.dt,
                                               max_gap=min(settings.max_input_staleness, self.dt))
@@ -193,7 +194,8 @@ class LiveForecaster:
         self.roll_column = self.channels.index('roll')
         for expert in self.experts:
             expert(self.window_input)  # warm-up: the first call is the slow one
-        self.names = [e.name for e in self.experts] + (['rls'] if settings.rls_expert else [])
+        self.names = ([e.name for e in self.experts] + (['rls'] if settings.rls_expert else [])
+                      + (['rls_stacked'] if settings.rls_stacked else []))
         if self.adaptive:
             self._make_online()
         self.frozen = {f'wave_{g}': input_checks.FrozenDetector(settings.gauge_frozen_after)
@@ -213,15 +215,23 @@ class LiveForecaster:
         self.clock = None  # callable giving the receiving clock (s), for the stamp check
 
     def _make_online(self):
-        s, n = self.settings, len(self.names)
-        self.rls = None
+        s, n, m = self.settings, len(self.names), len(self.experts)
+        window_features = self.d * len(self.channels)
+        # The in-situ least-squares experts, as (index in the mixture, RLS, stacked?): one on
+        # the window (ARX), one on the window and the model experts' forecasts of the tick
+        # (linear stacking; it nests the ARX, so it cannot lose to it by more than its noise).
+        self.learners = []
         if s.rls_expert:
-            self.rls = online.RecursiveLeastSquares(
-                self.d * len(self.channels), self.p, s.rls_forgetting, s.rls_ridge)
-        self.mixture = online.ExponentialWeights(n, self.p, s.mixture_discount,
-                                                 s.mixture_eta_scale, s.mixture_warmup,
-                                                 scale_free=s.mixture_scale_free,
-                                                 held_out=(n - 1,) if s.rls_expert else ())
+            self.learners.append((m, online.RecursiveLeastSquares(
+                window_features, self.p, s.rls_forgetting, s.rls_ridge), False))
+        if s.rls_stacked:
+            self.learners.append((n - 1, online.RecursiveLeastSquares(
+                window_features + m * self.p, self.p, s.rls_forgetting, s.rls_ridge), True))
+        self.rls = self.learners[0][1] if s.rls_expert else None
+        self.mixture = online.ExponentialWeights(
+            n, self.p, s.mixture_discount, s.mixture_eta_scale, s.mixture_warmup,
+            scale_free=s.mixture_scale_free, held_out=tuple(i for i, _, _ in self.learners))
+        self.stacked_features = np.zeros(window_features + m * self.p)
         self.tracker = None
         if self.intervals is not None:
             self.tracker = online.QuantileTracker(
@@ -253,8 +263,8 @@ class LiveForecaster:
 
     def _restart_online(self):
         self.ring_valid[:] = False
-        if self.rls is not None:
-            self.rls.reset()
+        for _, learner, _ in self.learners:
+            learner.reset()
         self.mixture.reset()
         if self.tracker is not None:
             self.tracker.reset()
@@ -389,19 +399,22 @@ class LiveForecaster:
                 self.tracker.score_steps(columns, misses / self.ring_scale[slots],
                                          self.ring_q[slots, columns])
         features = window.reshape(-1)
-        if self.rls is not None:
-            slot = (tick - self.p) % size
-            if self.ring_valid[slot] and self.ring_tick[slot] == tick - self.p:
-                self.rls.update(self.ring_features[slot], window[-self.p:, self.roll_column])
-                if self.rls.updates == self.settings.rls_warmup:
-                    self.mixture.join(len(self.names) - 1)
-                elif self.rls.updates == 0:  # it reset: out until it has warmed up again
-                    self.mixture.active[-1] = False
+        slot = (tick - self.p) % size
+        if self.learners and self.ring_valid[slot] and self.ring_tick[slot] == tick - self.p:
+            target = window[-self.p:, self.roll_column]
+            for index, learner, stacked in self.learners:
+                learner.update(self._learner_features(
+                    self.ring_features[slot], self.ring_predictions[slot], stacked), target)
+                if learner.updates == self.settings.rls_warmup:
+                    self.mixture.join(index)
+                elif learner.updates == 0:  # it reset: out until it has warmed up again
+                    self.mixture.active[index] = False
         predictions = self.predictions
         for i, expert in enumerate(self.experts):
             predictions[i] = expert(self.window_input)
-        if self.rls is not None:
-            predictions[-1] = self.rls.predict(features)
+        for index, learner, stacked in self.learners:
+            predictions[index] = learner.predict(
+                self._learner_features(features, predictions, stacked))
         combined = self.mixture.combine(predictions)
         slot = tick % size
         self.ring_tick[slot], self.ring_valid[slot] = tick, True
@@ -414,6 +427,15 @@ class LiveForecaster:
                 window[None, :, self.roll_column], self.intervals['scale'],
                 self.intervals['scale_floor_rad'])[0]
         return combined
+
+    def _learner_features(self, window_features, predictions, stacked):
+        """Return the regressors of an RLS expert: the window, and (stacked) the forecasts."""
+        if not stacked:
+            return window_features
+        out, split = self.stacked_features, len(window_features)
+        out[:split] = window_features
+        out[split:] = np.nan_to_num(predictions[:len(self.experts)]).reshape(-1)
+        return out
 
     def interval(self):
         """Return (lower, upper), p floats each, of the last forecast; None without calibration."""

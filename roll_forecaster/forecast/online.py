@@ -22,6 +22,8 @@ the run per update:
   quantile.
 """
 
+import math
+
 import numpy as np
 
 RLS_RESET_TRACE = 1e8  # trace(P) beyond this (times the prior's) is divergence: reset
@@ -45,6 +47,7 @@ class RecursiveLeastSquares:
         """Back to the prior: zero weights, covariance I / ridge."""
         self.weights = np.zeros((self.n, self.p))
         self.covariance = np.eye(self.n) / self.ridge
+        self._outer = np.empty((self.n, self.n))
         self.updates = 0
 
     def _features(self, window_features):
@@ -57,19 +60,34 @@ class RecursiveLeastSquares:
         return self._features(window_features) @ self.weights
 
     def update(self, window_features, target):
-        """Take one matured (window, truth [p]) pair."""
+        """
+        Take one matured (window, truth [p]) pair.
+
+        P <- (P - P x x^T P / (f + x^T P x)) / f, in place; P x x^T P is formed as the outer
+        product of P x with itself, which is symmetric in floating point, so P stays exactly
+        symmetric. A non-finite sample or state, or trace(P) beyond ``RLS_RESET_TRACE`` times
+        the prior's, resets to the prior.
+        """
         x = self._features(window_features)
         px = self.covariance @ x
-        gain = px / (self.forgetting + x @ px)
+        denominator = self.forgetting + float(x @ px)
         error = target - x @ self.weights
-        self.weights += np.outer(gain, error)
-        covariance = (self.covariance - np.outer(gain, px)) / self.forgetting
-        self.covariance = 0.5 * (covariance + covariance.T)
+        if not (math.isfinite(denominator) and denominator > 0.0 and np.isfinite(error).all()):
+            self._reset_counted()
+            return
+        self.weights += np.outer(px / denominator, error)
+        outer = np.outer(px, px, out=self._outer)
+        outer *= 1.0 / denominator
+        self.covariance -= outer
+        self.covariance *= 1.0 / self.forgetting
         self.updates += 1
-        if not (np.isfinite(self.weights).all() and np.isfinite(self.covariance).all()
-                and np.trace(self.covariance) < RLS_RESET_TRACE * self.n / self.ridge):
-            self.resets += 1
-            self.reset()
+        trace = float(np.trace(self.covariance))
+        if not (math.isfinite(trace) and trace < RLS_RESET_TRACE * self.n / self.ridge):
+            self._reset_counted()
+
+    def _reset_counted(self):
+        self.resets += 1
+        self.reset()
 
 
 class ExponentialWeights:

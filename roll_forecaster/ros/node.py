@@ -60,7 +60,8 @@ EXECUTORS = {'lean': LeanExecutor, 'rclpy': SingleThreadedExecutor}
 # Parameters that are settings of the ROS-free forecaster (roll_forecaster.forecast.live).
 SETTINGS = ('runtime', 'gauge_names', 'max_input_staleness', 'max_roll', 'max_wave_elevation',
             'gauge_frozen_after',
-            'interval_level', 'max_future_stamp', 'rls_expert', 'rls_forgetting', 'rls_ridge',
+            'interval_level', 'max_future_stamp', 'rls_expert', 'rls_stacked', 'rls_forgetting',
+            'rls_ridge',
             'rls_warmup', 'mixture_discount', 'mixture_eta_scale', 'mixture_scale_free',
             'mixture_warmup', 'interval_adapt_rate')
 DEFAULT_EXPERTS = list(live.SHIPPED_EXPERTS)
@@ -88,6 +89,9 @@ PARAMETERS = {
         'the first is the start; all with one dt and p')),
     'rls_expert': (True, _descriptor(
         'adaptive: add the in-situ recursive-least-squares ARX expert')),
+    'rls_stacked': (True, _descriptor(
+        "adaptive: add the in-situ RLS expert on the window and the model experts' forecasts "
+        '(linear stacking)')),
     'rls_forgetting': (DEFAULTS.rls_forgetting, _descriptor(
         'forgetting factor of the RLS expert, (0, 1]', low=0.9, high=1.0)),
     'rls_ridge': (DEFAULTS.rls_ridge, _descriptor(
@@ -179,7 +183,7 @@ class RollForecaster(Node):
         settings = live.Settings(**{name: value[name] for name in SETTINGS})
         settings.gauge_names = tuple(settings.gauge_names)
         if value['model_path']:
-            settings.rls_expert = False
+            settings.rls_expert = settings.rls_stacked = False
             models = [value['model_path']]
         else:
             models = [install.shipped_model(name) for name in value['expert_models']]
@@ -455,7 +459,8 @@ class RollForecaster(Node):
                     f'{w:.4f}' for w in fc.expert_weights().mean(axis=1)),
                 expert_trailing_rmse_deg=','.join(
                     f'{math.degrees(r):.4f}' for r in fc.mixture.trailing_rmse()),
-                rls_resets=fc.rls.resets if fc.rls is not None else 'none')
+                rls_resets=','.join(str(learner.resets) for _, learner, _ in fc.learners)
+                or 'none')
         jumps = fc.assembler.jumps_forward - self.jumps_reported
         self.jumps_reported = fc.assembler.jumps_forward
         channel = fc.assembler.last_jump_channel
