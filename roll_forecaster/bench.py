@@ -321,13 +321,15 @@ def node_section(results):
              'RSS start → end MB |', '|---|---|---|---|---|---|']
     runs = [('this node (LeanExecutor), one model (model_path)', 'node_100hz'),
             ('this node (LeanExecutor), one model (model_path)', 'node_1000hz'),
-            ('this node, default: adaptive mixture of 4 models + RLS', 'node_100hz_adaptive'),
-            ('this node, default: adaptive mixture of 4 models + RLS', 'node_1000hz_adaptive'),
+            ('this node, default: adaptive mixture (4 models, 2 RLS)', 'node_100hz_adaptive'),
+            ('this node, default: adaptive mixture (4 models, 2 RLS)', 'node_1000hz_adaptive'),
             ('this node, all three outputs subscribed', 'node_100hz_all_outputs'),
             ("this node with `--executor rclpy` (rclpy's SingleThreadedExecutor)",
              'node_100hz_rclpy_executor'),
-            (f"before: {results.get('node_100hz_baseline', {}).get('label')}",
-             'node_100hz_baseline')]
+            (f"before: {results.get('node_100hz_baseline', {}).get('label')}, one model",
+             'node_100hz_baseline'),
+            (f"before: {results.get('node_100hz_baseline', {}).get('label')}, its default "
+             '(no model_path)', 'node_100hz_baseline_adaptive')]
     for name, key in runs:
         if key not in results:
             continue
@@ -350,9 +352,13 @@ def node_section(results):
     soak = results.get('soak')
     soak_note = (f"; over the 10-minute soak {soak['latency_ms']['p99']:.2f} ms and "
                  f"{soak['cpu_percent_of_one_core']:.2f} %" if soak else '')
+    adaptive = results.get('node_100hz_adaptive')
+    adaptive_note = (f"; the default adaptive node {adaptive['latency_ms']['p99']:.2f} ms and "
+                     f"{adaptive['cpu_percent_of_one_core']:.1f} %" if adaptive else '')
     lines += ['', f"Goals: p99 ≤ {GOALS['node_p99_ms_100hz']} ms at 100 Hz (measured "
-              f"{first['latency_ms']['p99']:.2f}); CPU ≤ {GOALS['node_cpu_percent_100hz']} % "
-              f"at 100 Hz (measured {first['cpu_percent_of_one_core']:.1f}){soak_note}; no "
+              f"{first['latency_ms']['p99']:.2f} with one model{adaptive_note}); CPU ≤ "
+              f"{GOALS['node_cpu_percent_100hz']} % at 100 Hz (measured "
+              f"{first['cpu_percent_of_one_core']:.1f}){soak_note}; no "
               f"missed tick at 1 kHz (missed {at_1khz.get('missed_ticks', '–')}).", '']
     return lines
 
@@ -557,6 +563,9 @@ def main(argv=None):
         if args.baseline_install:
             results['node_100hz_baseline'] = dict(
                 rig.bench_node(args.baseline_install, args.model, 100.0, args.node_seconds),
+                label=args.baseline_label)
+            results['node_100hz_baseline_adaptive'] = dict(
+                rig.bench_node(args.baseline_install, None, 100.0, args.node_seconds),
                 label=args.baseline_label)
         results['floor'] = {executor: rig.bench_floor(
             args.install, executor, 100.0, args.node_seconds)

@@ -5,7 +5,8 @@ The series are not from the simulator: a narrow-band sum of a few sines near one
 sampled coarsely (dt 0.42 s), with gauges that are phase-shifted copies of the roll and small
 white noise, so the flattened windows are smooth and strongly collinear. On such windows a fixed
 ridge biases the large least-squares coefficients and forecasts much worse than plain least
-squares; the highway must start at whichever validates best, here plain least squares.
+squares; the highway must start at whichever validates best, here plain least squares. The last
+test trains on a noisy narrow-band random sea and a nonlinear roll oscillator, written as a bag.
 """
 import os
 import subprocess
@@ -146,3 +147,62 @@ def test_train_on_a_bag_of_a_ship_we_did_not_simulate_does_not_lose_to_arx(tmp_p
     assert model_validation <= arx_validation * (1 + 1e-3)  # float32 apart
     # on the test part early stopping gives no guarantee; no more than noise may be lost
     assert model_test <= 1.02 * arx_test
+
+
+def narrow_band_ship(seed, duration):
+    """
+    A ship we did not simulate: roll (rad) of a nonlinear oscillator, one wave gauge (m).
+
+    The wave is a narrow-band random process (200 components, Gaussian spectrum 8 % wide at a
+    12 s peak); the roll obeys phi'' + 2 zeta w phi' + w^2 (phi + 8 phi^3) = 0.02 w^2 eta, with a
+    13 s natural period and zeta 0.05. Returns (times s, roll, a function of time: the wave).
+    """
+    from scipy.integrate import solve_ivp
+    rng = np.random.default_rng(seed)
+    omega = np.linspace(2 * np.pi / 16, 2 * np.pi / 9, 200)
+    peak = 2 * np.pi / 12
+    amplitude = np.sqrt(np.exp(-((omega - peak) / (0.08 * peak)) ** 2))
+    amplitude *= 0.5 / np.sqrt((amplitude ** 2).sum() / 2)  # std 0.5 m
+    phases = rng.uniform(-np.pi, np.pi, len(omega))
+
+    def wave(t):
+        return (amplitude * np.cos(np.outer(np.atleast_1d(t), omega) + phases)).sum(axis=1)
+    natural, zeta = 2 * np.pi / 13.0, 0.05
+
+    def rhs(t, y):
+        return [y[1], -2 * zeta * natural * y[1] - natural ** 2 * (y[0] + 8 * y[0] ** 3)
+                + 0.02 * natural ** 2 * wave(t)[0]]
+    times = np.arange(0.0, duration, 0.05)
+    solution = solve_ivp(rhs, (0.0, duration), [0.0, 0.0], t_eval=times, max_step=0.1,
+                         rtol=1e-7)
+    return times, solution.y[0], wave
+
+
+def test_train_on_a_noisy_narrow_band_ship_is_no_worse_than_arx_on_held_out_data(tmp_path):
+    from roll_forecaster.data import bagio
+    settle, duration = 200.0, 2400 * DT + 200.0  # 200 s of start-up transient are dropped
+    times, roll, wave = narrow_band_ship(3, duration)
+    rng = np.random.default_rng(103)
+    imu_t = np.cumsum(rng.uniform(0.04, 0.06, int((duration - settle) / 0.05))) + settle
+    imu_t = imu_t[imu_t < duration - 1.0]  # IMU around 20 Hz, uneven, 0.05 deg noise
+    imu_roll = np.interp(imu_t, times, roll) + np.radians(0.05) * rng.normal(size=len(imu_t))
+    gauge_t = np.arange(settle, duration - 1.0, 0.1)  # gauge at 10 Hz, 1 cm noise
+    bow = wave(gauge_t) + 0.01 * rng.normal(size=len(gauge_t))
+    bag = tmp_path / 'narrow_band_ship'
+    bagio.write_bag(bag, imu_t - settle, imu_roll, None, {'bow': (gauge_t - settle, bow)},
+                    {'source': 'test: nonlinear oscillator in a narrow-band random sea'})
+    out = tmp_path / 'model.pt'
+    result = subprocess.run(
+        [sys.executable, '-m', 'roll_forecaster.train', '--bag', str(bag), '--dt', str(DT),
+         '--channels', 'roll,wave_bow', '--max-epochs', '3', '--out', str(out)],
+        capture_output=True, text=True, timeout=300, env=os.environ.copy())
+    assert result.returncode == 0, result.stderr
+    print(result.stdout)
+    _, meta = artifact.load(out)
+    assert meta['arch'] == 'convlstmpnet_highway'  # the default
+    (label,) = meta['test_rmse_deg_per_step_by_heading']
+    model_test = np.mean(meta['test_rmse_deg_per_step_by_heading'][label])
+    arx_test = np.mean(meta['baseline_test_rmse_deg_per_step_by_heading']['arx'][label])
+    print(f'held-out RMSE deg: model {model_test:.6f}, ARX {arx_test:.6f} '
+          f'(ratio {model_test / arx_test:.4f})')
+    assert model_test <= arx_test * (1 + 1e-3)  # float32 apart at most
