@@ -151,7 +151,7 @@ def test_train_on_a_bag_of_a_ship_we_did_not_simulate_does_not_lose_to_arx(tmp_p
 
 def narrow_band_ship(seed, duration):
     """
-    A ship we did not simulate: roll (rad) of a nonlinear oscillator, one wave gauge (m).
+    Return a ship we did not simulate: roll (rad) of a nonlinear oscillator, one gauge (m).
 
     The wave is a narrow-band random process (200 components, Gaussian spectrum 8 % wide at a
     12 s peak); the roll obeys phi'' + 2 zeta w phi' + w^2 (phi + 8 phi^3) = 0.02 w^2 eta, with a
