@@ -1,9 +1,9 @@
 """
 The real-time roll forecaster: an rclpy node around the model artifact and the grid core.
 
-It subscribes to ``imu`` and ``wave_height/<gauge>`` (sensor-data QoS, overridable through the
-standard ``qos_overrides`` parameters), places the channels on the model grid by header stamps
-(``roll_forecaster.grid``, the same code the offline tools use) and at every grid tick whose
+It subscribes to ``imu`` and ``wave_height/<gauge>`` (sensor-data QoS with depth 50, overridable
+by the standard ``qos_overrides`` parameters), places the channels on the model grid by header
+stamps (``roll_forecaster.grid``, the same code the offline tools use) and at every grid tick whose
 window all channels cover publishes ``roll_forecast`` and ``roll_forecast/trajectory``
 (reliable, depth 10), and ``roll_forecast/interval`` when the model carries calibrated
 intervals. d, p, dt and the channel order come from the model's metadata only. Inference runs on
@@ -28,7 +28,7 @@ from rclpy.exceptions import InvalidParameterValueException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 import rclpy.logging
 from rclpy.node import Node
-from rclpy.qos import qos_profile_sensor_data, QoSProfile, ReliabilityPolicy
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.qos_overriding_options import QoSOverridingOptions
 from rclpy.utilities import remove_ros_args
 from rclpy.validate_topic_name import validate_topic_name
@@ -46,6 +46,12 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 DEFAULT_MODEL = 'convlstmpnet_d20_p20.pt'
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 OUTPUT_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+# Sensor-data QoS (best effort, volatile, keep last), with a history of 50 instead of 5: a stall
+# of the node (a busy core, a page fault) up to 0.5 s of a 100 Hz IMU then loses no sample, where
+# a lost run of samples longer than dt blocks d windows (d ticks without a forecast).
+INPUT_QOS = QoSProfile(depth=50, history=HistoryPolicy.KEEP_LAST,
+                       reliability=ReliabilityPolicy.BEST_EFFORT,
+                       durability=DurabilityPolicy.VOLATILE)
 WARN_THROTTLE = 5.0  # s between repeated log lines about the same kind of bad input
 SHUTDOWN_WAIT = 1.0  # s for a signal's context shutdown to show after an error in rclpy
 # rclpy's default QoS event handlers (incompatible QoS or type warnings) are two waitables per
@@ -255,14 +261,14 @@ class RollForecaster(Node):
         topics.update({f'wave_{g}': f'{wave_height_topic}/{g}' for g in gauges})
         self.subscriptions_by_channel = {'roll': self.create_subscription(
             Imu, imu_topic, self._decoding('roll', bagio.IMU_TYPE, self._on_imu),
-            qos_profile_sensor_data, qos_overriding_options=qos_options,
+            INPUT_QOS, qos_overriding_options=qos_options,
             event_callbacks=SUBSCRIPTION_EVENTS, raw=True)}
         for gauge in gauges:
             channel = f'wave_{gauge}'
             self.subscriptions_by_channel[channel] = self.create_subscription(
                 PointStamped, topics[channel],
                 self._decoding(channel, bagio.POINT_TYPE, self._gauge_callback(channel)),
-                qos_profile_sensor_data, qos_overriding_options=qos_options,
+                INPUT_QOS, qos_overriding_options=qos_options,
                 event_callbacks=SUBSCRIPTION_EVENTS, raw=True)
         if self.topics:
             self.forecaster.restart()
