@@ -112,6 +112,18 @@ def test_early_stopping_never_returns_weights_worse_than_epoch_zero():
         assert torch.equal(module(x), start(x))
 
 
+def train_on_bag(bag, tmp_path):
+    """Run ``train --bag`` with its defaults (3 epochs) on a roll + bow-gauge bag."""
+    out = tmp_path / 'model.pt'
+    result = subprocess.run(
+        [sys.executable, '-m', 'roll_forecaster.train', '--bag', str(bag), '--dt', str(DT),
+         '--channels', 'roll,wave_bow', '--max-epochs', '3', '--out', str(out)],
+        capture_output=True, text=True, timeout=300, env=os.environ.copy())
+    assert result.returncode == 0, result.stderr
+    print(result.stdout)
+    return out, result
+
+
 def test_train_on_a_bag_of_a_ship_we_did_not_simulate_does_not_lose_to_arx(tmp_path):
     from roll_forecaster.data import bagio
     rng = np.random.default_rng(5)
@@ -122,13 +134,7 @@ def test_train_on_a_bag_of_a_ship_we_did_not_simulate_does_not_lose_to_arx(tmp_p
     bow = collinear_signals(gauge_t, seed=3)[:, 1]
     bag = tmp_path / 'unknown_ship'
     bagio.write_bag(bag, imu_t, roll, None, {'bow': (gauge_t, bow)}, {'source': 'test'})
-    out = tmp_path / 'model.pt'
-    result = subprocess.run(
-        [sys.executable, '-m', 'roll_forecaster.train', '--bag', str(bag), '--dt', str(DT),
-         '--channels', 'roll,wave_bow', '--max-epochs', '3', '--out', str(out)],
-        capture_output=True, text=True, timeout=300, env=os.environ.copy())
-    assert result.returncode == 0, result.stderr
-    print(result.stdout)
+    out, result = train_on_bag(bag, tmp_path)
     assert 'highway ARX ridge chosen on validation: ' in result.stdout
     _, meta = artifact.load(out)
     assert meta['arch'] == 'convlstmpnet_highway' and meta['d'] == meta['p'] == 20
@@ -191,13 +197,7 @@ def test_train_on_a_noisy_narrow_band_ship_is_no_worse_than_arx_on_held_out_data
     bag = tmp_path / 'narrow_band_ship'
     bagio.write_bag(bag, imu_t - settle, imu_roll, None, {'bow': (gauge_t - settle, bow)},
                     {'source': 'test: nonlinear oscillator in a narrow-band random sea'})
-    out = tmp_path / 'model.pt'
-    result = subprocess.run(
-        [sys.executable, '-m', 'roll_forecaster.train', '--bag', str(bag), '--dt', str(DT),
-         '--channels', 'roll,wave_bow', '--max-epochs', '3', '--out', str(out)],
-        capture_output=True, text=True, timeout=300, env=os.environ.copy())
-    assert result.returncode == 0, result.stderr
-    print(result.stdout)
+    out, result = train_on_bag(bag, tmp_path)
     _, meta = artifact.load(out)
     assert meta['arch'] == 'convlstmpnet_highway'  # the default
     (label,) = meta['test_rmse_deg_per_step_by_heading']

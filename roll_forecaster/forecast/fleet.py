@@ -37,6 +37,7 @@ from dataclasses import asdict, dataclass, field, replace
 import datetime
 import glob
 import hashlib
+import itertools
 import json
 import math
 import os
@@ -751,24 +752,17 @@ def select_arx(plan, ridges=training.HIGHWAY_RIDGES):
     k = plan.layout.d * len(plan.layout.inputs) + 1
     n_fit, n_val, p = plan.counts['fit'], plan.counts['validation'], plan.layout.p
     unweighted = 'validation_unweighted' if plan.protocol.balance else 'validation'
-    best, scores = None, {}
-    for ridge in ridges:
-        solution = _solve(plan.arx['fit'], n_fit, ridge, k)
-        loss = float(np.sum(_squared_errors(plan.arx['validation'], solution, k)) / (n_val * p))
-        per_step = _squared_errors(plan.arx[unweighted], solution, k) / n_val
-        rmse = np.degrees(np.sqrt(per_step) * plan.scaler.roll_range)
-        scores[ridge] = {'validation_loss': loss, 'validation_rmse_deg': float(np.mean(rmse))}
-        if np.isfinite(loss) and (best is None or loss < scores[best[0]]['validation_loss']):
-            best = (ridge, _arx_of(solution, ridge))
-    if best is None:
-        raise ValueError('no ridge gives a finite ARX validation loss')
-    ridge, arx = best
-    report = {'ridge': ridge, 'validation_loss': scores[ridge]['validation_loss'],
-              'validation_rmse_deg': scores[ridge]['validation_rmse_deg'],
-              'max_abs_coef': float(np.max(np.abs(arx.coef))),
-              'grid': [dict(ridge=r, **score) for r, score in scores.items()],
-              'method': 'streaming QR (TSQR) of the normalised design, lstsq on its R factor'}
-    return arx, report
+
+    def candidates():
+        for ridge in ridges:
+            solution = _solve(plan.arx['fit'], n_fit, ridge, k)
+            loss = float(np.sum(_squared_errors(plan.arx['validation'], solution, k))
+                         / (n_val * p))
+            per_step = _squared_errors(plan.arx[unweighted], solution, k) / n_val
+            rmse = np.degrees(np.sqrt(per_step) * plan.scaler.roll_range)
+            yield ridge, _arx_of(solution, ridge), loss, float(np.mean(rmse))
+    return training.choose_ridge(
+        candidates(), method='streaming QR (TSQR) of the normalised design, lstsq on its R factor')
 
 
 def baseline_arx(plan):
@@ -922,15 +916,10 @@ class FitWindows(IterableDataset):
         pending, emitted, cycle = [], 0, 0
         while emitted < quota:
             buffer = ShuffleBuffer(capacity, self.batch_size, rng)
-            for index in rng.permutation(len(blocks)):
-                for rows in buffer.push(self._rows(blocks[index], cycle)):
-                    pending.append(rows)
-                    for batch in self._batches(pending):
-                        yield batch
-                        emitted += 1
-                        if emitted == quota:
-                            return
-            for rows in buffer.drain():
+            shuffled = itertools.chain.from_iterable(
+                buffer.push(self._rows(blocks[index], cycle))
+                for index in rng.permutation(len(blocks)))
+            for rows in itertools.chain(shuffled, buffer.drain()):
                 pending.append(rows)
                 for batch in self._batches(pending):
                     yield batch

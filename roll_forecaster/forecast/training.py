@@ -176,14 +176,27 @@ def select_arx(splits, fit_weights=None, validation_weights=None, ridges=HIGHWAY
             (scaler.inputs, splits.validation.x), (scaler.roll, splits.validation.y)))
     val_weights = (np.ones(len(x_val)) if validation_weights is None
                    else np.asarray(validation_weights, dtype=np.float64))
+
+    def candidates():
+        for ridge in ridges:
+            arx = ARX(ridge=ridge).fit(x_fit, y_fit, fit_weights)
+            error = arx.predict(x_val) - y_val
+            loss = float(np.mean(np.mean(error ** 2, axis=1) * val_weights))
+            rmse = rmse_deg_per_step(error * scaler.roll_range, 0.0)
+            yield ridge, arx, loss, float(np.mean(rmse))
+    return choose_ridge(candidates())
+
+
+def choose_ridge(candidates, **extra):
+    """
+    Return (arx, report) of the candidate with the lowest finite validation loss.
+
+    ``candidates`` yields (ridge, arx, validation loss, validation RMSE deg) in ridge order, so
+    ties go to the first (the smaller ridge). ``extra`` goes into the report.
+    """
     best, scores = None, {}
-    for ridge in ridges:
-        arx = ARX(ridge=ridge).fit(x_fit, y_fit, fit_weights)
-        error = arx.predict(x_val) - y_val
-        loss = float(np.mean(np.mean(error ** 2, axis=1) * val_weights))
-        rmse = rmse_deg_per_step(error * scaler.roll_range, 0.0)
-        scores[ridge] = {'validation_loss': loss,
-                         'validation_rmse_deg': float(np.mean(rmse))}
+    for ridge, arx, loss, rmse in candidates:
+        scores[ridge] = {'validation_loss': loss, 'validation_rmse_deg': rmse}
         if np.isfinite(loss) and (best is None or loss < scores[best[0]]['validation_loss']):
             best = (ridge, arx)
     if best is None:
@@ -192,7 +205,7 @@ def select_arx(splits, fit_weights=None, validation_weights=None, ridges=HIGHWAY
     report = {'ridge': ridge, 'validation_loss': scores[ridge]['validation_loss'],
               'validation_rmse_deg': scores[ridge]['validation_rmse_deg'],
               'max_abs_coef': float(np.max(np.abs(arx.coef))),
-              'grid': [dict(ridge=r, **score) for r, score in scores.items()]}
+              'grid': [dict(ridge=r, **score) for r, score in scores.items()], **extra}
     return arx, report
 
 
