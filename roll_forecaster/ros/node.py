@@ -12,10 +12,13 @@ message callback. Invalid samples (``roll_forecaster.input_checks``) are kept as
 forecast is ever made from a window that holds one; ``/diagnostics`` says what was rejected.
 """
 
+import faulthandler
 import math
 import os
 import pathlib
+import signal
 import sys
+import threading
 import time
 
 from builtin_interfaces.msg import Duration
@@ -36,7 +39,7 @@ from roll_forecaster import cli, GAUGES
 from roll_forecaster.data import bagio, grid, input_checks
 from roll_forecaster.forecast import live
 from roll_forecaster.ros import install
-from roll_forecaster.ros.executor import LeanExecutor
+from roll_forecaster.ros.executor import LeanExecutor, WAKE_PERIOD
 from rosbags.typesys import get_typestore, Stores
 from sensor_msgs.msg import Imu
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
@@ -54,6 +57,7 @@ INPUT_QOS = QoSProfile(depth=50, history=HistoryPolicy.KEEP_LAST,
                        durability=DurabilityPolicy.VOLATILE)
 WARN_THROTTLE = 5.0  # s between repeated log lines about the same kind of bad input
 SHUTDOWN_WAIT = 1.0  # s for a signal's context shutdown to show after an error in rclpy
+SHUTDOWN_DEADLINE = 10.0  # s from the end of the spin to the end of the process, at most
 # rclpy's default QoS event handlers (incompatible QoS or type warnings) are two waitables per
 # publisher and subscription, which an executor re-adds to the wait set at every wake (18 of
 # this node's 34 entities). The peer across a mismatch still warns, and /diagnostics names the
@@ -510,13 +514,21 @@ def main(argv=None):
                         "rclpy: rclpy's SingleThreadedExecutor (default: %(default)s)")
     options = parser.parse_args(remove_ros_args(args)[1:])
     torch.set_num_threads(1)  # one core: the hot path must not compete with the executor
+    # SIGINT and SIGTERM set a flag instead of raising KeyboardInterrupt at whatever line runs:
+    # an exception between entering and leaving an rclpy handle leaves it in use, and the
+    # teardown then waits for it. Installed before rclpy.init, whose handler wakes the executor,
+    # shuts the context down and chains to this one.
+    stop = threading.Event()
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, lambda *_: stop.set())
     rclpy.init(args=args)
     node = None
     executor = EXECUTORS[options.executor]()
     try:
         node = RollForecaster()
         executor.add_node(node)
-        executor.spin()
+        while not stop.is_set() and rclpy.ok():
+            executor.spin_once(timeout_sec=WAKE_PERIOD)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except RuntimeError:
@@ -528,6 +540,9 @@ def main(argv=None):
         if rclpy.ok():
             raise
     finally:
+        # Bounded shutdown: should rclpy's teardown block (two threads, one lock), faulthandler's
+        # own C thread prints every thread's stack and ends the process (exit 1) after this.
+        faulthandler.dump_traceback_later(SHUTDOWN_DEADLINE, exit=True)
         executor.shutdown()
         if node is not None:
             node.destroy_node()
