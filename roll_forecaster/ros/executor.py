@@ -22,9 +22,6 @@ from rclpy.utilities import timeout_sec_to_nsec
 from rclpy.waitable import NumberOfEntities
 
 
-WAKE_PERIOD = 0.5  # s: the longest ``spin`` waits without returning to Python
-
-
 class Layout:
     """One node set's entities and the rcl wait set sized for them."""
 
@@ -111,18 +108,6 @@ class LeanExecutor(Executor):
         if self._layout is None:
             self._layout = Layout(self.get_nodes(), [self._guard, self._sigint_gc], self._context)
         return self._layout
-
-    def spin(self):
-        """
-        Run callbacks until shutdown, waking at least every ``WAKE_PERIOD`` s.
-
-        A node whose clock is stopped (sim time after a replay) and whose inputs are silent has
-        nothing to wake it but the SIGINT guard condition; should that wake be missed, the
-        periodic return to Python still delivers the KeyboardInterrupt and sees a context that
-        rclpy's signal handler shut down, so a signal ends the spin within ``WAKE_PERIOD``.
-        """
-        while self._context.ok() and not self._is_shutdown:
-            self.spin_once(WAKE_PERIOD)
 
     def spin_once(self, timeout_sec=None):
         """Wait for work up to ``timeout_sec`` (forever if None) and run all that is ready."""

@@ -39,7 +39,7 @@ from roll_forecaster import cli, GAUGES
 from roll_forecaster.data import bagio, grid, input_checks
 from roll_forecaster.forecast import live
 from roll_forecaster.ros import install
-from roll_forecaster.ros.executor import LeanExecutor, WAKE_PERIOD
+from roll_forecaster.ros.executor import LeanExecutor
 from rosbags.typesys import get_typestore, Stores
 from sensor_msgs.msg import Imu
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
@@ -58,6 +58,9 @@ INPUT_QOS = QoSProfile(depth=50, history=HistoryPolicy.KEEP_LAST,
 WARN_THROTTLE = 5.0  # s between repeated log lines about the same kind of bad input
 SHUTDOWN_WAIT = 1.0  # s for a signal's context shutdown to show after an error in rclpy
 SHUTDOWN_DEADLINE = 10.0  # s from the end of the spin to the end of the process, at most
+# The longest the spin waits without returning to Python: a node with a stopped clock (sim time
+# after a replay) and silent inputs has nothing else to wake it, should a signal's wake be missed.
+WAKE_PERIOD = 0.5  # s
 # rclpy's default QoS event handlers (incompatible QoS or type warnings) are two waitables per
 # publisher and subscription, which an executor re-adds to the wait set at every wake (18 of
 # this node's 34 entities). The peer across a mismatch still warns, and /diagnostics names the
@@ -69,11 +72,9 @@ SUBSCRIPTION_EVENTS = SubscriptionEventCallbacks(use_default_callbacks=False)
 EXECUTORS = {'lean': LeanExecutor, 'rclpy': SingleThreadedExecutor}
 # Parameters that are settings of the ROS-free forecaster (roll_forecaster.forecast.live).
 SETTINGS = ('runtime', 'gauge_names', 'max_input_staleness', 'max_roll', 'max_wave_elevation',
-            'gauge_frozen_after',
-            'interval_level', 'max_future_stamp', 'rls_expert', 'rls_stacked', 'rls_forgetting',
-            'rls_ridge',
-            'rls_warmup', 'mixture_discount', 'mixture_eta_scale', 'mixture_scale_free',
-            'mixture_warmup', 'interval_adapt_rate')
+            'gauge_frozen_after', 'interval_level', 'max_future_stamp', 'rls_expert',
+            'rls_stacked', 'rls_forgetting', 'rls_ridge', 'rls_warmup', 'mixture_discount',
+            'mixture_eta_scale', 'mixture_scale_free', 'mixture_warmup', 'interval_adapt_rate')
 DEFAULT_EXPERTS = list(live.SHIPPED_EXPERTS)
 DEFAULTS = live.Settings()
 
