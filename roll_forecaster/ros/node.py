@@ -21,7 +21,6 @@ import sys
 import threading
 import time
 
-from builtin_interfaces.msg import Duration
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PointStamped
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, SetParametersResult
@@ -38,13 +37,13 @@ from rclpy.validate_topic_name import validate_topic_name
 from roll_forecaster import cli, GAUGES
 from roll_forecaster.data import bagio, grid, input_checks
 from roll_forecaster.forecast import live
-from roll_forecaster.ros import install
+from roll_forecaster.ros import install, outputs
 from roll_forecaster.ros.executor import LeanExecutor
 from rosbags.typesys import get_typestore, Stores
 from sensor_msgs.msg import Imu
-from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+from std_msgs.msg import Float64MultiArray
 import torch
-from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+from trajectory_msgs.msg import JointTrajectory
 
 DEFAULT_MODEL = 'convlstmpnet_d20_p20.pt'
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
@@ -238,23 +237,14 @@ class RollForecaster(Node):
             message_type, topic, OUTPUT_QOS, event_callbacks=PUBLISHER_EVENTS)
 
     def _make_output_messages(self):
-        """Build the output messages once; each tick only writes its numbers into them."""
-        horizon = MultiArrayDimension(label='horizon', size=self.p, stride=self.p)
-        self.forecast_msg = Float64MultiArray()
-        self.forecast_msg.layout.dim = [horizon]
-        self.interval_msg = Float64MultiArray()
-        self.interval_msg.layout.dim = [
-            MultiArrayDimension(label='bound', size=2, stride=2 * self.p), horizon]
-        self.weights_msg = Float64MultiArray()
-        experts = len(self.forecaster.names)
-        self.weights_msg.layout.dim = [
-            MultiArrayDimension(label='expert', size=experts, stride=experts * self.p), horizon]
-        self.trajectory_msg = JointTrajectory(joint_names=['roll'])
-        self.trajectory_msg.header.frame_id = 'base_link'
-        for step in range(1, self.p + 1):
-            sec, nanosec = divmod(step * self.dt_ns, 10**9)
-            self.trajectory_msg.points.append(JointTrajectoryPoint(
-                positions=[0.0], time_from_start=Duration(sec=sec, nanosec=nanosec)))
+        """Serialize the output messages once; each tick only writes its numbers into them."""
+        p, experts = self.p, len(self.forecaster.names)
+        self.forecast_out = outputs.float64_array([('horizon', p, p)], p)
+        self.interval_out = outputs.float64_array(
+            [('bound', 2, 2 * p), ('horizon', p, p)], 2 * p)
+        self.weights_out = outputs.float64_array(
+            [('expert', experts, experts * p), ('horizon', p, p)], experts * p)
+        self.trajectory_out = outputs.trajectory('roll', 'base_link', self.dt_ns, p)
 
     def _subscribe(self, imu_topic, wave_height_topic):
         """(Re-)subscribe to the inputs; a new source never shares a window with the old one."""
@@ -386,21 +376,19 @@ class RollForecaster(Node):
     def _publish(self, tick, roll):
         # An output nobody subscribes to is not built (a consumer typically takes one form).
         if self.forecast_pub.get_subscription_count():
-            self.forecast_msg.data = roll
-            self.forecast_pub.publish(self.forecast_msg)
+            self.forecast_out.values[:] = roll
+            self.forecast_pub.publish(self.forecast_out.serialized())
         if self.interval_pub is not None and self.interval_pub.get_subscription_count():
             lower, upper = self.forecaster.interval()
-            self.interval_msg.data = [*lower, *upper]
-            self.interval_pub.publish(self.interval_msg)
+            self.interval_out.values[:self.p], self.interval_out.values[self.p:] = lower, upper
+            self.interval_pub.publish(self.interval_out.serialized())
         if self.publish_trajectory and self.trajectory_pub.get_subscription_count():
-            stamp = self.trajectory_msg.header.stamp
-            stamp.sec, stamp.nanosec = divmod(tick * self.dt_ns, 10**9)
-            for point, value in zip(self.trajectory_msg.points, roll):
-                point.positions[0] = value
-            self.trajectory_pub.publish(self.trajectory_msg)
+            self.trajectory_out.set_stamp(*divmod(tick * self.dt_ns, 10**9))
+            self.trajectory_out.values[:] = roll
+            self.trajectory_pub.publish(self.trajectory_out.serialized())
         if self.weights_pub is not None and self.weights_pub.get_subscription_count():
-            self.weights_msg.data = self.forecaster.expert_weights().ravel().tolist()
-            self.weights_pub.publish(self.weights_msg)
+            self.weights_out.values[:] = self.forecaster.expert_weights().ravel()
+            self.weights_pub.publish(self.weights_out.serialized())
 
     def _interval_summary(self):
         fc = self.forecaster
