@@ -99,6 +99,31 @@ def test_the_adaptive_forecaster_is_deterministic_and_bounded_per_tick(tmp_path)
             assert all(lo <= r <= hi for lo, r, hi in zip(bounds[0], roll, bounds[1]))
 
 
+def test_learning_after_the_forecast_gives_the_numbers_learning_inside_it_does(tmp_path):
+    """The node calls learn() after publishing; forecast() learns first when nobody did."""
+    models = [_model(tmp_path, 'a', 0), _model(tmp_path, 'b', 1)]
+    settings = live.Settings(rls_expert=True, rls_stacked=True)
+    eager = live.LiveForecaster(models, settings)
+    made = []
+    live.drive(eager, _samples(20.0), lambda fc: made.append((fc.tick, fc.roll, fc.interval())))
+    lazy = live.LiveForecaster(models, live.Settings(rls_expert=True, rls_stacked=True))
+    events = sorted((float(t), order, channel, float(v))
+                    for order, channel in enumerate(lazy.channels)
+                    for t, v in zip(*_samples(20.0)[channel]))
+    lazy_made = []
+    for stamp, _, channel, value in events:
+        if channel == 'roll':
+            lazy.push_roll(stamp, value)
+        else:
+            lazy.push_gauge(channel, stamp, value)
+        if lazy.forecast() is not None:  # and never learn(): the next forecast does it first
+            lazy_made.append((lazy.tick, lazy.roll, lazy.interval()))
+    assert made == lazy_made and len(made) > 100
+    lazy.learn()
+    assert lazy.rls.updates == eager.rls.updates > 50
+    assert np.array_equal(lazy.mixture.weights, eager.mixture.weights)
+
+
 def test_a_restart_of_the_grid_restarts_the_learning(tmp_path):
     models = [_model(tmp_path, 'a', 0), _model(tmp_path, 'b', 1)]
     forecaster = live.LiveForecaster(models, live.Settings(rls_expert=True, rls_stacked=True))

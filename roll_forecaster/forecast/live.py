@@ -118,6 +118,48 @@ class Expert:
         return self.runner(self.input)
 
 
+class ExpertSet:
+    """
+    Every expert's forecast of one window: the ONNX Runtime ones in one session, others alone.
+
+    The fused session (``runtime.FusedOnnxRunner``) is used only if it reproduces each expert's
+    own runner on probe windows within ``runtime.PARITY_RAD``; ``note`` says what runs.
+    """
+
+    def __init__(self, experts, window_shape, seed=0):
+        self.experts = experts
+        onnx = [i for i, e in enumerate(experts) if isinstance(e.runner, runtime.OnnxRuntimeRunner)]
+        self.fused, self.fused_index = None, []
+        self.note = f'{len(experts)} runner(s), one call each'
+        if len(onnx) > 1:
+            try:
+                fused = runtime.FusedOnnxRunner([
+                    (experts[i].runner, None if experts[i].shares_window else experts[i].rows,
+                     experts[i].columns) for i in onnx])
+                rng = np.random.default_rng(seed)
+                error = 0.0
+                for _ in range(4):
+                    window = rng.uniform(-0.5, 0.5, window_shape).astype(np.float32)
+                    error = max(error, max(float(np.max(np.abs(value - experts[i](window))))
+                                           for i, value in zip(onnx, fused(window))))
+            except Exception as exc:  # an ONNX graph the composition cannot take
+                self.note += f' (no fused session: {str(exc).strip().splitlines()[:1]})'
+            else:
+                if error <= runtime.PARITY_RAD:
+                    self.fused, self.fused_index = fused, onnx
+                    self.note = (f'{len(onnx)} in one ONNX Runtime session (parity {error:.1e}'
+                                 f' rad), {len(experts) - len(onnx)} alone')
+        self.alone = [i for i in range(len(experts)) if i not in self.fused_index]
+
+    def __call__(self, window_input, out):
+        """Write each expert's forecast [p] of the window [1, d, C] into the rows of ``out``."""
+        if self.fused is not None:
+            for i, value in zip(self.fused_index, self.fused(window_input)):
+                out[i] = value
+        for i in self.alone:
+            out[i] = self.experts[i](window_input)
+
+
 def load_experts(paths, runtime_name):
     """Load every artifact; a different dt or p than the first's is a UserError."""
     metas = [(path, artifact.load(path)[1]) for path in paths]
@@ -150,7 +192,8 @@ class LiveForecaster:
     when the grid reaches tick k+j (against the roll the window of tick k+j holds), the
     mixture weighs the experts per step by those scores (``online.ExponentialWeights``), the RLS
     expert learns from them, and the intervals adapt to the mixture's misses
-    (``online.QuantileTracker``). Every piece restarts with the grid.
+    (``online.QuantileTracker``). Every piece restarts with the grid. The forecast of tick k
+    uses what was learnt up to tick k - 1; ``learn`` (after publishing) adds what matured at k.
     """
 
     def __init__(self, model_paths, settings=None):
@@ -197,6 +240,8 @@ class LiveForecaster:
         self.names = ([e.name for e in self.experts] + (['rls'] if settings.rls_expert else [])
                       + (['rls_stacked'] if settings.rls_stacked else []))
         if self.adaptive:
+            self.expert_set = ExpertSet(self.experts, self.window_input.shape)
+            self.runtime_note += f'; experts: {self.expert_set.note}'
             self._make_online()
         self.frozen = {f'wave_{g}': input_checks.FrozenDetector(settings.gauge_frozen_after)
                        for g in self.gauges}
@@ -211,6 +256,7 @@ class LiveForecaster:
         self.tick = None
         self.roll = None
         self._forecast = None
+        self._learn_tick = None  # adaptive: the tick whose matured truths ``learn`` takes next
         self._restarts_seen = 0
         self.clock = None  # callable giving the receiving clock (s), for the stamp check
 
@@ -244,6 +290,7 @@ class LiveForecaster:
         self.ring_scale = np.ones(size)
         self.ring_q = np.zeros((size, self.p))  # the quantiles each interval was issued with
         self.ring_features = np.zeros((size, self.d * len(self.channels)))
+        self.ring_roll = np.zeros((size, self.d))  # the roll column of each tick's window
         self.predictions = np.zeros((n, self.p))
         self.steps = np.arange(1, self.p + 1)  # the step-j forecast of tick k matures at k + j
 
@@ -262,6 +309,7 @@ class LiveForecaster:
             self.tracker.reset()
 
     def _restart_online(self):
+        self._learn_tick = None
         self.ring_valid[:] = False
         for _, learner, _ in self.learners:
             learner.reset()
@@ -369,6 +417,7 @@ class LiveForecaster:
             return None
         start = time.perf_counter()
         if self.adaptive:
+            self.learn()  # what the last tick's truths teach, unless the caller learnt it
             if self.assembler.restarts != self._restarts_seen:
                 self._restarts_seen = self.assembler.restarts
                 self._restart_online()
@@ -385,10 +434,49 @@ class LiveForecaster:
         return tick
 
     def _adapt(self, tick):
-        """Score the matured forecasts with this tick's roll, learn, then forecast."""
+        """
+        Forecast tick k with what the mixture and the learners know from ticks before k.
+
+        The truths that mature at k (the roll its window ends on) wait for ``learn``, so the
+        path from a sample to its forecast holds only the experts and the combination.
+        """
         window = self.window_array.astype(np.float64)
-        truth = window[-1, self.roll_column]
+        features = window.reshape(-1)
+        predictions = self.predictions
+        self.expert_set(self.window_input, predictions)
+        for index, learner, stacked in self.learners:
+            predictions[index] = learner.predict(
+                self._learner_features(features, predictions, stacked))
+        combined = self.mixture.combine(predictions)
+        slot = tick % len(self.ring_tick)
+        self.ring_tick[slot], self.ring_valid[slot] = tick, True
+        self.ring_predictions[slot] = predictions
+        self.ring_combined[slot] = combined
+        self.ring_features[slot] = features
+        self.ring_roll[slot] = window[:, self.roll_column]
+        if self.intervals is not None:
+            self.ring_q[slot] = self.tracker.q
+            self.ring_scale[slot] = conformal.window_scale(
+                window[None, :, self.roll_column], self.intervals['scale'],
+                self.intervals['scale_floor_rad'])[0]
+        self._learn_tick = tick
+        return combined
+
+    def learn(self):
+        """
+        Score what matured at the last tick forecast, and learn from it; then nothing to do.
+
+        The step-j forecast of tick k - j meets its truth, the roll of tick k, for j = 1..p;
+        the RLS experts take the window of tick k - p and the p rolls after it. The node calls
+        this after publishing the forecast of k; ``forecast`` calls it first when nobody did,
+        so the numbers are the same either way (and offline equals live).
+        """
+        tick, self._learn_tick = self._learn_tick, None
+        if tick is None:
+            return
         size = len(self.ring_tick)
+        roll = self.ring_roll[tick % size]
+        truth = roll[-1]
         slots = (tick - self.steps) % size
         matured = self.ring_valid[slots] & (self.ring_tick[slots] == tick - self.steps)
         if matured.any():
@@ -398,10 +486,9 @@ class LiveForecaster:
                 misses = np.abs(truth - self.ring_combined[slots, columns])
                 self.tracker.score_steps(columns, misses / self.ring_scale[slots],
                                          self.ring_q[slots, columns])
-        features = window.reshape(-1)
         slot = (tick - self.p) % size
         if self.learners and self.ring_valid[slot] and self.ring_tick[slot] == tick - self.p:
-            target = window[-self.p:, self.roll_column]
+            target = roll[-self.p:]
             for index, learner, stacked in self.learners:
                 learner.update(self._learner_features(
                     self.ring_features[slot], self.ring_predictions[slot], stacked), target)
@@ -409,24 +496,6 @@ class LiveForecaster:
                     self.mixture.join(index)
                 elif learner.updates == 0:  # it reset: out until it has warmed up again
                     self.mixture.active[index] = False
-        predictions = self.predictions
-        for i, expert in enumerate(self.experts):
-            predictions[i] = expert(self.window_input)
-        for index, learner, stacked in self.learners:
-            predictions[index] = learner.predict(
-                self._learner_features(features, predictions, stacked))
-        combined = self.mixture.combine(predictions)
-        slot = tick % size
-        self.ring_tick[slot], self.ring_valid[slot] = tick, True
-        self.ring_predictions[slot] = predictions
-        self.ring_combined[slot] = combined
-        self.ring_features[slot] = features
-        if self.intervals is not None:
-            self.ring_q[slot] = self.tracker.q
-            self.ring_scale[slot] = conformal.window_scale(
-                window[None, :, self.roll_column], self.intervals['scale'],
-                self.intervals['scale_floor_rad'])[0]
-        return combined
 
     def _learner_features(self, window_features, predictions, stacked):
         """Return the regressors of an RLS expert: the window, and (stacked) the forecasts."""
@@ -434,7 +503,9 @@ class LiveForecaster:
             return window_features
         out, split = self.stacked_features, len(window_features)
         out[:split] = window_features
-        out[split:] = np.nan_to_num(predictions[:len(self.experts)]).reshape(-1)
+        out[split:] = predictions[:len(self.experts)].reshape(-1)
+        if not math.isfinite(out[split:].sum()):  # an expert gone non-finite is out: zeros
+            np.nan_to_num(out[split:], copy=False)
         return out
 
     def interval(self):
@@ -472,7 +543,8 @@ def drive(forecaster, samples, on_forecast=None):
 
     ``samples`` maps channel to (stamps s, values): roll in rad (from the IMU quaternion, as the
     node computes it), elevations in m. They are pushed in stamp order, one ``forecast`` call
-    after each sample, exactly as the node's callbacks do, so the forecasts equal the live ones.
+    after each sample and ``learn`` after each forecast, exactly as the node's callbacks do, so
+    the forecasts equal the live ones.
     """
     events = []
     for order, channel in enumerate(forecaster.channels):
@@ -484,5 +556,7 @@ def drive(forecaster, samples, on_forecast=None):
             forecaster.push_roll(stamp, value)
         else:
             forecaster.push_gauge(channel, stamp, value)
-        if forecaster.forecast() is not None and on_forecast is not None:
-            on_forecast(forecaster)
+        if forecaster.forecast() is not None:
+            if on_forecast is not None:
+                on_forecast(forecaster)
+            forecaster.learn()  # as the node does after publishing

@@ -169,8 +169,10 @@ class ExponentialWeights:
         self.active[expert] = True
 
     def combine(self, predictions):
-        """Return the mixture [p] of predictions [N, p]."""
-        return np.einsum('np,np->p', self.weights, np.nan_to_num(predictions))
+        """Return the mixture [p] of predictions [N, p] (a non-finite one counts as 0)."""
+        if not math.isfinite(predictions.sum()):
+            predictions = np.nan_to_num(predictions)
+        return np.einsum('np,np->p', self.weights, predictions)
 
     def trailing_rmse(self):
         """Return each expert's discounted RMSE over the steps [N] (NaN before any truth)."""

@@ -39,7 +39,6 @@ class OnnxRuntimeRunner:
     name = 'onnxruntime'
 
     def __init__(self, module, meta):
-        import onnxruntime
         probe = torch.zeros(1, meta['d'], len(meta['channels']))
         graph = io.BytesIO()
         with warnings.catch_warnings():
@@ -47,16 +46,70 @@ class OnnxRuntimeRunner:
             torch.onnx.export(module, (probe,), graph, dynamo=False, input_names=['window'],
                               output_names=['roll'],
                               dynamic_axes={'window': {0: 'batch'}, 'roll': {0: 'batch'}})
-        options = onnxruntime.SessionOptions()
-        options.intra_op_num_threads = 1
-        options.inter_op_num_threads = 1
-        options.log_severity_level = 3
-        self.session = onnxruntime.InferenceSession(
-            graph.getvalue(), options, providers=['CPUExecutionProvider'])
+        self.graph = graph.getvalue()  # kept for ``FusedOnnxRunner``
+        self.session = _session(self.graph)
 
     def __call__(self, window):
         """Forecast ``[p]`` rad from one window ``[1, d, C]`` (float32 numpy array)."""
         return self.session.run(None, {'window': window})[0][0]
+
+
+def _session(graph_bytes):
+    import onnxruntime
+    options = onnxruntime.SessionOptions()
+    options.intra_op_num_threads = 1
+    options.inter_op_num_threads = 1
+    options.log_severity_level = 3
+    return onnxruntime.InferenceSession(graph_bytes, options, providers=['CPUExecutionProvider'])
+
+
+class FusedOnnxRunner:
+    """
+    Several models' ONNX exports as one graph in one ONNX Runtime session, on one window.
+
+    The adaptive forecaster runs every expert at every tick: one ``run`` instead of one per
+    model saves the per-call overhead (about 60 of 380 µs for the four shipped experts here).
+    ``parts`` are (OnnxRuntimeRunner, rows, columns): each model's input is the rows (a slice
+    of the look-back) and columns (channel indices) of the shared window [1, d, C], cut inside
+    the graph (rows None: the whole window). The outputs equal the models' own sessions'
+    (test_runtime.py).
+    """
+
+    name = 'onnxruntime (one session)'
+
+    def __init__(self, parts):
+        import onnx
+        from onnx import compose, helper, numpy_helper, TensorProto
+        nodes, initializers, outputs = [], [], []
+        for i, (runner, rows, columns) in enumerate(parts):
+            model = compose.add_prefix(onnx.load_from_string(runner.graph), prefix=f'e{i}_')
+            source = model.graph.input[0].name  # now a tensor the cut below computes
+            if rows is None:
+                nodes.append(helper.make_node('Identity', ['window'], [source]))
+            else:
+                initializers += [
+                    numpy_helper.from_array(np.array([rows.start]), f'e{i}_cut_start'),
+                    numpy_helper.from_array(np.array([rows.stop]), f'e{i}_cut_stop'),
+                    numpy_helper.from_array(np.array([1]), f'e{i}_cut_axis'),
+                    numpy_helper.from_array(np.array(columns, dtype=np.int64), f'e{i}_columns')]
+                nodes += [helper.make_node('Slice', ['window', f'e{i}_cut_start', f'e{i}_cut_stop',
+                                                     f'e{i}_cut_axis'], [f'e{i}_rows']),
+                          helper.make_node('Gather', [f'e{i}_rows', f'e{i}_columns'], [source],
+                                           axis=2)]
+            nodes += list(model.graph.node)
+            initializers += list(model.graph.initializer)
+            outputs += list(model.graph.output)
+        window = helper.make_tensor_value_info('window', TensorProto.FLOAT, ['batch', None, None])
+        first = onnx.load_from_string(parts[0][0].graph)
+        graph = helper.make_graph(nodes, 'experts', [window], outputs, initializers)
+        fused = helper.make_model(graph, opset_imports=first.opset_import,
+                                  ir_version=first.ir_version)
+        onnx.checker.check_model(fused)
+        self.session = _session(fused.SerializeToString())
+
+    def __call__(self, window):
+        """Return each model's forecast [p] rad of one window [1, d, C] (a list)."""
+        return [out[0] for out in self.session.run(None, {'window': window})]
 
 
 def parity_error(runner, module, meta, seed=0):

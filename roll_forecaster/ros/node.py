@@ -369,6 +369,7 @@ class RollForecaster(Node):
         tick = fc.forecast()
         if tick is not None:
             self._publish(tick, fc.roll)
+            fc.learn()  # the truths that matured at this tick: after the forecast is out
         elif fc.not_finite != not_finite:
             self.get_logger().error('the model returned a non-finite forecast; not published',
                                     throttle_duration_sec=WARN_THROTTLE)
