@@ -20,7 +20,7 @@ def cdr(message):
 
 
 def trajectory_message(values, sec, nanosec):
-    """The message the node built field by field before it kept serialized templates."""
+    """Build the trajectory field by field, as the node did before it kept templates."""
     empty = np.zeros(0)
     points = [TYPES['trajectory_msgs/msg/JointTrajectoryPoint'](
         positions=np.array([value]), velocities=empty, accelerations=empty, effort=empty,

@@ -128,7 +128,8 @@ class ExpertSet:
 
     def __init__(self, experts, window_shape, seed=0):
         self.experts = experts
-        onnx = [i for i, e in enumerate(experts) if isinstance(e.runner, runtime.OnnxRuntimeRunner)]
+        onnx = [i for i, expert in enumerate(experts)
+                if isinstance(expert.runner, runtime.OnnxRuntimeRunner)]
         self.fused, self.fused_index = None, []
         self.note = f'{len(experts)} runner(s), one call each'
         if len(onnx) > 1:

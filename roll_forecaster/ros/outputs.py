@@ -74,7 +74,7 @@ def _stamp(sec, nanosec):
 
 
 def float64_array(dims, count):
-    """A ``Float64MultiArray`` of ``count`` values with the layout ``dims`` [(label, size, stride)]."""
+    """Return the template of a ``Float64MultiArray``: ``count`` values, layout ``dims``."""
     dimension = TYPES['std_msgs/msg/MultiArrayDimension']
     layout = TYPES['std_msgs/msg/MultiArrayLayout'](
         dim=[dimension(label=label, size=size, stride=stride) for label, size, stride in dims],
@@ -84,7 +84,7 @@ def float64_array(dims, count):
 
 
 def trajectory(joint, frame_id, dt_ns, p):
-    """A stamped ``JointTrajectory`` of one joint: positions at (1..p) * dt from the stamp."""
+    """Return the template of a stamped one-joint ``JointTrajectory``: p points, dt apart."""
     point, duration = TYPES['trajectory_msgs/msg/JointTrajectoryPoint'], TYPES[
         'builtin_interfaces/msg/Duration']
     empty = np.zeros(0)
