@@ -132,3 +132,23 @@ def test_a_burst_of_samples_much_faster_than_the_grid_keeps_the_buffer_bounded()
             tick = assembler.next_window(out)
     assert len(assembler.buffers['roll']) <= assembler.buffers['roll'].capacity
     assert ticks == list(range(ticks[0], ticks[0] + len(ticks))) and len(ticks) >= 90
+
+
+class FullCheckOnly(grid.WindowAssembler):
+    """The assembler without its common-case shortcut: every window through the full check."""
+
+    def _place_clean(self, stamps, values, times, out):
+        return False
+
+
+@settings(max_examples=300, deadline=None)
+@given(streams())
+def test_the_common_case_shortcut_hands_out_the_windows_the_full_check_does(stream):
+    events = stamped(stream)
+    fast, full = grid.WindowAssembler(CHANNELS, D, DT), FullCheckOnly(CHANNELS, D, DT)
+    fast_windows, full_windows = feed(fast, events), feed(full, events)
+    assert [(t, r) for t, _, _, r in fast_windows] == [(t, r) for t, _, _, r in full_windows]
+    for (_, window, _, _), (_, expected, _, _) in zip(fast_windows, full_windows):
+        np.testing.assert_array_equal(window, expected)
+    assert (fast.skipped_ticks, fast.assembly_attempts) == (full.skipped_ticks,
+                                                            full.assembly_attempts)

@@ -328,6 +328,8 @@ class WindowAssembler:
         resume = None
         for column, channel in enumerate(self.channels):
             stamps, values = self.buffers[channel].arrays()
+            if resume is None and self._place_clean(stamps, values, times, out[:, column]):
+                continue
             first = np.searchsorted(stamps, times[0], side='right') - 1
             last = np.searchsorted(stamps, times[-1], side='left')
             span_stamps, span_values = stamps[first:last + 1], values[first:last + 1]
@@ -341,6 +343,23 @@ class WindowAssembler:
             elif resume is None:
                 place(span_stamps, span_values, times, out[:, column])
         return None if resume is None else resume + self.d - 1
+
+    def _place_clean(self, stamps, values, times, out):
+        """
+        Interpolate one channel if no gap or rejected sample is near; False: not tried.
+
+        The common case in fewer array operations; it accepts only windows the full check
+        below accepts (each spacing it tests is at least the one that check takes), and places
+        the same samples, so the window is the same.
+        """
+        right = stamps.searchsorted(times)  # the times lie within the held samples (the bounds)
+        if (stamps[right] - stamps[right - 1]).max() > self.max_gap:
+            return False
+        first, last = right[0] - (stamps[right[0]] != times[0]), right[-1] + 1
+        if not math.isfinite(values[first:last].sum()):
+            return False
+        out[:] = np.interp(times, stamps[first:last], values[first:last])
+        return True
 
     def _resume_start(self, stamps, gap_ends, rejected):
         """
