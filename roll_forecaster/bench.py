@@ -116,6 +116,42 @@ def bench_model(calls):
     return result
 
 
+def bench_experts(calls, idle_calls=50, idle_s=0.1):
+    """
+    One tick's model calls of the shipped models, back to back and after ``idle_s`` of sleep.
+
+    The node forecasts 10 times a second, so each call finds its weights (about 0.95 MB per
+    model, most of it the first dense layer) and code cold; the idle figure is that case.
+    Runs: the all-heading model alone (the static node), the four shipped experts one session
+    each (the adaptive node before the fused session) and in one session (``live.ExpertSet``).
+    """
+    from roll_forecaster.forecast import live
+    from roll_forecaster.ros import install
+    experts, channels, d = live.load_experts(
+        [install.shipped_model(name) for name in live.SHIPPED_EXPERTS], 'auto')
+    window = np.random.default_rng(0).normal(0, 0.1, (1, d, len(channels))).astype(np.float32)
+    out = np.zeros((len(experts), experts[0].p))
+    fused = live.ExpertSet(experts, window.shape)
+
+    def separate(x):
+        for i, expert in enumerate(experts):
+            out[i] = expert(x)
+    runs = {'one model (static node)': experts[0],
+            f'{len(experts)} experts, one session each (before)': separate,
+            f'{len(experts)} experts, one session ({fused.note})': lambda x: fused(x, out)}
+    result = {}
+    for label, function in runs.items():
+        idle = np.empty(idle_calls, dtype=np.int64)
+        for i in range(idle_calls):
+            time.sleep(idle_s)
+            start = time.perf_counter_ns()
+            function(window)
+            idle[i] = time.perf_counter_ns() - start
+        result[label] = {'back_to_back': call_latency(function, window, calls),
+                         f'after_{idle_s:g}s_idle': rig.percentiles_us(idle)}
+    return {'idle_s': idle_s, 'runs': result}
+
+
 def bench_train(data, epochs, arch='convlstmpnet'):
     """Wall time and windows per second of one `train` run on ``data``."""
     from roll_forecaster.data import dataset
@@ -456,6 +492,22 @@ def write_report(results, out_dir):
                   '500 warm-up calls. The node runs ONNX Runtime (the in-memory ONNX export of '
                   'the TorchScript artifact, parity-checked at start-up; `roll_forecaster/'
                   'runtime.py`); TorchScript is its fallback.', '']
+    if 'experts' in results:
+        experts = results['experts']
+        idle = f"after_{experts['idle_s']:g}s_idle"
+        first_run = next(iter(experts['runs'].values()))
+        calls, cold_calls = first_run['back_to_back']['n'], first_run[idle]['n']
+        lines += ['## One tick of the shipped models, warm and cold', '',
+                  f'Batch 1, one thread, ONNX Runtime: back to back ({calls} calls after 500 '
+                  f"warm-up calls), and each call after {experts['idle_s']:g} s of sleep, as the "
+                  f'node calls them at 10 forecasts per second ({cold_calls} calls).', '',
+                  '| models | back to back p50 / p99 µs | after idle p50 / p99 µs |',
+                  '|---|---|---|']
+        for label, run in experts['runs'].items():
+            warm, cold = run['back_to_back'], run[idle]
+            lines.append(f"| {label} | {warm['p50']:.0f} / {warm['p99']:.0f} | "
+                         f"{cold['p50']:.0f} / {cold['p99']:.0f} |")
+        lines.append('')
     if 'node_100hz' in results:
         lines += node_section(results)
     if 'soak' in results:
@@ -546,6 +598,8 @@ def main(argv=None):
                        argv if argv is not None else sys.argv[1:]))
     if 'model' in args.parts:
         results['model'] = bench_model(args.calls)
+        results['experts'] = bench_experts(
+            args.calls, idle_calls=min(50, max(10, args.calls // 20)))
     if 'node' in args.parts:
         node_runs = {key: value for key, value in results.items() if key.startswith('node_')}
         for key in node_runs:

@@ -29,8 +29,11 @@ def test_model_benchmark_writes_markdown_and_json(tmp_path):
     assert set(results['model']['archs']) == {'convlstmpnet', 'lstm', 'cnn'}
     for entry in results['model']['archs'].values():
         assert entry['torchscript']['n'] == 200 and entry['floor_us'] > 0
+    runs = results['experts']['runs']
+    assert len(runs) == 3 and all(r['after_0.1s_idle']['n'] == 10 for r in runs.values())
     text = (tmp_path / 'benchmarks.md').read_text()
     assert 'p50 ≤ 150 µs' in text and 'GFLOP/s' in text
+    assert '4 experts, one session each (before)' in text and 'in one ONNX Runtime session' in text
 
 
 def test_bad_arguments_give_one_line(capsys):

@@ -65,6 +65,10 @@ def test_the_adaptive_node_equals_its_offline_mirror(colcon_install, voyage, pro
     values = {kv.key: kv.value for kv in model.values}
     assert values['experts'].split(',') == forecaster.names
     assert len(values['expert_trailing_rmse_deg'].split(',')) == len(forecaster.names)
+    assert 'one ONNX Runtime session' in values['runtime']
+    learning = [float({kv.key: kv.value for kv in s.values}['learning_latency_max_ms'])
+                for array in diagnostics for s in array.status if s.name.endswith(': model')]
+    assert max(learning) > 0.0  # the learning after each publication ran, and was timed
 
 
 def test_evaluate_bag_prints_the_mixture_beside_every_baseline(colcon_install, voyage, tmp_path):

@@ -252,6 +252,7 @@ class LiveForecaster:
         self.rejected_total = dict.fromkeys(self.channels, 0)
         self.rejected_reason = dict.fromkeys(self.channels, '')
         self.latencies = []
+        self.learn_latencies = []  # adaptive: durations of ``learn`` [s]
         self.forecasts = 0
         self.not_finite = 0
         self.tick = None
@@ -475,6 +476,7 @@ class LiveForecaster:
         tick, self._learn_tick = self._learn_tick, None
         if tick is None:
             return
+        start = time.perf_counter()
         size = len(self.ring_tick)
         roll = self.ring_roll[tick % size]
         truth = roll[-1]
@@ -497,6 +499,7 @@ class LiveForecaster:
                     self.mixture.join(index)
                 elif learner.updates == 0:  # it reset: out until it has warmed up again
                     self.mixture.active[index] = False
+        self.learn_latencies.append(time.perf_counter() - start)
 
     def _learner_features(self, window_features, predictions, stacked):
         """Return the regressors of an RLS expert: the window, and (stacked) the forecasts."""
@@ -527,8 +530,13 @@ class LiveForecaster:
         return self.mixture.weights if self.adaptive else None
 
     def take_latencies(self):
-        """Return the model-call durations [s] since the last call, and forget them."""
+        """Return the forecast durations [s] since the last call, and forget them."""
         latencies, self.latencies = self.latencies, []
+        return latencies
+
+    def take_learn_latencies(self):
+        """Return the ``learn`` durations [s] since the last call, and forget them."""
+        latencies, self.learn_latencies = self.learn_latencies, []
         return latencies
 
     def take_period_counts(self, channel):

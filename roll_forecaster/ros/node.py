@@ -453,7 +453,10 @@ class RollForecaster(Node):
             interval_level=fc.settings.interval_level if fc.intervals is not None else 'none',
             intervals=self._interval_summary())
         if fc.adaptive:
+            learning = fc.take_learn_latencies()
             model.values += _key_values(
+                learning_latency_mean_ms=1e3 * sum(learning) / len(learning) if learning else 0.0,
+                learning_latency_max_ms=1e3 * max(learning, default=0.0),
                 experts=','.join(fc.names),
                 expert_weight_mean=','.join(
                     f'{w:.4f}' for w in fc.expert_weights().mean(axis=1)),
@@ -503,6 +506,7 @@ def main(argv=None):
                         help='lean: roll_forecaster.ros.executor.LeanExecutor (less CPU); '
                         "rclpy: rclpy's SingleThreadedExecutor (default: %(default)s)")
     options = parser.parse_args(remove_ros_args(args)[1:])
+    faulthandler.enable(all_threads=True)  # a fatal signal prints every thread's stack first
     torch.set_num_threads(1)  # one core: the hot path must not compete with the executor
     # SIGINT and SIGTERM set a flag instead of raising KeyboardInterrupt at whatever line runs:
     # an exception between entering and leaving an rclpy handle leaves it in use, and the
