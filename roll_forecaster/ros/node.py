@@ -12,6 +12,8 @@ message callback. Invalid samples (``roll_forecaster.input_checks``) are kept as
 forecast is ever made from a window that holds one; ``/diagnostics`` says what was rejected.
 """
 
+import ctypes
+import ctypes.util
 import faulthandler
 import math
 import os
@@ -32,6 +34,7 @@ import rclpy.logging
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.qos_overriding_options import QoSOverridingOptions
+from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
 from rclpy.validate_topic_name import validate_topic_name
 from roll_forecaster import cli, GAUGES
@@ -55,7 +58,6 @@ INPUT_QOS = QoSProfile(depth=50, history=HistoryPolicy.KEEP_LAST,
                        reliability=ReliabilityPolicy.BEST_EFFORT,
                        durability=DurabilityPolicy.VOLATILE)
 WARN_THROTTLE = 5.0  # s between repeated log lines about the same kind of bad input
-SHUTDOWN_WAIT = 1.0  # s for a signal's context shutdown to show after an error in rclpy
 SHUTDOWN_DEADLINE = 10.0  # s from the end of the spin to the end of the process, at most
 # The longest the spin waits without returning to Python: a node with a stopped clock (sim time
 # after a replay) and silent inputs has nothing else to wake it, should a signal's wake be missed.
@@ -508,31 +510,26 @@ def main(argv=None):
     options = parser.parse_args(remove_ros_args(args)[1:])
     faulthandler.enable(all_threads=True)  # a fatal signal prints every thread's stack first
     torch.set_num_threads(1)  # one core: the hot path must not compete with the executor
-    # SIGINT and SIGTERM set a flag instead of raising KeyboardInterrupt at whatever line runs:
-    # an exception between entering and leaving an rclpy handle leaves it in use, and the
-    # teardown then waits for it. Installed before rclpy.init, whose handler wakes the executor,
-    # shuts the context down and chains to this one.
-    stop = threading.Event()
+    # SIGINT and SIGTERM set a flag and wake the spin; the main thread then shuts down in order.
+    # Not KeyboardInterrupt at whatever line runs (an exception between entering and leaving an
+    # rclpy handle leaves it in use, and the teardown waits for it), and not rclpy's handlers,
+    # which shut the context down from their own thread while this one may be inside rcl.
+    stop, wake = threading.Event(), []
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, lambda *_: stop.set())
-    rclpy.init(args=args)
+    _wake_on_signal(stop, wake)
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     node = None
     executor = EXECUTORS[options.executor]()
     try:
         node = RollForecaster()
+        _release_startup_memory()
+        wake.append(node.create_guard_condition(lambda: None))
         executor.add_node(node)
         while not stop.is_set() and rclpy.ok():
             executor.spin_once(timeout_sec=WAKE_PERIOD)
-    except (KeyboardInterrupt, ExternalShutdownException):
+    except ExternalShutdownException:
         pass
-    except RuntimeError:
-        # SIGINT landing while rclpy converts a queued message surfaces as a pybind11
-        # RuntimeError; rclpy's handler then shuts the context down (from its own thread).
-        deadline = time.monotonic() + SHUTDOWN_WAIT
-        while rclpy.ok() and time.monotonic() < deadline:
-            time.sleep(0.01)
-        if rclpy.ok():
-            raise
     finally:
         # Bounded shutdown: should rclpy's teardown block (two threads, one lock), faulthandler's
         # own C thread prints every thread's stack and ends the process (exit 1) after this.
@@ -542,6 +539,40 @@ def main(argv=None):
             node.destroy_node()
         rclpy.try_shutdown()
     exit_now(0)
+
+
+def _release_startup_memory():
+    """
+    Give the heap freed after start-up back to the OS (glibc's ``malloc_trim``).
+
+    Loading the experts builds their ONNX graphs, the fused graph and its checks in Python
+    (tens of MB, freed once the sessions exist); glibc keeps freed heap mapped, so the node's
+    RSS would carry it for the life of the process (22 MB of the default set here).
+    """
+    try:
+        ctypes.CDLL(ctypes.util.find_library('c') or 'libc.so.6').malloc_trim(0)
+    except (OSError, AttributeError):  # not glibc: nothing to give back this way
+        pass
+
+
+def _wake_on_signal(stop, wake):
+    """
+    Wake the spin at a signal: Python's C handler writes to a pipe, a thread triggers ``wake``.
+
+    The Python-level handler only runs once the main thread is back from rcl's wait; the pipe
+    (``signal.set_wakeup_fd``) is written the moment the signal lands, and a guard condition
+    may be triggered from any thread.
+    """
+    read_end, write_end = os.pipe()
+    os.set_blocking(write_end, False)
+    signal.set_wakeup_fd(write_end, warn_on_full_buffer=False)
+
+    def relay():
+        while os.read(read_end, 64):
+            stop.set()
+            for guard in wake:
+                guard.trigger()
+    threading.Thread(target=relay, name='signal-wake', daemon=True).start()
 
 
 def exit_now(code):
