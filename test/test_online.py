@@ -151,3 +151,13 @@ def test_a_held_out_expert_joins_level_with_the_best():
     assert mixture.weights[2, 0] == 0.0 and mixture.loss[2, 0] == 0.0  # out, nothing counted
     mixture.join(2)
     assert mixture.loss[2, 0] == mixture.loss[0, 0] and mixture.active.all()
+
+
+def test_the_timings_kept_between_two_takes_are_bounded(tmp_path, monkeypatch):
+    monkeypatch.setattr(live, 'TIMINGS_KEPT', 7)
+    forecaster = live.LiveForecaster([_model(tmp_path, 'a', 0), _model(tmp_path, 'b', 1)],
+                                     live.Settings(rls_expert=True))
+    live.drive(forecaster, _samples(10.0))  # about 80 forecasts, nobody taking the timings
+    assert forecaster.forecasts > 50
+    assert len(forecaster.take_latencies()) == 7 and forecaster.take_latencies() == []
+    assert len(forecaster.take_learn_latencies()) == 7

@@ -9,6 +9,7 @@ and the counters ``/diagnostics`` reports. The node only turns messages into ``p
 the same samples in the same order gets the same forecasts, by construction.
 """
 
+import collections
 from dataclasses import dataclass
 import math
 import pathlib
@@ -20,6 +21,8 @@ from roll_forecaster.cli import UserError
 from roll_forecaster.data import grid, input_checks
 from roll_forecaster.forecast import artifact, conformal, online, runtime
 
+
+TIMINGS_KEPT = 10000  # forecast / learn durations held between two take_* calls, at most
 
 # The shipped expert set: the all-heading model (where the mixture starts) and the per-heading
 # ones (files under models/, installed to share/roll_forecaster/models/).
@@ -251,8 +254,10 @@ class LiveForecaster:
         self.rejected = dict.fromkeys(self.channels, 0)
         self.rejected_total = dict.fromkeys(self.channels, 0)
         self.rejected_reason = dict.fromkeys(self.channels, '')
-        self.latencies = []
-        self.learn_latencies = []  # adaptive: durations of ``learn`` [s]
+        # Durations [s] of ``forecast`` and (adaptive) ``learn`` since the last take_*: the
+        # newest TIMINGS_KEPT of each, so a long offline drive that never takes them stays small.
+        self.latencies = collections.deque(maxlen=TIMINGS_KEPT)
+        self.learn_latencies = collections.deque(maxlen=TIMINGS_KEPT)
         self.forecasts = 0
         self.not_finite = 0
         self.tick = None
@@ -531,12 +536,14 @@ class LiveForecaster:
 
     def take_latencies(self):
         """Return the forecast durations [s] since the last call, and forget them."""
-        latencies, self.latencies = self.latencies, []
+        latencies = list(self.latencies)
+        self.latencies.clear()
         return latencies
 
     def take_learn_latencies(self):
         """Return the ``learn`` durations [s] since the last call, and forget them."""
-        latencies, self.learn_latencies = self.learn_latencies, []
+        latencies = list(self.learn_latencies)
+        self.learn_latencies.clear()
         return latencies
 
     def take_period_counts(self, channel):
