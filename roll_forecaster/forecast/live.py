@@ -147,7 +147,8 @@ class ExpertSet:
                     error = max(error, max(float(np.max(np.abs(value - experts[i](window))))
                                            for i, value in zip(onnx, fused(window))))
             except Exception as exc:  # an ONNX graph the composition cannot take
-                self.note += f' (no fused session: {str(exc).strip().splitlines()[:1]})'
+                reason = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+                self.note += f' (no fused session: {reason})'
             else:
                 if error <= runtime.PARITY_RAD:
                     self.fused, self.fused_index = fused, onnx
@@ -422,9 +423,9 @@ class LiveForecaster:
         tick = self.assembler.next_window(self.window_array)
         if tick is None:
             return None
+        self.learn()  # adaptive: what the last tick's truths teach, unless the caller learnt it
         start = time.perf_counter()
         if self.adaptive:
-            self.learn()  # what the last tick's truths teach, unless the caller learnt it
             if self.assembler.restarts != self._restarts_seen:
                 self._restarts_seen = self.assembler.restarts
                 self._restart_online()

@@ -42,14 +42,13 @@ from roll_forecaster.data import bagio, grid, input_checks
 from roll_forecaster.forecast import live
 from roll_forecaster.ros import install, outputs
 from roll_forecaster.ros.executor import LeanExecutor
-from rosbags.typesys import get_typestore, Stores
 from sensor_msgs.msg import Imu
 from std_msgs.msg import Float64MultiArray
 import torch
 from trajectory_msgs.msg import JointTrajectory
 
 DEFAULT_MODEL = 'convlstmpnet_d20_p20.pt'
-TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
+TYPESTORE = outputs.TYPESTORE  # rosbags' Jazzy types: the inputs' decoder, the outputs' encoder
 OUTPUT_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
 # Sensor-data QoS (best effort, volatile, keep last), with a history of 50 instead of 5: a stall
 # of the node (a busy core, a page fault) up to 0.5 s of a 100 Hz IMU then loses no sample, where

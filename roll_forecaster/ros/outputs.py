@@ -69,10 +69,6 @@ class Template:
         return bytes(self.buffer)
 
 
-def _stamp(sec, nanosec):
-    return TYPES['builtin_interfaces/msg/Time'](sec=sec, nanosec=nanosec)
-
-
 def float64_array(dims, count):
     """Return the template of a ``Float64MultiArray``: ``count`` values, layout ``dims``."""
     dimension = TYPES['std_msgs/msg/MultiArrayDimension']
@@ -91,7 +87,8 @@ def trajectory(joint, frame_id, dt_ns, p):
     points = [point(positions=np.array([marker]), velocities=empty, accelerations=empty,
                     effort=empty, time_from_start=duration(*divmod(step * dt_ns, 10**9)))
               for step, marker in zip(range(1, p + 1), markers(p))]
-    header = TYPES['std_msgs/msg/Header'](stamp=_stamp(*STAMP_MARKER), frame_id=frame_id)
+    stamp = TYPES['builtin_interfaces/msg/Time'](*STAMP_MARKER)
+    header = TYPES['std_msgs/msg/Header'](stamp=stamp, frame_id=frame_id)
     message = TYPES['trajectory_msgs/msg/JointTrajectory'](
         header=header, joint_names=[joint], points=points)
     return Template(message, p, stamped=True)
