@@ -18,9 +18,7 @@ import faulthandler
 import math
 import os
 import pathlib
-import signal
 import sys
-import threading
 import time
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -42,6 +40,7 @@ from roll_forecaster.data import bagio, grid, input_checks
 from roll_forecaster.forecast import live
 from roll_forecaster.ros import install, outputs
 from roll_forecaster.ros.executor import LeanExecutor
+from roll_forecaster.ros.signals import SignalStop
 from sensor_msgs.msg import Imu
 from std_msgs.msg import Float64MultiArray
 import torch
@@ -509,24 +508,16 @@ def main(argv=None):
     options = parser.parse_args(remove_ros_args(args)[1:])
     faulthandler.enable(all_threads=True)  # a fatal signal prints every thread's stack first
     torch.set_num_threads(1)  # one core: the hot path must not compete with the executor
-    # SIGINT and SIGTERM set a flag and wake the spin; the main thread then shuts down in order.
-    # Not KeyboardInterrupt at whatever line runs (an exception between entering and leaving an
-    # rclpy handle leaves it in use, and the teardown waits for it), and not rclpy's handlers,
-    # which shut the context down from their own thread while this one may be inside rcl.
-    stop, wake = threading.Event(), []
-    for signum in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(signum, lambda *_: stop.set())
-    _wake_on_signal(stop, wake)
+    stop = SignalStop()  # before rclpy.init: the signals end the spin in order (ros/signals.py)
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     node = None
     executor = EXECUTORS[options.executor]()
     try:
         node = RollForecaster()
         _release_startup_memory()
-        wake.append(node.create_guard_condition(lambda: None))
+        stop.wake_on(node)
         executor.add_node(node)
-        while not stop.is_set() and rclpy.ok():
-            executor.spin_once(timeout_sec=WAKE_PERIOD)
+        stop.spin(executor, WAKE_PERIOD)
     except ExternalShutdownException:
         pass
     finally:
@@ -552,26 +543,6 @@ def _release_startup_memory():
         ctypes.CDLL(ctypes.util.find_library('c') or 'libc.so.6').malloc_trim(0)
     except (OSError, AttributeError):  # not glibc: nothing to give back this way
         pass
-
-
-def _wake_on_signal(stop, wake):
-    """
-    Wake the spin at a signal: Python's C handler writes to a pipe, a thread triggers ``wake``.
-
-    The Python-level handler only runs once the main thread is back from rcl's wait; the pipe
-    (``signal.set_wakeup_fd``) is written the moment the signal lands, and a guard condition
-    may be triggered from any thread.
-    """
-    read_end, write_end = os.pipe()
-    os.set_blocking(write_end, False)
-    signal.set_wakeup_fd(write_end, warn_on_full_buffer=False)
-
-    def relay():
-        while os.read(read_end, 64):
-            stop.set()
-            for guard in wake:
-                guard.trigger()
-    threading.Thread(target=relay, name='signal-wake', daemon=True).start()
 
 
 def exit_now(code):

@@ -22,6 +22,7 @@ from roll_forecaster.data.grid import first_tick
 from roll_forecaster.forecast import artifact, live
 from roll_forecaster.ros.executor import LeanExecutor
 from roll_forecaster.ros.install import installed_environment
+from roll_forecaster.ros.signals import SignalStop
 from tqdm import tqdm
 
 GAUGE_RATE = 20.0  # Hz, as in the simulated bags
@@ -242,10 +243,12 @@ def serve_null_node(executor):
     from rclpy.event_handler import SubscriptionEventCallbacks
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
     from rclpy.qos import qos_profile_sensor_data
+    from rclpy.signals import SignalHandlerOptions
     from rosbags.typesys import get_typestore, Stores
     from sensor_msgs.msg import Imu
     from trajectory_msgs.msg import JointTrajectory
-    rclpy.init()
+    stop = SignalStop()  # as the node stops: the stock spin hung after SIGINT here (bench test)
+    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
     node = rclpy.create_node('roll_forecaster_floor')
     raw = executor == 'lean'
     decode = get_typestore(Stores.ROS2_JAZZY).deserialize_cdr
@@ -258,9 +261,11 @@ def serve_null_node(executor):
                                  raw=raw, event_callbacks=events)
     node.create_publisher(JointTrajectory, 'roll_forecast/trajectory', 10)
     spinner = LeanExecutor() if raw else SingleThreadedExecutor()
+    stop.wake_on(node)
+    spinner.add_node(node)
     try:
-        rclpy.spin(node, spinner)
-    except (KeyboardInterrupt, ExternalShutdownException):
+        stop.spin(spinner, 0.5)
+    except ExternalShutdownException:
         pass
     finally:
         spinner.shutdown()
