@@ -17,6 +17,7 @@ import os
 import pathlib
 import sys
 import time
+import traceback
 
 import numpy as np
 from roll_forecaster import CHANNELS, cli
@@ -126,9 +127,29 @@ def build_parser():
     return parser
 
 
-@cli.run_main
 def main(argv=None):
-    """Command line: see ``train --help``."""
+    """
+    Command line: see ``train --help``.
+
+    A torchrun worker ends here, through ``fleet.leave``, whatever happened: the exit status is
+    the tool's (0, 2 for a one-line error, 1 after a traceback, argparse's own).
+    """
+    if not fleet.launched_by_torchrun():
+        return run(argv)
+    code = 1
+    try:
+        code = run(argv)
+    except SystemExit as error:  # argparse: --help, a bad option
+        code = error.code if isinstance(error.code, int) else int(error.code is not None)
+    except BaseException:  # printed; the worker ends with status 1
+        traceback.print_exc()
+    finally:
+        fleet.leave(code)
+
+
+@cli.run_main
+def run(argv=None):
+    """Parse the command line and train (one process, or this rank of a torchrun run)."""
     parser = build_parser()
     args = parser.parse_args(argv)
     if not args.data and not args.bag:

@@ -264,6 +264,39 @@ def test_torchrun_two_processes_train_on_disjoint_shards_as_well_as_one(tmp_path
     assert rmse_two < 0.5 * persistence
 
 
+@pytest.mark.parametrize('argv,code,crash', [
+    (['--bag', 'b', '--out', 'x.pt', '--batch-size', '0'], 2, False),  # a one-line error
+    (['--help'], 0, False),  # argparse's own exit
+    (['--bag', 'b', '--out', 'x.pt'], 1, True),  # an unexpected exception: a traceback
+])
+def test_a_torchrun_worker_ends_without_the_interpreter_teardown(tmp_path, argv, code, crash):
+    # Gloo's threads can abort the teardown (fleet.leave): a worker must exit before it, with
+    # the tool's own status and its output flushed, on every path out of main().
+    script = ('import atexit, sys\n'
+              'atexit.register(lambda: print("TEARDOWN", file=sys.stderr))\n'
+              'from roll_forecaster import train\n'
+              'def crash(argv):\n'
+              '    raise RuntimeError("boom")\n'
+              f'train.run = crash if {crash} else train.run\n'
+              f'train.main({argv!r})\n'
+              'print("RETURNED", file=sys.stderr)\n')
+    env = dict(os.environ, RANK='0', WORLD_SIZE='1', LOCAL_RANK='0')
+    result = subprocess.run([sys.executable, '-c', script], capture_output=True, text=True,
+                            timeout=120, env=env, cwd=tmp_path)
+    assert result.returncode == code, result.stderr[-2000:]
+    assert 'TEARDOWN' not in result.stderr and 'RETURNED' not in result.stderr
+    if code == 0:
+        assert 'usage' in result.stdout
+    elif crash:
+        assert 'RuntimeError: boom' in result.stderr and 'Traceback' in result.stderr
+    else:
+        assert result.stderr.strip().count('\n') == 0 and 'error: --batch-size' in result.stderr
+    del env['RANK']  # outside torchrun, main() returns (or raises) and the teardown runs
+    plain = subprocess.run([sys.executable, '-c', script], capture_output=True, text=True,
+                           timeout=120, env=env, cwd=tmp_path)
+    assert 'TEARDOWN' in plain.stderr, plain.stderr[-2000:]
+
+
 def test_a_cuda_request_without_cuda_is_one_line(tmp_path):
     if torch.cuda.is_available():
         pytest.skip('this machine has CUDA')

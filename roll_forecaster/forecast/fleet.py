@@ -43,6 +43,7 @@ import math
 import os
 import pathlib
 import shutil
+import sys
 import tempfile
 import time
 
@@ -259,6 +260,25 @@ def stop(context):
     """Leave the process group (if any)."""
     if context.distributed and torch.distributed.is_initialized():
         torch.distributed.destroy_process_group()
+
+
+def leave(code):
+    """
+    End a torchrun worker process: flush its output, then exit without the interpreter's teardown.
+
+    Call it after ``stop``, once everything the process writes is closed. Gloo's worker threads
+    release the last collective's work (and the tensors in it) after ``wait()`` has returned, so
+    a rank that goes straight on to exit can reach the interpreter's teardown first. The thread
+    then takes the GIL, CPython ends it with ``pthread_exit``, the unwind meets a noexcept
+    destructor and the process aborts ("terminate called without an active exception",
+    SIGABRT). That was rank 1 in 2 of 40 two-process runs on a loaded 2-core machine, backtrace
+    ``ProcessGroupGloo::runLoop -> ~AsyncAllgatherWork -> decref_pyobject -> take_gil ->
+    PyThread_exit_thread`` beside ``Py_FinalizeEx`` (pytorch/pytorch#179291 describes it).
+    ``os._exit`` never runs that teardown.
+    """
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
 
 
 # ---------------------------------------------------------------------------------------------
