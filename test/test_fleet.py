@@ -2,6 +2,7 @@
 import argparse
 import json
 import os
+import pathlib
 import socket
 import subprocess
 import sys
@@ -17,6 +18,7 @@ from synthetic import oscillator_series
 import torch
 
 torch.set_num_threads(1)
+REPO = pathlib.Path(__file__).resolve().parents[1]
 TINY = {'lstm_units': 8, 'filters': [4, 8], 'dense': [16, 8]}
 
 
@@ -280,7 +282,8 @@ def test_a_torchrun_worker_ends_without_the_interpreter_teardown(tmp_path, argv,
               f'train.run = crash if {crash} else train.run\n'
               f'train.main({argv!r})\n'
               'print("RETURNED", file=sys.stderr)\n')
-    env = dict(os.environ, RANK='0', WORLD_SIZE='1', LOCAL_RANK='0')
+    path = os.pathsep.join(filter(None, [str(REPO), os.environ.get('PYTHONPATH')]))
+    env = dict(os.environ, RANK='0', WORLD_SIZE='1', LOCAL_RANK='0', PYTHONPATH=path)
     result = subprocess.run([sys.executable, '-c', script], capture_output=True, text=True,
                             timeout=120, env=env, cwd=tmp_path)
     assert result.returncode == code, result.stderr[-2000:]
