@@ -149,6 +149,16 @@ def spinning_node(name):
         rclpy.shutdown(context=context)
 
 
+def matched(node, *topics):
+    """
+    Tell whether every subscription of ``node`` on ``topics`` has matched a publisher (in DDS).
+
+    The graph (``count_publishers``) can list the node's publisher before this side's reader has
+    matched its writer; a test that starts the data then could miss the first outputs.
+    """
+    return all(s.get_publisher_count() > 0 for s in node.subscriptions if s.topic_name in topics)
+
+
 def _ancestors(pid):
     """Yield the parent, grandparent, ... of ``pid`` (ends silently where /proc does)."""
     while pid > 1:

@@ -9,7 +9,7 @@ import signal
 import subprocess
 import time
 
-from conftest import spinning_node
+from conftest import matched, spinning_node
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PointStamped
 import numpy as np
@@ -29,6 +29,8 @@ from trajectory_msgs.msg import JointTrajectory
 D, P, DT = 20, 10, 0.1
 TIMEOUT = 60
 GAUGE_NAMES = ('bow', 'port', 'starboard')
+OUTPUTS = ('/diagnostics', '/roll_forecast', '/roll_forecast/trajectory',
+           '/roll_forecast/interval', '/roll_forecast/expert_weights')
 RELIABLE = QoSProfile(depth=10000, reliability=ReliabilityPolicy.RELIABLE)
 # Every input reliable and deep on the node's side too, so each injected sample arrives.
 RELIABLE_INPUTS = [arg for topic in ('/imu', *(f'/wave_height/{g}' for g in GAUGE_NAMES))
@@ -107,9 +109,16 @@ def stop(process):
 
 
 def wait_until_connected(rig, process):
+    """
+    Wait until the node matches the rig's publishers and the rig's subscriptions to the node.
+
+    Both ways are DDS matches (rmw's matched counts), not the graph: a subscription that has not
+    yet matched the node's publisher would miss the first forecasts.
+    """
     wait_for(lambda: rig.imu_pub.get_subscription_count() > 0 and all(
         p.get_subscription_count() > 0 for p in rig.gauge_pubs.values())
-        and rig.count_publishers('/roll_forecast/trajectory') > 0, process)
+        and rig.count_publishers('/roll_forecast/trajectory') > 0
+        and matched(rig, *OUTPUTS), process)
     time.sleep(0.5)
 
 
@@ -269,10 +278,13 @@ def test_time_faults_never_build_a_window_across_a_gap_or_a_jump(colcon_install,
     gap = [e for e in shuffled if not (start + 4.0 <= e[0] < start + 4.25 and e[1] == 'port')]
     looped = clean_stream(start + 2.0, 6.0)  # the clock jumps 6 s back
     publish(rig, gap, pace=8.0)
-    wait_for(lambda: trajectories and tick_of(trajectories[-1]) * DT > start + 7.0, node)
-    published_before_jump = len(trajectories)
+    # Every forecast of the first stream is in before the clock jumps back (the node may lag the
+    # rig): its last tick is the last grid time that every channel has a sample at or after.
+    last_first = min(math.floor(max(e[0] for e in gap if e[1] == topic) / DT)
+                     for topic in ('imu', *GAUGE_NAMES))
+    wait_for(lambda: trajectories and tick_of(trajectories[-1]) >= last_first, node)
     publish(rig, looped, pace=8.0)
-    wait_for(lambda: len(trajectories) > published_before_jump
+    wait_for(lambda: _jump(trajectories) is not None
              and tick_of(trajectories[-1]) * DT > start + 7.0, node)
     wait_for(lambda: diagnostics and int(_model_values(diagnostics[-1])['restarts']) >= 1, node)
     stop(node)
@@ -280,8 +292,9 @@ def test_time_faults_never_build_a_window_across_a_gap_or_a_jump(colcon_install,
     rig.destroy_subscription(diag_subscription)
 
     ticks = [tick_of(t) for t in trajectories]
-    before, after = ticks[:published_before_jump], ticks[published_before_jump:]
-    assert before == sorted(set(before)) and after == sorted(set(after))
+    before, after = ticks[:_jump(trajectories)], ticks[_jump(trajectories):]
+    assert before[-1] == last_first
+    assert before == sorted(set(before)) and after == sorted(set(after))  # one step back only
     port = [e[0] for e in gap if e[1] == 'port']
     gap_start = max(s for s in port if s < start + 4.0)
     gap_end = min(s for s in port if s > start + 4.0)
@@ -291,6 +304,12 @@ def test_time_faults_never_build_a_window_across_a_gap_or_a_jump(colcon_install,
     assert all((tick - D + 1) * DT >= start + 2.0 for tick in after)  # from post-jump data only
     values = _model_values(diagnostics[-1])
     assert int(values['samples_out_of_order']) > 0 and int(values['ticks_skipped']) > 0
+
+
+def _jump(trajectories):
+    """Return the index of the first forecast not after its predecessor (the jump), or None."""
+    ticks = [tick_of(t) for t in trajectories]
+    return next((i for i in range(1, len(ticks)) if ticks[i] <= ticks[i - 1]), None)
 
 
 def _model_values(array):
@@ -401,7 +420,8 @@ def test_intervals_bracket_the_forecast_and_equal_the_offline_bounds(
     diagnostics, diag_subscription = collect(rig, DiagnosticArray, '/diagnostics')
     node = start_node(colcon_install, models['intervals'], '-p', 'use_sim_time:=true',
                       '-p', 'diagnostics_period:=0.2', *RELIABLE_INPUTS)
-    wait_for(lambda: rig.count_publishers('/roll_forecast/interval') > 0, node)
+    wait_for(lambda: rig.count_publishers('/roll_forecast/interval') > 0
+             and matched(rig, *OUTPUTS), node)
     module, meta = artifact.load(models['intervals'])
     windows = {}
     for segment in grid.segments_from_bag(bag, DT, meta['channels']):

@@ -9,7 +9,7 @@ import signal
 import subprocess
 import time
 
-from conftest import spinning_node
+from conftest import matched, spinning_node
 from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
 import pytest
@@ -128,7 +128,8 @@ def test_live_forecasts_equal_the_offline_model_on_the_same_windows(
                       *reliable('/imu', '/wave_height/bow', '/wave_height/port',
                                 '/wave_height/starboard'))
     diagnostics = collect(probe, DiagnosticArray, '/diagnostics')
-    wait_for(lambda: probe.count_publishers('/roll_forecast/trajectory') > 0, node)
+    wait_for(lambda: probe.count_publishers('/roll_forecast/trajectory') > 0
+             and matched(probe, '/roll_forecast/trajectory', '/diagnostics'), node)
     record = data['dir'] / 'live'
     module, meta = artifact.load(data['model'])
     offline = scoring.offline_forecasts(module, meta, data['bag'])
@@ -177,7 +178,8 @@ def test_namespace_remap_params_file_and_a_roll_only_model(colcon_install, data,
         colcon_install, '-r', '__ns:=/ship', '-r', 'imu:=sensors/imu',
         '--params-file', str(REPO / 'config' / 'roll_forecaster.yaml'),
         '--params-file', str(overrides), *reliable('/ship/sensors/imu'))
-    wait_for(lambda: probe.count_publishers('/ship/roll_ahead') > 0, node)
+    wait_for(lambda: probe.count_publishers('/ship/roll_ahead') > 0
+             and matched(probe, '/ship/roll_ahead', '/ship/roll_ahead/trajectory'), node)
     wait_for(lambda: probe.count_subscribers('/ship/sensors/imu') == 1, node)
     assert probe.count_subscribers('/ship/wave_height/bow') == 0  # roll-only: no gauges
     module, meta = artifact.load(data['roll_model'])

@@ -8,6 +8,7 @@ forecast, interval and expert weight the offline run makes, number for number.
 import json
 import subprocess
 
+from conftest import matched
 from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
 import pytest
@@ -39,7 +40,8 @@ def test_the_adaptive_node_equals_its_offline_mirror(colcon_install, voyage, pro
     diagnostics = collect(probe, DiagnosticArray, '/diagnostics')
     node = start_node(colcon_install, '-p', 'use_sim_time:=true', '-p',
                       'diagnostics_period:=0.5', *reliable(*INPUTS))
-    wait_for(lambda: probe.count_publishers('/roll_forecast/expert_weights') > 0, node)
+    wait_for(lambda: probe.count_publishers('/roll_forecast/expert_weights') > 0
+             and matched(probe, '/roll_forecast/expert_weights', '/diagnostics'), node)
     record = tmp_path / 'live'
     replay(colcon_install, voyage, '--clock', '--rate', '2', '--record', record, '--linger',
            '2', '--record-topics', 'roll_forecast/trajectory', 'roll_forecast/interval')
