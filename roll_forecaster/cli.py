@@ -1,6 +1,7 @@
 """Shared command-line behaviour: one-line errors and a non-zero exit instead of a traceback."""
 import argparse
 import functools
+import os
 import pathlib
 import sys
 
@@ -19,6 +20,19 @@ def tool_name(module=None):
         return name
     stem = pathlib.Path(sys.argv[0]).stem if sys.argv and sys.argv[0] else ''
     return stem if stem in TOOLS else 'roll_forecaster'
+
+
+def exit_without_teardown(code):
+    """
+    Flush stdout and stderr, then end the process with ``code`` at once (``os._exit``).
+
+    For a process whose work is done and whose files are closed, where the interpreter's
+    teardown costs time (the node's torch and ONNX Runtime finalizers) or can abort (a torchrun
+    worker's gloo threads): ``ros.node.exit_now`` and ``forecast.fleet.leave`` say why.
+    """
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
 
 
 def run_main(main_function):

@@ -292,7 +292,8 @@ def test_time_faults_never_build_a_window_across_a_gap_or_a_jump(colcon_install,
     rig.destroy_subscription(diag_subscription)
 
     ticks = [tick_of(t) for t in trajectories]
-    before, after = ticks[:_jump(trajectories)], ticks[_jump(trajectories):]
+    jump = _jump(trajectories)
+    before, after = ticks[:jump], ticks[jump:]
     assert before[-1] == last_first
     assert before == sorted(set(before)) and after == sorted(set(after))  # one step back only
     port = [e[0] for e in gap if e[1] == 'port']

@@ -43,12 +43,11 @@ import math
 import os
 import pathlib
 import shutil
-import sys
 import tempfile
 import time
 
 import numpy as np
-from roll_forecaster.cli import UserError
+from roll_forecaster.cli import exit_without_teardown, UserError
 from roll_forecaster.data import dataset as datasets
 from roll_forecaster.data import grid
 from roll_forecaster.forecast import training
@@ -276,9 +275,7 @@ def leave(code):
     PyThread_exit_thread`` beside ``Py_FinalizeEx`` (pytorch/pytorch#179291 describes it).
     ``os._exit`` never runs that teardown.
     """
-    sys.stdout.flush()
-    sys.stderr.flush()
-    os._exit(code)
+    exit_without_teardown(code)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -16,7 +16,6 @@ import ctypes
 import ctypes.util
 import faulthandler
 import math
-import os
 import pathlib
 import sys
 import time
@@ -554,9 +553,7 @@ def exit_now(code):
     with SIGINT or SIGTERM should not wait for (issue 13: exit 0 within 1 s in every state).
     """
     rclpy.logging.shutdown()
-    sys.stdout.flush()
-    sys.stderr.flush()
-    os._exit(code)
+    cli.exit_without_teardown(code)
 
 
 if __name__ == '__main__':
