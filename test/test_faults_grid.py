@@ -84,7 +84,9 @@ def test_every_window_is_on_the_grid_gap_free_finite_and_from_accepted_samples(s
             assert np.all(np.diff(stamps) > 0)
             assert stamps[0] <= times[0] and times[-1] <= stamps[-1]
             left, right = grid.bracket_indices(stamps, times)
-            assert np.all(stamps[right] - stamps[left] <= DT)
+            assert np.all(stamps[right] - stamps[left] <= grid.DEFAULT_MAX_GAP)
+            gaps = grid.gap_flags(stamps, grid.GAP_FACTOR, grid.DEFAULT_MAX_GAP, DT)
+            assert not np.any(gaps[right] & (left != right))  # no dropout by the gap rule
             assert np.isfinite(values[left[0]:right[-1] + 1]).all()
             np.testing.assert_array_equal(window[:, column], np.interp(times, stamps, values))
 
@@ -137,7 +139,7 @@ def test_a_burst_of_samples_much_faster_than_the_grid_keeps_the_buffer_bounded()
 class FullCheckOnly(grid.WindowAssembler):
     """The assembler without its common-case shortcut: every window through the full check."""
 
-    def _place_clean(self, stamps, values, times, out):
+    def _place_clean(self, stamps, values, gaps, times, out):
         return False
 
 

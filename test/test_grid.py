@@ -66,7 +66,7 @@ def test_live_windows_equal_offline_windows(seed):
 def test_window_interpolates_between_neighbouring_samples():
     stamps = np.array([0.0, 0.25, 0.5, 1.0, 3.0])
     samples = {c: (stamps, 2 * stamps + 1) for c in CHANNELS}
-    (segment,) = grid.segments_from_channels(samples, DT, CHANNELS, max_gap=2.5)
+    (segment,) = grid.segments_from_channels(samples, DT, CHANNELS, max_gap=2.5, gap_factor=20)
     np.testing.assert_allclose(segment.time, np.arange(31) * DT)
     np.testing.assert_allclose(segment.values[:, 0], 2 * segment.time + 1)
 

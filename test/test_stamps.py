@@ -27,7 +27,7 @@ def fault_count(assembler):
     for buffer in assembler.buffers.values():
         stamps, values = buffer.arrays()
         count += int(np.sum(~np.isfinite(values)))
-        count += int(np.sum(np.diff(stamps) > assembler.max_gap))
+        count += int(np.sum(buffer.gaps()))
     return count
 
 

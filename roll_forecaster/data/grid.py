@@ -4,9 +4,16 @@ Put asynchronous sensor samples on the model grid t_k = k*dt (ROS-free).
 The live node and the offline tools (``train --bag``, ``evaluate bag``) build their windows with
 the same functions here, so the node feeds the model exactly the window that offline code
 computes from the same bag. Each grid value is the linear interpolation between the two samples
-(by header stamp) either side of t_k; a grid time whose neighbouring samples are further apart
-than ``max_gap`` (default: one grid step) is not used (a dropout is never bridged by a straight
-line). A rejected sample is kept as NaN: no window whose span holds one is ever built.
+(by header stamp) either side of t_k. A grid time whose neighbouring samples are a dropout apart
+is not used: a dropout is never bridged by a straight line. What a dropout is depends on the
+sensor (``Cadence``, the gap rule): a spacing above ``gap_factor`` (default 2.5) times the
+channel's nominal sample interval (the running median of its last ``CADENCE_WINDOW`` spacings,
+estimated from the stream), never below one grid step and never above the ceiling ``max_gap``
+(default 0.5 s, a quarter of the roll period). So a 10.8 Hz IMU whose stamps jitter is never cut
+by its jitter, a 5 Hz gauge on a 10 Hz grid is interpolated between its samples, and a lost run of
+samples is a dropout. The live ``WindowAssembler`` and the offline ``segments_from_channels``
+flag the same spacings (``gap_flags`` is the vectorised ``Cadence``). A rejected sample is kept as
+NaN: no window whose span holds one is ever built.
 
 Whatever the stamps (NaN, inf, 0, negative, 1e18, repeats, jumps of any size either way), the
 work per ``push`` and per ``next_window`` call is bounded by the buffer sizes, never by the length
@@ -23,7 +30,9 @@ from roll_forecaster.cli import UserError
 from roll_forecaster.data import bagio
 from roll_forecaster.data.dataset import Series
 
-DEFAULT_MAX_GAP = 0.5  # s: the node's default input staleness limit (never above one grid step)
+DEFAULT_MAX_GAP = 0.5  # s: the ceiling of the gap rule, and the node's input staleness limit
+GAP_FACTOR = 2.5  # a spacing above this many nominal sample intervals is a dropout
+CADENCE_WINDOW = 32  # spacings in the running median that estimates a channel's sample interval
 BUFFER_MARGIN = 1.0  # s kept beyond the d*dt window, for the bracketing samples and late ticks
 MAX_SAMPLE_RATE = 1000.0  # Hz: sizes the ring buffers; faster inputs keep a shorter history
 MAX_TICKS = 2 ** 44  # |stamp| / dt beyond this is no usable grid time (float spacing > dt / 256)
@@ -72,12 +81,6 @@ def bracket_indices(stamps, times):
     return left, right
 
 
-def bracket_gaps(stamps, times):
-    """Return the spacing of the two samples around each time (0 where a sample lies on it)."""
-    left, right = bracket_indices(stamps, times)
-    return stamps[right] - stamps[left]
-
-
 def place(stamps, values, times, out=None):
     """Linearly interpolate one channel's samples at the grid ``times``."""
     placed = np.interp(times, stamps, values)
@@ -87,9 +90,90 @@ def place(stamps, values, times, out=None):
     return out
 
 
+class Cadence:
+    """
+    The gap rule of one channel: is the spacing before a new sample a dropout?
+
+    The nominal sample interval is the median of the last ``window`` spacings (before the new
+    one, so a dropout is judged against the cadence before it); the spacing is a dropout if it
+    exceeds ``min(ceiling, max(floor, factor * median))``, and ``ceiling`` while no spacing is
+    known. A spacing not above ``min(ceiling, floor)`` is never one, and costs no median.
+    """
+
+    def __init__(self, factor, ceiling, floor, window=CADENCE_WINDOW):
+        self.factor, self.ceiling, self.floor = float(factor), float(ceiling), float(floor)
+        self.always_fine = min(self.ceiling, self.floor)
+        self._spacings = np.empty(int(window))
+        self._count = 0
+        self.last = None
+
+    def reset(self):
+        """Forget the cadence (a new source)."""
+        self._count = 0
+        self.last = None
+
+    def limit(self):
+        """Return the longest spacing the next sample may have without being a dropout."""
+        if self._count == 0:
+            return self.ceiling
+        held = self._spacings[:min(self._count, len(self._spacings))]
+        return min(self.ceiling, max(self.floor, self.factor * float(np.median(held))))
+
+    def nominal(self):
+        """Return the estimated sample interval (s), or None before two samples."""
+        if self._count == 0:
+            return None
+        return float(np.median(self._spacings[:min(self._count, len(self._spacings))]))
+
+    def take(self, stamp):
+        """Record a sample newer than the last; return True if the spacing before it is a gap."""
+        if self.last is None:
+            self.last = stamp
+            return False
+        spacing = stamp - self.last
+        gap = spacing > self.always_fine and spacing > self.limit()
+        self._spacings[self._count % len(self._spacings)] = spacing
+        self._count += 1
+        self.last = stamp
+        return gap
+
+
+def gap_flags(stamps, factor, ceiling, floor, window=CADENCE_WINDOW):
+    """
+    Return, per sample of increasing ``stamps``, whether the spacing before it is a dropout.
+
+    The same decisions as feeding the stamps one by one to ``Cadence`` (the same medians of the
+    same spacings), vectorised where the running window is full.
+    """
+    stamps = np.asarray(stamps, float)
+    flags = np.zeros(len(stamps), bool)
+    if len(stamps) < 2:
+        return flags
+    spacings = np.diff(stamps)
+    candidates = np.flatnonzero(spacings > min(ceiling, floor))
+    early = candidates[candidates < window]
+    late = candidates[candidates >= window]
+    for j in early:
+        if j == 0:
+            flags[1] = spacings[0] > ceiling
+            continue
+        limit = min(ceiling, max(floor, factor * float(np.median(spacings[:j]))))
+        flags[j + 1] = spacings[j] > limit
+    if len(late):
+        history = np.lib.stride_tricks.sliding_window_view(spacings, window)
+        for chunk in range(0, len(late), 65536):  # bounded memory on long recordings
+            part = late[chunk:chunk + 65536]
+            medians = np.median(history[part - window], axis=1)
+            limits = np.minimum(ceiling, np.maximum(floor, factor * medians))
+            flags[part + 1] = spacings[part] > limits
+    return flags
+
+
 class ChannelBuffer:
     """
-    Buffer of (stamp, value) samples of one channel, in stamp order.
+    Buffer of (stamp, value, gap) samples of one channel, in stamp order.
+
+    ``gap`` marks a sample whose spacing from the one before it is a dropout (``Cadence``).
 
     It holds at most ``capacity`` samples and drops those older than ``history`` seconds
     before the newest (keeping one beyond, so the oldest window edge stays bracketed). The
@@ -102,6 +186,7 @@ class ChannelBuffer:
         self.history = float(history)
         self._stamps = np.empty(2 * self.capacity)
         self._values = np.empty(2 * self.capacity)
+        self._gaps = np.zeros(2 * self.capacity, bool)
         self._start = 0
         self._end = 0
 
@@ -122,7 +207,7 @@ class ChannelBuffer:
         """Stamp of the oldest sample still held, or None."""
         return self._stamps[self._start] if self._end > self._start else None
 
-    def push(self, stamp, value):
+    def push(self, stamp, value, gap=False):
         """Append a sample; return False (and keep nothing) unless it is newer than the newest."""
         if self._end > self._start and stamp <= self._stamps[self._end - 1]:
             return False
@@ -130,9 +215,11 @@ class ChannelBuffer:
             count = self._end - self._start
             self._stamps[:count] = self._stamps[self._start:self._end]
             self._values[:count] = self._values[self._start:self._end]
+            self._gaps[:count] = self._gaps[self._start:self._end]
             self._start, self._end = 0, count
         self._stamps[self._end] = stamp
         self._values[self._end] = value
+        self._gaps[self._end] = gap
         self._end += 1
         if self._end - self._start > self.capacity:
             self._start += 1
@@ -155,6 +242,10 @@ class ChannelBuffer:
         """Return (stamps, values) of the held samples, oldest first: views until the next push."""
         return self._stamps[self._start:self._end], self._values[self._start:self._end]
 
+    def gaps(self):
+        """Return the dropout flags of the held samples (a view, as ``arrays``)."""
+        return self._gaps[self._start:self._end]
+
 
 class WindowAssembler:
     """
@@ -162,10 +253,11 @@ class WindowAssembler:
 
     The window of tick k is the grid times (k-d+1..k)*dt; tick k is ready once every channel
     has a sample at or after k*dt. Its window is built only if no two samples it interpolates
-    between are more than ``max_gap`` apart (default one grid step) and no sample in its span is
+    between are a dropout apart (the gap rule, ``Cadence``: ``gap_factor`` nominal intervals of
+    that channel, at least one grid step, at most ``max_gap`` s) and no sample in its span is
     NaN (a rejected sample). A stamp not newer than its channel's newest is dropped; one that
-    goes back by more than ``max_gap`` (a looping bag, a clock reset) restarts every channel, and
-    so does a channel's first sample if it is that far behind the others. One more than the
+    goes back by more than min(``max_gap``, dt) (a looping bag, a clock reset) restarts every
+    channel, and so does a channel's first sample if it is that far behind the others. One more than the
     look-back (``jump_after``: ``history``, at least ``max_gap``) ahead of every sample held (a
     clock jump forward, or every input silent that long) restarts the grid at the new time too.
     ``restarts`` counts every restart (``last_restart_channel`` names the input that caused the
@@ -179,14 +271,18 @@ class WindowAssembler:
     """
 
     def __init__(self, channels, d, dt, max_gap=None, margin=BUFFER_MARGIN,
-                 max_rate=MAX_SAMPLE_RATE):
+                 max_rate=MAX_SAMPLE_RATE, gap_factor=GAP_FACTOR):
         self.channels = tuple(channels)
         self.d = int(d)
         self.dt = float(dt)
-        self.max_gap = self.dt if max_gap is None else float(max_gap)
+        self.gap_factor = float(gap_factor)
         self.history = self.d * self.dt + margin
         capacity = math.ceil(self.history * max_rate) + 2
         self.buffers = {c: ChannelBuffer(capacity, self.history) for c in self.channels}
+        self.cadences = {c: Cadence(self.gap_factor, DEFAULT_MAX_GAP, self.dt)
+                         for c in self.channels}
+        self.max_gap = DEFAULT_MAX_GAP if max_gap is None else float(max_gap)
+        self.dropouts = 0  # spacings the gap rule called a dropout
         self.next_tick = None
         self.out_of_order = 0
         self.restarts = 0
@@ -198,6 +294,18 @@ class WindowAssembler:
         self.assembly_attempts = 0
         self._max_stamp = MAX_TICKS * self.dt
         self._unplaced = set()  # channels whose last arrival was a sample without a usable stamp
+
+    @property
+    def max_gap(self):
+        """The ceiling (s) of the gap rule, and the backward step that restarts the grid."""
+        return self._max_gap
+
+    @max_gap.setter
+    def max_gap(self, seconds):
+        self._max_gap = float(seconds)
+        for cadence in self.cadences.values():
+            cadence.ceiling = self._max_gap
+            cadence.always_fine = min(cadence.ceiling, cadence.floor)
 
     def push(self, channel, stamp, value):
         """
@@ -218,7 +326,7 @@ class WindowAssembler:
         previous = newest = buffer.newest
         if newest is None:  # a channel's first sample: compare it with the other channels
             newest = max((b.newest for b in self.buffers.values() if len(b)), default=None)
-        if newest is not None and stamp < newest - self.max_gap:
+        if newest is not None and stamp < newest - min(self.max_gap, self.dt):
             self.restart()
             self.last_restart_channel = channel
             previous = None
@@ -230,9 +338,12 @@ class WindowAssembler:
                 self.jumps_forward += 1
                 self.last_restart_channel = self.last_jump_channel = channel
                 previous = None
-        if not buffer.push(stamp, value):
+        if buffer.newest is not None and stamp <= buffer.newest:
             self.out_of_order += 1
             return False
+        gap = self.cadences[channel].take(stamp)
+        self.dropouts += gap
+        buffer.push(stamp, value, gap)
         if self._unplaced and channel in self._unplaced:
             self._unplaced.discard(channel)
             if previous is not None:  # a rejected sample between the last two: block windows
@@ -256,9 +367,10 @@ class WindowAssembler:
     def _block_between(self, buffer, previous, stamp, value):
         middle = previous + 0.5 * (stamp - previous)
         if previous < middle < stamp:  # a rejected sample there blocks each window over the gap
+            gap = bool(buffer.gaps()[-1])
             buffer.pop()
             buffer.push(middle, math.nan)
-            buffer.push(stamp, value)
+            buffer.push(stamp, value, gap)
         else:  # neighbouring floats: nothing fits between, refuse the new sample instead
             buffer.invalidate_since(stamp)
 
@@ -266,6 +378,8 @@ class WindowAssembler:
         """Drop all samples and start the grid again (time jumped, or a new input source)."""
         for buffer in self.buffers.values():
             buffer.clear()
+        for cadence in self.cadences.values():
+            cadence.reset()
         self.next_tick = None
         self._unplaced.clear()
         self.restarts += 1
@@ -327,16 +441,18 @@ class WindowAssembler:
         """Fill ``out``; return None, or the first tick whose window avoids what refused this."""
         resume = None
         for column, channel in enumerate(self.channels):
-            stamps, values = self.buffers[channel].arrays()
-            if resume is None and self._place_clean(stamps, values, times, out[:, column]):
+            buffer = self.buffers[channel]
+            stamps, values = buffer.arrays()
+            gaps = buffer.gaps()
+            if resume is None and self._place_clean(stamps, values, gaps, times, out[:, column]):
                 continue
             first = np.searchsorted(stamps, times[0], side='right') - 1
             last = np.searchsorted(stamps, times[-1], side='left')
             span_stamps, span_values = stamps[first:last + 1], values[first:last + 1]
             left, right = bracket_indices(span_stamps, times)
-            spacing = span_stamps[right] - span_stamps[left]
-            if spacing.max() > self.max_gap or not np.isfinite(span_values).all():
-                gap_ends = first + right[spacing > self.max_gap]
+            bridged = gaps[first + right] & (left != right)
+            if bridged.any() or not np.isfinite(span_values).all():
+                gap_ends = first + right[bridged]
                 rejected = first + np.flatnonzero(~np.isfinite(span_values))
                 start = self._resume_start(stamps, gap_ends, rejected)
                 resume = start if resume is None else max(resume, start)
@@ -344,16 +460,16 @@ class WindowAssembler:
                 place(span_stamps, span_values, times, out[:, column])
         return None if resume is None else resume + self.d - 1
 
-    def _place_clean(self, stamps, values, times, out):
+    def _place_clean(self, stamps, values, gaps, times, out):
         """
         Interpolate one channel if no gap or rejected sample is near; False: not tried.
 
         The common case in fewer array operations; it accepts only windows the full check
-        below accepts (each spacing it tests is at least the one that check takes), and places
+        below accepts (it tests the spacing before every sample that check tests), and places
         the same samples, so the window is the same.
         """
         right = stamps.searchsorted(times)  # the times lie within the held samples (the bounds)
-        if (stamps[right] - stamps[right - 1]).max() > self.max_gap:
+        if gaps[right].any():
             return False
         first, last = right[0] - (stamps[right[0]] != times[0]), right[-1] + 1
         if not math.isfinite(values[first:last].sum()):
@@ -380,16 +496,16 @@ class WindowAssembler:
         return start
 
 
-def covered_ticks(stamps, dt, max_gap):
+def covered_ticks(stamps, dt, gaps):
     """
-    Return [k_first, k_last] tick ranges at which ``stamps`` (increasing) bracket within max_gap.
+    Return [k_first, k_last] tick ranges at which ``stamps`` (increasing) bracket no dropout.
 
-    The samples are split wherever two neighbours are more than ``max_gap`` apart; each run
+    The samples are split before each sample flagged in ``gaps`` (``gap_flags``); each run
     covers the grid times from its first to its last sample. Cost: the number of samples.
     """
     if len(stamps) == 0:
         return np.empty((0, 2), np.int64)
-    cuts = np.flatnonzero(np.diff(stamps) > max_gap)
+    cuts = np.flatnonzero(gaps[1:])
     starts = np.concatenate([[0], cuts + 1])
     ends = np.concatenate([cuts, [len(stamps) - 1]])
     ranges = np.array([(first_tick(stamps[a], dt), last_tick(stamps[b], dt))
@@ -434,48 +550,52 @@ def _clean(stamps, values, dt):
     return stamps, values
 
 
-def segments_from_channels(samples, dt, channels, max_gap=None, scenario=None):
+def segments_from_channels(samples, dt, channels, max_gap=None, scenario=None,
+                           gap_factor=GAP_FACTOR):
     """
     Put whole recorded channels on the grid: a list of gap-free, finite Series.
 
     ``samples`` maps channel name to (stamps_s, values). Every channel is placed on the grid
     times both ends of which every channel covers; the grid is cut wherever a channel has a
-    dropout longer than ``max_gap`` (default one grid step) or a NaN sample, exactly where the
-    live ``WindowAssembler`` refuses windows. Segments shorter than two ticks are left out.
+    dropout (the gap rule: ``gap_factor`` nominal intervals, at least ``dt``, at most
+    ``max_gap``, default ``DEFAULT_MAX_GAP``) or a NaN sample, exactly where the live
+    ``WindowAssembler`` refuses windows. Segments shorter than two ticks are left out.
     Grid times are made only where every channel has samples (a jump from 10 s to 1.7e9 s
     costs nothing); samples whose stamp is no usable time (NaN, inf, beyond ``MAX_TICKS`` grid
     steps) are left out.
     """
-    max_gap = dt if max_gap is None else max_gap
+    max_gap = DEFAULT_MAX_GAP if max_gap is None else max_gap
     channels = tuple(channels)
     missing = [c for c in channels if c not in samples or len(samples[c][0]) == 0]
     if missing:
         raise UserError(f'recording has no samples for channel(s) {missing}')
-    arrays = {c: _clean(*samples[c], dt) for c in channels}
+    arrays = {}
+    for c in channels:
+        stamps, values = _clean(*samples[c], dt)
+        arrays[c] = stamps, values, gap_flags(stamps, gap_factor, max_gap, dt)
     ranges = None
-    for stamps, _ in arrays.values():
-        covered = covered_ticks(stamps, dt, max_gap)
+    for stamps, _, gaps in arrays.values():
+        covered = covered_ticks(stamps, dt, gaps)
         ranges = covered if ranges is None else intersect_ranges(ranges, covered)
     segments = []
     for k_first, k_last in merge_touching(ranges):
-        for start, stop, times, grid in _segments_in(arrays, channels, k_first, k_last, dt,
-                                                     max_gap):
+        for start, stop, times, grid in _segments_in(arrays, channels, k_first, k_last, dt):
             segments.append(Series(time=times[start:stop], values=grid[start:stop],
                                    channels=channels, dt=dt, scenario=dict(scenario or {})))
     return segments
 
 
-def _segments_in(arrays, channels, k_first, k_last, dt, max_gap):
+def _segments_in(arrays, channels, k_first, k_last, dt):
     """Yield (start, stop, times, grid) of the segments between ticks k_first and k_last."""
     times = tick_times(k_first, k_last, dt)
     grid = np.empty((len(times), len(channels)))
     usable = np.ones(len(times), bool)
     cut_before = np.zeros(len(times), bool)  # a rejected sample strictly between t_{i-1} and t_i
     for column, channel in enumerate(channels):
-        stamps, values = arrays[channel]
-        usable &= bracket_gaps(stamps, times) <= max_gap
+        stamps, values, gaps = arrays[channel]
         place(stamps, values, times, grid[:, column])
         left, right = bracket_indices(stamps, times)
+        usable &= ~(gaps[right] & (left != right))
         usable &= np.isfinite(values[left]) & np.isfinite(values[right])
         rejected = stamps[~np.isfinite(values)]
         after = np.searchsorted(times, rejected, side='left')
@@ -491,8 +611,8 @@ def _segments_in(arrays, channels, k_first, k_last, dt, max_gap):
             yield start, stop, times, grid
 
 
-def segments_from_bag(path, dt, channels, max_gap=None):
+def segments_from_bag(path, dt, channels, max_gap=None, gap_factor=GAP_FACTOR):
     """Read a rosbag2 bag (``bagio.read_bag``) and put it on the grid: list of Series."""
     recording = bagio.read_bag(path)
     return segments_from_channels(recording.channels, dt, channels, max_gap,
-                                  scenario=recording.scenario)
+                                  scenario=recording.scenario, gap_factor=gap_factor)
