@@ -19,6 +19,10 @@ __version__ = '0.1.0'
 
 # Input channel order of every dataset, bag and model (a model may use a subset, in this order).
 CHANNELS = ('roll', 'wave_bow', 'wave_port', 'wave_starboard')
+# Optional inputs beyond the contract: the IMU's roll rate (rad/s, angular_velocity.x) where the
+# IMU fills it. The in-situ experts use it when it is listed in the node's ``channels``.
+OPTIONAL_CHANNELS = ('roll_rate',)
+ALL_CHANNELS = CHANNELS + OPTIONAL_CHANNELS
 
 # The contract's wave gauges (paper Fig. 6): (x, y) in base_link, m, at model scale (KCS Lpp
 # 7.2786 m, B 1.019 m; origin amidships on the centreline at the calm waterline, x forward, y to

@@ -92,7 +92,7 @@ def place(stamps, values, times, out=None):
 
 class Cadence:
     """
-    The gap rule of one channel: is the spacing before a new sample a dropout?
+    The gap rule of one channel: tell whether the spacing before a new sample is a dropout.
 
     The nominal sample interval is the median of the last ``window`` spacings (before the new
     one, so a dropout is judged against the cadence before it); the spacing is a dropout if it
@@ -257,9 +257,9 @@ class WindowAssembler:
     that channel, at least one grid step, at most ``max_gap`` s) and no sample in its span is
     NaN (a rejected sample). A stamp not newer than its channel's newest is dropped; one that
     goes back by more than min(``max_gap``, dt) (a looping bag, a clock reset) restarts every
-    channel, and so does a channel's first sample if it is that far behind the others. One more than the
-    look-back (``jump_after``: ``history``, at least ``max_gap``) ahead of every sample held (a
-    clock jump forward, or every input silent that long) restarts the grid at the new time too.
+    channel, and so does a channel's first sample if it is that far behind the others. One more
+    than the look-back (``jump_after``: ``history``, at least ``max_gap``) ahead of every sample
+    held (a clock jump forward, or every input silent that long) restarts the grid there too.
     ``restarts`` counts every restart (``last_restart_channel`` names the input that caused the
     last one, None for a ``restart()`` call), ``jumps_forward`` and ``last_jump_channel`` the
     forward ones. A stamp that is no usable time (NaN, inf, beyond ``MAX_TICKS`` grid steps) is
@@ -384,6 +384,22 @@ class WindowAssembler:
         self._unplaced.clear()
         self.restarts += 1
         self.last_restart_channel = None
+
+    def keep_only(self, channels, d):
+        """
+        Go on with these of the channels only, and look-back ``d`` (at most the one so far).
+
+        The samples held stay, so the first window needs no new ones; the other channels'
+        samples are dropped. No window may have been handed out yet.
+        """
+        if self.next_tick is not None or int(d) > self.d:
+            raise ValueError('keep_only: before the first window, and with d at most the one held')
+        self.channels = tuple(c for c in self.channels if c in channels)
+        for channel in list(self.buffers):
+            if channel not in self.channels:
+                del self.buffers[channel], self.cadences[channel]
+                self._unplaced.discard(channel)
+        self.d = int(d)
 
     def fill(self, channel):
         """Return the seconds of history held for ``channel`` as a fraction of d*dt."""

@@ -11,6 +11,7 @@ from roll_forecaster.data.bagio import roll_from_quaternion
 
 DEFAULT_MAX_ROLL = math.radians(45.0)  # rad: beyond this the IMU is wrong, or the ship is lost
 QUATERNION_NORM_TOLERANCE = 0.01  # |q| of an orientation is 1; anything else is not a rotation
+DEFAULT_MAX_ROLL_RATE = 5.0  # rad/s: a ship does not roll 290 deg/s; beyond it the gyro is wrong
 DEFAULT_FROZEN_AFTER = 1.0  # s of a bit-identical gauge value: a live sea surface never does that
 # m: no sea surface is this far from calm water at a gauge (a 30 m full-scale crest is extreme)
 DEFAULT_MAX_ELEVATION = 50.0
@@ -57,6 +58,15 @@ def roll_fault(roll, max_roll=DEFAULT_MAX_ROLL):
         return 'non-finite roll'
     if abs(roll) > max_roll:
         return f'|roll| {roll:.3g} rad beyond the bound {max_roll:.3g} rad'
+    return None
+
+
+def roll_rate_fault(rate, max_rate=DEFAULT_MAX_ROLL_RATE):
+    """Return why a roll rate (rad/s, the IMU's angular_velocity.x) is rejected, or None."""
+    if not math.isfinite(rate):
+        return 'non-finite roll rate'
+    if abs(rate) > max_rate:
+        return f'|roll rate| {rate:.3g} rad/s beyond the bound {max_rate:.3g} rad/s'
     return None
 
 

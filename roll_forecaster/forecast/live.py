@@ -2,11 +2,22 @@
 The stateful forecaster the live node drives, sample by sample (ROS-free).
 
 ``LiveForecaster`` owns everything between a decoded input sample and a published forecast: the
-model artifact and its runtime, the input checks (``roll_forecaster.data.input_checks``), the
-frozen-gauge detectors, the grid (``roll_forecaster.data.grid.WindowAssembler``), the intervals
-and the counters ``/diagnostics`` reports. The node only turns messages into ``push_imu`` /
-``push_gauge`` calls and the result of ``forecast`` into messages; an offline tool that feeds
-the same samples in the same order gets the same forecasts, by construction.
+model experts and their runtimes (``roll_forecaster.forecast.experts``), the input checks
+(``roll_forecaster.data.input_checks``), the frozen-gauge detectors, the grid
+(``roll_forecaster.data.grid.WindowAssembler``), the choice of the inputs a vessel has, the
+intervals and the counters ``/diagnostics`` reports. The node only turns messages into
+``push_imu`` / ``push_gauge`` calls and the result of ``forecast`` into messages; an offline tool
+that feeds the same samples in the same order gets the same forecasts, by construction.
+
+Whatever a vessel has: the adaptive forecaster subscribes to every input it may use (the
+``channels`` setting: by default the contract's IMU roll and three gauges; ``roll_rate`` on
+request), watches the first ``input_settle`` seconds of IMU stamps, then keeps the inputs that
+delivered samples. An expert that needs an input the vessel lacks is left out (``left_out``
+says why); the in-situ RLS experts use every input present, and run alone on a ship nobody
+trained a model for (no artifact: ``dt``, ``lookback`` and ``horizon`` apply). Nothing is
+published until some expert may be (the RLS ones after ``rls_warmup`` updates); the intervals
+start from an artifact's calibration or, without one, from the first ``interval_warmup``
+matured errors.
 """
 
 import collections
@@ -16,13 +27,17 @@ import pathlib
 import time
 
 import numpy as np
-from roll_forecaster import CHANNELS, GAUGES
+from roll_forecaster import ALL_CHANNELS, CHANNELS, GAUGES
 from roll_forecaster.cli import UserError
 from roll_forecaster.data import grid, input_checks
-from roll_forecaster.forecast import artifact, conformal, online, runtime
+from roll_forecaster.forecast import conformal, online, runtime
+from roll_forecaster.forecast.experts import (  # noqa: F401 (the forecaster's public names)
+    check_intervals, ExpertSet, load_experts)
 
 
 TIMINGS_KEPT = 10000  # forecast / learn durations held between two take_* calls, at most
+MAX_TICKS_PER_CALL = 64  # ticks one ``forecast`` call works through when none can be published
+TICKS_PER_SAMPLE = 64  # forecasts the node (and ``drive``) takes after one sample, at most
 
 # The shipped expert set: the all-heading model (where the mixture starts) and the per-heading
 # ones (files under models/, installed to share/roll_forecaster/models/).
@@ -36,7 +51,14 @@ class Settings:
 
     runtime: str = 'auto'
     gauge_names: tuple = tuple(GAUGES)
-    max_input_staleness: float = grid.DEFAULT_MAX_GAP  # s; the grid bridges min(this, dt)
+    channels: tuple = CHANNELS  # the inputs the vessel may have (adaptive: the RLS experts' ones)
+    dt: float = 0.1  # s; the grid step, p and d of the RLS experts without any artifact
+    horizon: int = 20
+    lookback: int = 20
+    input_settle: float = 2.0  # s of IMU stamps watched before the inputs present are chosen
+    max_input_staleness: float = grid.DEFAULT_MAX_GAP  # s; the ceiling of the grid's gap rule
+    gap_factor: float = grid.GAP_FACTOR  # nominal sample intervals that make a dropout
+    max_roll_rate: float = input_checks.DEFAULT_MAX_ROLL_RATE  # rad/s
     max_roll: float = input_checks.DEFAULT_MAX_ROLL  # rad
     max_wave_elevation: float = input_checks.DEFAULT_MAX_ELEVATION  # m
     gauge_frozen_after: float = input_checks.DEFAULT_FROZEN_AFTER  # s
@@ -53,20 +75,7 @@ class Settings:
     mixture_scale_free: bool = True  # eta per step from the best expert's mean squared error
     mixture_warmup: int = 20  # matured truths per step before the weights move off the start
     interval_adapt_rate: float = 0.2  # quantile-tracking step, a fraction of the start quantile
-
-
-def check_intervals(intervals, p):
-    """Return why a model's ``meta['intervals']`` cannot give bounds for p steps, or None."""
-    try:
-        levels = intervals['levels']
-        usable = (intervals['scale'] in conformal.SCALES
-                  and float(intervals['scale_floor_rad']) >= 0 and levels and all(
-                      len(q) == p and all(math.isfinite(v) and v >= 0 for v in q)
-                      for q in levels.values()))
-    except (AttributeError, KeyError, TypeError, ValueError):
-        usable = False
-    return None if usable else (
-        f'model metadata intervals are not a calibration of {p} steps (conformal.to_meta)')
+    interval_warmup: int = 100  # matured errors per step that start intervals without calibration
 
 
 def check_setting(name, value, meta=None):
@@ -75,6 +84,17 @@ def check_setting(name, value, meta=None):
         unknown = [g for g in value if g not in GAUGES]
         if unknown or len(set(value)) != len(value):
             return f'gauge_names {list(value)} must be distinct names from {list(GAUGES)}'
+    if name == 'channels':
+        unknown = [c for c in value if c not in ALL_CHANNELS]
+        if unknown or len(set(value)) != len(value) or 'roll' not in value:
+            return (f'channels {list(value)} must be distinct names from {list(ALL_CHANNELS)}, '
+                    'roll among them')
+    if name in ('horizon', 'lookback', 'rls_warmup', 'interval_warmup') and not value >= 1:
+        return f'{name} {value} must be at least 1'
+    if name in ('dt', 'gap_factor') and not (math.isfinite(value) and value > 0):
+        return f'{name} {value:g} must be positive'
+    if name == 'input_settle' and not (math.isfinite(value) and value >= 0):
+        return f'input_settle {value:g} must be a time (s) of at least 0'
     if name == 'runtime' and value not in runtime.RUNTIMES:
         return f'runtime {value!r} is not one of {runtime.RUNTIMES}'
     if name == 'rls_forgetting' and not 0.0 < value <= 1.0:
@@ -94,167 +114,96 @@ def check_setting(name, value, meta=None):
     return None
 
 
-class Expert:
-    """One model artifact of the set, with its runtime and where its window comes from."""
-
-    def __init__(self, path, runtime_name, assembler_channels, d_max):
-        self.path = str(path)
-        self.module, self.meta = artifact.load(self.path)
-        self.name = pathlib.Path(self.path).stem
-        self.channels = tuple(self.meta['channels'])
-        self.d, self.p, self.dt = self.meta['d'], self.meta['p'], float(self.meta['dt'])
-        try:
-            self.runner, self.runtime_note = runtime.make_runner(
-                self.module, self.meta, runtime_name)
-        except RuntimeError as error:
-            raise UserError(f'{self.path}: {error}') from None
-        self.columns = [assembler_channels.index(c) for c in self.channels]
-        self.rows = slice(d_max - self.d, d_max)
-        self.shares_window = self.d == d_max and tuple(self.channels) == assembler_channels
-        self.input = np.zeros((1, self.d, len(self.channels)), dtype=np.float32)
-
-    def __call__(self, window_input):
-        """Forecast [p] rad from the assembler's window [1, d_max, C]."""
-        if self.shares_window:
-            return self.runner(window_input)
-        self.input[0] = window_input[0][self.rows][:, self.columns]
-        return self.runner(self.input)
-
-
-class ExpertSet:
-    """
-    Every expert's forecast of one window: the ONNX Runtime ones in one session, others alone.
-
-    The fused session (``runtime.FusedOnnxRunner``) is used only if it reproduces each expert's
-    own runner on probe windows within ``runtime.PARITY_RAD``; ``note`` says what runs.
-    """
-
-    def __init__(self, experts, window_shape, seed=0):
-        self.experts = experts
-        onnx = [i for i, expert in enumerate(experts)
-                if isinstance(expert.runner, runtime.OnnxRuntimeRunner)]
-        self.fused, self.fused_index = None, []
-        self.note = f'{len(experts)} runner(s), one call each'
-        if len(onnx) > 1:
-            try:
-                fused = runtime.FusedOnnxRunner([
-                    (experts[i].runner, None if experts[i].shares_window else experts[i].rows,
-                     experts[i].columns) for i in onnx])
-                rng = np.random.default_rng(seed)
-                error = 0.0
-                for _ in range(4):
-                    window = rng.uniform(-0.5, 0.5, window_shape).astype(np.float32)
-                    error = max(error, max(float(np.max(np.abs(value - experts[i](window))))
-                                           for i, value in zip(onnx, fused(window))))
-            except Exception as exc:  # an ONNX graph the composition cannot take
-                reason = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
-                self.note += f' (no fused session: {reason})'
-            else:
-                if error <= runtime.PARITY_RAD:
-                    self.fused, self.fused_index = fused, onnx
-                    self.note = (f'{len(onnx)} in one ONNX Runtime session (parity {error:.1e}'
-                                 f' rad), {len(experts) - len(onnx)} alone')
-        self.alone = [i for i in range(len(experts)) if i not in self.fused_index]
-
-    def __call__(self, window_input, out):
-        """Write each expert's forecast [p] of the window [1, d, C] into the rows of ``out``."""
-        if self.fused is not None:
-            for i, value in zip(self.fused_index, self.fused(window_input)):
-                out[i] = value
-        for i in self.alone:
-            out[i] = self.experts[i](window_input)
-
-
-def load_experts(paths, runtime_name):
-    """Load every artifact; a different dt or p than the first's is a UserError."""
-    metas = [(path, artifact.load(path)[1]) for path in paths]
-    if not metas:
-        raise UserError('no expert models given')
-    first_path, first = metas[0]
-    for path, meta in metas[1:]:
-        if float(meta['dt']) != float(first['dt']) or meta['p'] != first['p']:
-            raise UserError(
-                f"{path}: dt={meta['dt']} p={meta['p']} differ from {first_path}'s dt="
-                f"{first['dt']} p={first['p']}: every expert forecasts the same steps")
-    used = {c for _, meta in metas for c in meta['channels']}
-    channels = tuple(c for c in CHANNELS if c in used)
-    d_max = max(meta['d'] for _, meta in metas)
-    return [Expert(path, runtime_name, channels, d_max) for path, _ in metas], channels, d_max
-
-
 class LiveForecaster:
     """
     Forecast roll p steps ahead at every grid tick from IMU and gauge samples.
 
-    Push samples with ``push_imu`` / ``push_gauge`` (each returns the reason a sample was
-    rejected, or None); then call ``forecast`` until it returns None: each call assembles at
-    most one window and returns the tick k whose forecast ``roll`` (p floats, rad, for
-    (k+1..k+p)*dt) it made. ``interval`` gives the bounds of that forecast.
+    Push samples with ``push_imu`` / ``push_roll`` / ``push_gauge`` (each returns the reason a
+    sample was rejected, or None); then call ``forecast`` until it returns None: each call
+    returns the next tick k whose forecast ``roll`` (p floats, rad, for (k+1..k+p)*dt) may be
+    published. ``interval`` gives the bounds of that forecast.
 
     With one model and no RLS expert it is the static forecaster: that model's output and its
-    split-conformal intervals. With several models (``model_paths``) or ``rls_expert`` it is
-    adaptive: every expert forecasts each tick, the step-j forecasts made at tick k are scored
-    when the grid reaches tick k+j (against the roll the window of tick k+j holds), the
-    mixture weighs the experts per step by those scores (``online.ExponentialWeights``), the RLS
-    expert learns from them, and the intervals adapt to the mixture's misses
-    (``online.QuantileTracker``). Every piece restarts with the grid. The forecast of tick k
-    uses what was learnt up to tick k - 1; ``learn`` (after publishing) adds what matured at k.
+    split-conformal intervals, on the model's inputs. Otherwise it is adaptive: once the inputs
+    are chosen (``choose_inputs``), every expert that can run forecasts each tick, the step-j
+    forecasts made at tick k are scored when the grid reaches tick k+j (against the roll the
+    window of tick k+j holds), the mixture weighs the experts per step by those scores
+    (``online.ExponentialWeights``), the RLS experts learn from them, and the intervals adapt
+    to the mixture's misses (``online.QuantileTracker``). Every piece restarts with the grid.
+    The forecast of tick k uses what was learnt up to tick k - 1; ``learn`` (after publishing)
+    adds what matured at k.
     """
 
     def __init__(self, model_paths, settings=None):
         self.settings = settings = settings or Settings()
-        for name in ('runtime', 'gauge_names', 'rls_forgetting', 'rls_ridge', 'mixture_discount',
-                     'mixture_eta_scale', 'interval_adapt_rate'):
+        for name in ('runtime', 'gauge_names', 'channels', 'rls_forgetting', 'rls_ridge',
+                     'mixture_discount', 'mixture_eta_scale', 'interval_adapt_rate', 'dt',
+                     'horizon', 'lookback', 'gap_factor', 'input_settle', 'rls_warmup',
+                     'interval_warmup'):
             reason = check_setting(name, getattr(settings, name))
             if reason:
                 raise UserError(reason)
         paths = [model_paths] if isinstance(model_paths, (str, pathlib.Path)) else model_paths
-        self.experts, self.channels, self.d = load_experts([str(p) for p in paths],
-                                                           settings.runtime)
-        first = self.experts[0]
-        self.model_path, self.model = first.path, first.module
-        self.p, self.dt = first.p, first.dt
-        self.adaptive = len(self.experts) > 1 or settings.rls_expert or settings.rls_stacked
-        self.meta = dict(first.meta, adaptive=self.adaptive)
-        self.runtime_note = first.runtime_note
-        self.gauges = [c[len('wave_'):] for c in self.channels if c != 'roll']
-        if 'roll' not in self.channels:
-            raise UserError(f'{self.model_path}: model channels {list(self.channels)} lack roll')
-        missing = [g for g in self.gauges if g not in settings.gauge_names]
-        if missing:
-            raise UserError(f'{self.model_path}: model needs gauge(s) {missing} but gauge_names '
-                            f'is {list(settings.gauge_names)}')
-        calibrated = [e for e in self.experts if e.meta.get('intervals') is not None]
-        self.intervals = calibrated[0].meta['intervals'] if calibrated else None
-        for expert in calibrated:
-            reason = check_intervals(expert.meta['intervals'], self.p)
-            if reason:
-                raise UserError(f'{expert.path}: {reason}')
+        paths = [str(path) for path in paths]
+        rls = settings.rls_expert or settings.rls_stacked
+        if not paths and not rls:
+            raise UserError('no expert models and no RLS expert: nothing to forecast with')
+        self.candidates = load_experts(paths, settings.runtime)[0] if paths else []
+        self.adaptive = len(self.candidates) > 1 or rls
+        if self.candidates:
+            first = self.candidates[0]
+            self.p, self.dt = first.p, first.dt
+            self.meta = dict(first.meta, adaptive=self.adaptive)
+            self.model_path, self.model = first.path, first.module
+            self.runtime_note = first.runtime_note
+        else:
+            self.p, self.dt = int(settings.horizon), float(settings.dt)
+            self.meta = {'arch': 'rls', 'd': int(settings.lookback), 'p': self.p,
+                         'dt': self.dt, 'channels': list(settings.channels), 'adaptive': True}
+            self.model_path, self.model = 'in-situ RLS (no model artifact)', None
+            self.runtime_note = 'numpy'
         reason = check_setting('interval_level', settings.interval_level, self.meta)
         if reason:
             raise UserError(f'{self.model_path}: {reason}')
-        if self.adaptive and (settings.rls_expert or settings.rls_stacked) and self.d < self.p:
-            raise UserError(f'the RLS expert needs a look-back d >= p ({self.d} < {self.p})')
-        self.assembler = grid.WindowAssembler(self.channels, self.d, self.dt,
-                                              max_gap=min(settings.max_input_staleness, self.dt))
-        self.window_input = np.zeros((1, self.d, len(self.channels)), dtype=np.float32)
-        self.window_array = self.window_input[0]
-        self.roll_column = self.channels.index('roll')
-        for expert in self.experts:
-            expert(self.window_input)  # warm-up: the first call is the slow one
-        self.names = ([e.name for e in self.experts] + (['rls'] if settings.rls_expert else [])
-                      + (['rls_stacked'] if settings.rls_stacked else []))
+        self.left_out = {}  # expert name -> why it does not run on this vessel
         if self.adaptive:
-            self.expert_set = ExpertSet(self.experts, self.window_input.shape)
-            self.runtime_note += f'; experts: {self.expert_set.note}'
-            self._make_online()
-        self.frozen = {f'wave_{g}': input_checks.FrozenDetector(settings.gauge_frozen_after)
-                       for g in self.gauges}
+            self.inputs = tuple(c for c in ALL_CHANNELS if c in settings.channels and (
+                not c.startswith('wave_') or c[len('wave_'):] in settings.gauge_names))
+            for expert in self.candidates:
+                missing = [c for c in expert.channels if c not in self.inputs]
+                if missing:
+                    self.left_out[expert.name] = f"needs {', '.join(missing)} (not an input)"
+            d_probe = max([e.d for e in self.candidates] + [int(settings.lookback)])
+        else:
+            self.inputs = self.candidates[0].channels
+            missing = [g for g in self.inputs if g.startswith('wave_')
+                       and g[len('wave_'):] not in settings.gauge_names]
+            if missing:
+                raise UserError(f'{self.model_path}: model needs gauge(s) '
+                                f"{[g[len('wave_'):] for g in missing]} but gauge_names is "
+                                f'{list(settings.gauge_names)}')
+            d_probe = self.candidates[0].d
+        if 'roll' not in self.inputs:
+            raise UserError(f'{self.model_path}: model channels {list(self.inputs)} lack roll')
+        self.gauges = [c[len('wave_'):] for c in self.inputs if c.startswith('wave_')]
+        # Until the inputs are chosen, the assembler holds every input (no window is built).
+        self.assembler = grid.WindowAssembler(
+            self.inputs, d_probe, self.dt, max_gap=settings.max_input_staleness,
+            gap_factor=settings.gap_factor)
+        self.channels, self.d, self.experts, self.names = self.inputs, d_probe, [], []
+        self.chosen = False
+        self.inputs_present = None
+        self.ignored = dict.fromkeys(self.inputs, 0)  # samples of inputs left out after the choice
+        self.warming_up = 0  # ticks forecast but not published (no expert ready yet)
+        self._settle_from = None  # first IMU stamp since the grid (re)started
+        self._restarts_at_settle = 0
+        self.frozen = {c: input_checks.FrozenDetector(settings.gauge_frozen_after)
+                       for c in self.inputs if c.startswith('wave_')}
         self.frozen_since = dict.fromkeys(self.frozen)
-        self.received = dict.fromkeys(self.channels, 0)
-        self.rejected = dict.fromkeys(self.channels, 0)
-        self.rejected_total = dict.fromkeys(self.channels, 0)
-        self.rejected_reason = dict.fromkeys(self.channels, '')
+        self.received = dict.fromkeys(self.inputs, 0)
+        self.rejected = dict.fromkeys(self.inputs, 0)
+        self.rejected_total = dict.fromkeys(self.inputs, 0)
+        self.rejected_reason = dict.fromkeys(self.inputs, '')
         # Durations [s] of ``forecast`` and (adaptive) ``learn`` since the last take_*: the
         # newest TIMINGS_KEPT of each, so a long offline drive that never takes them stays small.
         self.latencies = collections.deque(maxlen=TIMINGS_KEPT)
@@ -267,21 +216,113 @@ class LiveForecaster:
         self._learn_tick = None  # adaptive: the tick whose matured truths ``learn`` takes next
         self._restarts_seen = 0
         self.clock = None  # callable giving the receiving clock (s), for the stamp check
+        self.intervals = None
+        self.tracker = None
+        if not self.adaptive:
+            self.choose_inputs(self.inputs)
 
-    def _make_online(self):
-        s, n, m = self.settings, len(self.names), len(self.experts)
+    # -- which inputs this vessel has
+    def settle_progress(self):
+        """Return (seconds of IMU stamps watched, input_settle) while the inputs are unchosen."""
+        if self._settle_from is None:
+            return 0.0, self.settings.input_settle
+        newest = self.assembler.buffers['roll'].newest
+        return float(newest - self._settle_from), self.settings.input_settle
+
+    def choose_inputs(self, present):
+        """
+        Fix the inputs to ``present`` (those that delivered): the experts, the grid, the pieces.
+
+        The samples held so far stay (the first window needs no new ones). An expert that
+        needs an input not present is left out (``left_out``); without any expert that can
+        run, nothing is ever published (``stalled``).
+        """
+        present = tuple(c for c in self.inputs if c in present)
+        self.inputs_present = present
+        experts = []
+        for expert in self.candidates:
+            missing = [c for c in expert.channels if c not in present]
+            if expert.name in self.left_out:
+                continue
+            if missing:
+                self.left_out[expert.name] = f"needs {', '.join(missing)} (no samples)"
+            else:
+                experts.append(expert)
+        s = self.settings
+        rls = self.adaptive and (s.rls_expert or s.rls_stacked)
+        used = set(present) if rls else {c for e in experts for c in e.channels}
+        channels = tuple(c for c in self.inputs if c in used)
+        d = max([e.d for e in experts] or [int(s.lookback)])
+        self.experts, self.channels, self.d = experts, channels, d
+        self.chosen = True
+        self.assembler.keep_only(channels, d)
+        for channel in self.inputs:
+            if channel not in channels:
+                self.frozen.pop(channel, None)
+        if not experts and not rls:
+            return
+        for expert in experts:
+            expert.bind(channels, d)
+        self.window_input = np.zeros((1, d, len(channels)), dtype=np.float32)
+        self.window_array = self.window_input[0]
+        self.roll_column = channels.index('roll')
+        for expert in experts:
+            expert(self.window_input)  # warm-up: the first call is the slow one
+        stacked = s.rls_stacked and bool(experts)  # without models it is the ARX again
+        self.names = ([e.name for e in experts] + (['rls'] if s.rls_expert else [])
+                      + (['rls_stacked'] if stacked else []))
+        if self.names == [] and s.rls_stacked:
+            self.names = ['rls']
+        calibrated = [e for e in experts if e.meta.get('intervals') is not None]
+        self.intervals = calibrated[0].meta['intervals'] if calibrated else None
+        for expert in calibrated:
+            reason = check_intervals(expert.meta['intervals'], self.p)
+            if reason:
+                raise UserError(f'{expert.path}: {reason}')
+        if experts and not self.candidates.index(experts[0]) == 0:
+            self.model_path, self.model = experts[0].path, experts[0].module
+        if self.adaptive:
+            if d < self.p and rls:
+                raise UserError(f'the RLS expert needs a look-back d >= p ({d} < {self.p})')
+            self.expert_set = ExpertSet(experts, self.window_input.shape)
+            self.runtime_note = (experts[0].runtime_note + '; ' if experts else '') + (
+                f'experts: {self.expert_set.note}')
+            self._make_online(len(experts), stacked)
+
+    @property
+    def stalled(self):
+        """Return why nothing can ever be forecast on the inputs present, or None."""
+        if self.chosen and not self.names and not (self.experts and not self.adaptive):
+            return (f'no expert can run on the inputs present ({", ".join(self.channels)}): '
+                    + '; '.join(f'{name} {why}' for name, why in self.left_out.items()))
+        return None
+
+    def _watch_settle(self, channel, stamp):
+        """Count IMU stamps after a (re)start; choose the inputs once enough were watched."""
+        if self.assembler.restarts != self._restarts_at_settle:
+            self._restarts_at_settle = self.assembler.restarts
+            self._settle_from = None
+        if channel != 'roll':
+            return
+        if self._settle_from is None:
+            self._settle_from = self.assembler.buffers['roll'].oldest
+        if stamp - self._settle_from >= self.settings.input_settle:
+            self.choose_inputs([c for c in self.inputs if len(self.assembler.buffers[c]) >= 2])
+
+    def _make_online(self, m, stacked):
+        s, n = self.settings, len(self.names)
         window_features = self.d * len(self.channels)
         # The in-situ least-squares experts, as (index in the mixture, RLS, stacked?): one on
         # the window (ARX), one on the window and the model experts' forecasts of the tick
         # (linear stacking; it nests the ARX, so it cannot lose to it by more than its noise).
         self.learners = []
-        if s.rls_expert:
+        if s.rls_expert or (s.rls_stacked and not stacked):
             self.learners.append((m, online.RecursiveLeastSquares(
                 window_features, self.p, s.rls_forgetting, s.rls_ridge), False))
-        if s.rls_stacked:
+        if stacked:
             self.learners.append((n - 1, online.RecursiveLeastSquares(
                 window_features + m * self.p, self.p, s.rls_forgetting, s.rls_ridge), True))
-        self.rls = self.learners[0][1] if s.rls_expert else None
+        self.rls = self.learners[0][1] if self.learners and not self.learners[0][2] else None
         self.mixture = online.ExponentialWeights(
             n, self.p, s.mixture_discount, s.mixture_eta_scale, s.mixture_warmup,
             scale_free=s.mixture_scale_free, held_out=tuple(i for i, _, _ in self.learners))
@@ -290,23 +331,44 @@ class LiveForecaster:
         if self.intervals is not None:
             self.tracker = online.QuantileTracker(
                 self._start_quantiles(s.interval_level), s.interval_level, s.interval_adapt_rate)
+        # Without a calibration: the newest interval_warmup matured errors per step start it.
+        self.early_errors = np.zeros((s.interval_warmup, self.p))
+        self.early_count = np.zeros(self.p, dtype=np.int64)
         size = self.p + 1  # the forecasts of the last p ticks are still waiting for truths
         self.ring_tick = np.full(size, -1, dtype=np.int64)
         self.ring_valid = np.zeros(size, dtype=bool)
         self.ring_predictions = np.zeros((size, n, self.p))
         self.ring_combined = np.zeros((size, self.p))
         self.ring_scale = np.ones(size)
-        self.ring_q = np.zeros((size, self.p))  # the quantiles each interval was issued with
+        self.ring_q = np.full((size, self.p), np.inf)  # the q each interval was issued with
         self.ring_features = np.zeros((size, self.d * len(self.channels)))
         self.ring_roll = np.zeros((size, self.d))  # the roll column of each tick's window
         self.predictions = np.zeros((n, self.p))
         self.steps = np.arange(1, self.p + 1)  # the step-j forecast of tick k matures at k + j
 
     def _start_quantiles(self, level):
-        """Return the split-conformal quantiles of the calibrated level nearest ``level``."""
+        """Return the start quantiles: the calibrated level nearest ``level``, or the errors."""
+        if self.intervals is None:
+            return conformal.calibrate(self.early_errors, np.ones(len(self.early_errors)),
+                                       (level,), clip=True)[float(level)]
         levels = self.intervals['levels']
         nearest = min(levels, key=lambda key: abs(float(key) - level))
         return levels[nearest]
+
+    def interval_source(self):
+        """Say where the intervals come from (for the log and ``/diagnostics``)."""
+        if self.intervals is not None:
+            return (f"{self.intervals['method']} scale={self.intervals['scale']} "
+                    f'level={self.settings.interval_level:g}')
+        if self.adaptive and self.chosen and self.names:
+            state = ('started' if self.tracker is not None else
+                     f'{int(self.early_count.min())}/{self.settings.interval_warmup} so far')
+            return (f'no calibration: quantile tracking from the first '
+                    f'{self.settings.interval_warmup} matured errors per step ({state}), '
+                    f'level={self.settings.interval_level:g}')
+        if self.adaptive and not self.chosen:
+            return 'chosen with the inputs'
+        return 'none: the model carries no calibration, nothing is published on .../interval'
 
     def set_interval_level(self, level):
         """Coverage of the published interval (adaptive: any level in (0, 1))."""
@@ -327,9 +389,9 @@ class LiveForecaster:
 
     # -- settings that may change at run time
     def set_max_input_staleness(self, seconds):
-        """Set the longest dropout bridged (never more than one grid step)."""
+        """Set the ceiling of the gap rule: the longest spacing ever interpolated over."""
         self.settings.max_input_staleness = seconds
-        self.assembler.max_gap = min(seconds, self.dt)
+        self.assembler.max_gap = seconds
 
     def set_gauge_frozen_after(self, seconds):
         """Set the seconds of one repeated gauge value that make the gauge frozen."""
@@ -347,29 +409,48 @@ class LiveForecaster:
             detector.reset()
 
     # -- samples in
-    def push_imu(self, stamp, x, y, z, w):
-        """Take one IMU orientation (quaternion); return the rejection reason or None."""
+    def push_imu(self, stamp, x, y, z, w, rate=None):
+        """
+        Take one IMU orientation (quaternion), and its roll rate if it gives one (rad/s).
+
+        Return the rejection reason or None.
+        """
         roll, reason = input_checks.imu_roll(x, y, z, w, self.settings.max_roll)
         if reason:
             self._count_rejection('roll', reason)
-        return self._add('roll', stamp, roll) or reason
+        return self._add_imu(stamp, roll, rate) or reason
 
-    def push_roll(self, stamp, roll):
+    def push_roll(self, stamp, roll, rate=None):
         """Take one roll angle (rad), as an IMU orientation gives it; return the reason or None."""
         reason = input_checks.roll_fault(roll, self.settings.max_roll)
         if reason:
             self._count_rejection('roll', reason)
             roll = math.nan
-        return self._add('roll', stamp, roll) or reason
+        return self._add_imu(stamp, roll, rate) or reason
+
+    def _add_imu(self, stamp, roll, rate):
+        reason = self._refuse_stamp('roll', stamp)
+        if reason:
+            if 'roll_rate' in self.received and rate is not None:
+                self._refuse_stamp('roll_rate', stamp)
+            return reason
+        self._add('roll', stamp, roll)
+        if rate is not None and 'roll_rate' in self.received:
+            rate_reason = input_checks.roll_rate_fault(rate, self.settings.max_roll_rate)
+            if rate_reason:
+                self._count_rejection('roll_rate', rate_reason)
+                rate = math.nan
+            self._add('roll_rate', stamp, rate)
+        return None
 
     def push_gauge(self, channel, stamp, elevation):
         """Take one wave elevation of ``channel`` (``wave_<gauge>``); return the reason or None."""
-        detector = self.frozen[channel]
         stamp_reason = self._refuse_stamp(channel, stamp)
         if stamp_reason:
             return stamp_reason  # before the frozen check: an untrusted stamp says nothing
         reason = input_checks.gauge_fault(elevation, self.settings.max_wave_elevation)
-        since = None if reason else detector.update(stamp, elevation)
+        detector = self.frozen.get(channel)
+        since = None if reason or detector is None else detector.update(stamp, elevation)
         if since is not None:
             if self.frozen_since[channel] is None:
                 self.assembler.buffers[channel].invalidate_since(since)
@@ -397,49 +478,59 @@ class LiveForecaster:
         if reason:
             self.received[channel] += 1
             self._count_rejection(channel, reason)
-            self.assembler.reject(channel)  # no window spans where that sample was
+            if channel in self.assembler.buffers:
+                self.assembler.reject(channel)  # no window spans where that sample was
         return reason
 
     def _add(self, channel, stamp, value):
-        """Put a sample on the grid unless its stamp is refused; return that reason or None."""
-        if channel == 'roll':
-            reason = self._refuse_stamp(channel, stamp)
-            if reason:
-                return reason
+        """Put a sample with an accepted stamp on the grid (unless its input was left out)."""
         self.received[channel] += 1
+        if channel not in self.assembler.buffers:
+            self.ignored[channel] += 1
+            return
         restarts = self.assembler.restarts
-        self.assembler.push(channel, stamp, value)
+        accepted = self.assembler.push(channel, stamp, value)
         if self.assembler.restarts != restarts:
             self._reset_detectors()
-        return None
+        if accepted and not self.chosen:
+            self._watch_settle(channel, stamp)
 
     # -- forecasts out
     def forecast(self):
         """
-        Forecast the next ready tick: return k (``self.roll`` holds the p values) or None.
+        Forecast the next ready tick that may be published: return k (``roll``: p values) or None.
 
-        A non-finite forecast is counted in ``not_finite`` and not returned.
+        A tick whose forecast is not finite (counted in ``not_finite``), or made while no expert
+        may be published yet (``warming_up``), is worked through and not returned; one call
+        works through at most ``MAX_TICKS_PER_CALL`` ticks.
         """
-        tick = self.assembler.next_window(self.window_array)
-        if tick is None:
+        if not self.chosen or not (self.names or not self.adaptive):
             return None
-        self.learn()  # adaptive: what the last tick's truths teach, unless the caller learnt it
-        start = time.perf_counter()
-        if self.adaptive:
-            if self.assembler.restarts != self._restarts_seen:
-                self._restarts_seen = self.assembler.restarts
-                self._restart_online()
-            forecast = self._adapt(tick)
-        else:
-            forecast = self.experts[0](self.window_input)
-        roll = forecast.tolist()
-        self.latencies.append(time.perf_counter() - start)
-        if not all(map(math.isfinite, roll)):
-            self.not_finite += 1
-            return None
-        self.forecasts += 1
-        self.tick, self.roll, self._forecast = tick, roll, forecast
-        return tick
+        for _ in range(MAX_TICKS_PER_CALL):
+            tick = self.assembler.next_window(self.window_array)
+            if tick is None:
+                return None
+            self.learn()  # adaptive: the last tick's truths, unless the caller learnt them
+            start = time.perf_counter()
+            if self.adaptive:
+                if self.assembler.restarts != self._restarts_seen:
+                    self._restarts_seen = self.assembler.restarts
+                    self._restart_online()
+                forecast = self._adapt(tick)
+            else:
+                forecast = self.experts[0](self.window_input)
+            roll = forecast.tolist()
+            self.latencies.append(time.perf_counter() - start)
+            if self.adaptive and not self.mixture.active.any():
+                self.warming_up += 1  # only RLS experts, none has warmed up
+                continue
+            if not all(map(math.isfinite, roll)):
+                self.not_finite += 1
+                continue
+            self.forecasts += 1
+            self.tick, self.roll, self._forecast = tick, roll, forecast
+            return tick
+        return None
 
     def _adapt(self, tick):
         """
@@ -462,8 +553,8 @@ class LiveForecaster:
         self.ring_combined[slot] = combined
         self.ring_features[slot] = features
         self.ring_roll[slot] = window[:, self.roll_column]
+        self.ring_q[slot] = self.tracker.q if self.tracker is not None else np.inf
         if self.intervals is not None:
-            self.ring_q[slot] = self.tracker.q
             self.ring_scale[slot] = conformal.window_scale(
                 window[None, :, self.roll_column], self.intervals['scale'],
                 self.intervals['scale_floor_rad'])[0]
@@ -491,10 +582,14 @@ class LiveForecaster:
         if matured.any():
             slots, columns = slots[matured], self.steps[matured] - 1
             self.mixture.score_steps(columns, self.ring_predictions[slots, :, columns].T, truth)
+            misses = np.abs(truth - self.ring_combined[slots, columns])
             if self.tracker is not None:
-                misses = np.abs(truth - self.ring_combined[slots, columns])
-                self.tracker.score_steps(columns, misses / self.ring_scale[slots],
-                                         self.ring_q[slots, columns])
+                issued = self.ring_q[slots, columns]
+                known = np.isfinite(issued)  # not those issued before the intervals started
+                self.tracker.score_steps(columns[known], (misses / self.ring_scale[slots])[known],
+                                         issued[known])
+            else:
+                self._take_early_errors(columns, misses)
         slot = (tick - self.p) % size
         if self.learners and self.ring_valid[slot] and self.ring_tick[slot] == tick - self.p:
             target = roll[-self.p:]
@@ -506,6 +601,16 @@ class LiveForecaster:
                 elif learner.updates == 0:  # it reset: out until it has warmed up again
                     self.mixture.active[index] = False
         self.learn_latencies.append(time.perf_counter() - start)
+
+    def _take_early_errors(self, columns, misses):
+        """Keep the newest matured errors; start the intervals from them once there are enough."""
+        warmup = len(self.early_errors)
+        self.early_errors[self.early_count[columns] % warmup, columns] = misses
+        self.early_count[columns] += 1
+        if self.early_count.min() >= warmup and self.mixture.active.any():
+            s = self.settings
+            self.tracker = online.QuantileTracker(
+                self._start_quantiles(s.interval_level), s.interval_level, s.interval_adapt_rate)
 
     def _learner_features(self, window_features, predictions, stacked):
         """Return the regressors of an RLS expert: the window, and (stacked) the forecasts."""
@@ -519,13 +624,17 @@ class LiveForecaster:
         return out
 
     def interval(self):
-        """Return (lower, upper), p floats each, of the last forecast; None without calibration."""
-        if self.intervals is None or self._forecast is None:
+        """Return (lower, upper), p floats each, of the last forecast; None before intervals."""
+        if self._forecast is None:
             return None
         if self.adaptive:
             slot = self.tick % len(self.ring_tick)
+            if not np.isfinite(self.ring_q[slot]).all():
+                return None  # no calibration, and too few matured errors yet
             half = self.ring_scale[slot] * self.ring_q[slot]
             return (self._forecast - half).tolist(), (self._forecast + half).tolist()
+        if self.intervals is None:
+            return None
         lower, upper = conformal.bounds(
             self._forecast[None], self.window_array[None, :, self.roll_column],
             self.intervals, self.settings.interval_level)
@@ -559,21 +668,30 @@ def drive(forecaster, samples, on_forecast=None):
     Feed recorded samples to ``forecaster`` as the node does; call ``on_forecast(forecaster)``.
 
     ``samples`` maps channel to (stamps s, values): roll in rad (from the IMU quaternion, as the
-    node computes it), elevations in m. They are pushed in stamp order, one ``forecast`` call
-    after each sample and ``learn`` after each forecast, exactly as the node's callbacks do, so
-    the forecasts equal the live ones.
+    node computes it), ``roll_rate`` in rad/s (from the same IMU messages), elevations in m; an
+    input the forecaster may use but ``samples`` lacks is a sensor the vessel does not have.
+    They are pushed in stamp order (roll with its rate, as one IMU message), then ``forecast``
+    until it returns None (at most ``TICKS_PER_SAMPLE`` times) with ``learn`` after each
+    forecast, exactly as the node's callbacks do, so the forecasts equal the live ones.
     """
+    rates = {}
+    if 'roll_rate' in forecaster.inputs and 'roll_rate' in samples:
+        rates = dict(zip(map(float, samples['roll_rate'][0]), map(float, samples['roll_rate'][1])))
     events = []
-    for order, channel in enumerate(forecaster.channels):
+    for order, channel in enumerate(forecaster.inputs):
+        if channel == 'roll_rate' or channel not in samples:
+            continue
         stamps, values = samples[channel]
         events += [(float(s), order, channel, float(v)) for s, v in zip(stamps, values)]
     events.sort(key=lambda event: (event[0], event[1]))
     for stamp, _, channel, value in events:
         if channel == 'roll':
-            forecaster.push_roll(stamp, value)
+            forecaster.push_roll(stamp, value, rates.get(stamp))
         else:
             forecaster.push_gauge(channel, stamp, value)
-        if forecaster.forecast() is not None:
+        for _ in range(TICKS_PER_SAMPLE):
+            if forecaster.forecast() is None:
+                break
             if on_forecast is not None:
                 on_forecast(forecaster)
             forecaster.learn()  # as the node does after publishing

@@ -25,7 +25,8 @@ from geometry_msgs.msg import PointStamped
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, SetParametersResult
 import rclpy
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
-from rclpy.exceptions import InvalidParameterValueException
+from rclpy.exceptions import (InvalidParameterTypeException, InvalidParameterValueException,
+                              ParameterUninitializedException)
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 import rclpy.logging
 from rclpy.node import Node
@@ -34,7 +35,7 @@ from rclpy.qos_overriding_options import QoSOverridingOptions
 from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
 from rclpy.validate_topic_name import validate_topic_name
-from roll_forecaster import cli, GAUGES
+from roll_forecaster import ALL_CHANNELS, CHANNELS, cli, GAUGES
 from roll_forecaster.data import bagio, grid, input_checks
 from roll_forecaster.forecast import live
 from roll_forecaster.ros import install, outputs
@@ -69,10 +70,12 @@ SUBSCRIPTION_EVENTS = SubscriptionEventCallbacks(use_default_callbacks=False)
 
 EXECUTORS = {'lean': LeanExecutor, 'rclpy': SingleThreadedExecutor}
 # Parameters that are settings of the ROS-free forecaster (roll_forecaster.forecast.live).
-SETTINGS = ('runtime', 'gauge_names', 'max_input_staleness', 'max_roll', 'max_wave_elevation',
+SETTINGS = ('runtime', 'gauge_names', 'channels', 'dt', 'lookback', 'horizon', 'input_settle',
+            'max_input_staleness', 'gap_factor', 'max_roll', 'max_wave_elevation',
             'gauge_frozen_after', 'interval_level', 'max_future_stamp', 'rls_expert',
             'rls_stacked', 'rls_forgetting', 'rls_ridge', 'rls_warmup', 'mixture_discount',
-            'mixture_eta_scale', 'mixture_scale_free', 'mixture_warmup', 'interval_adapt_rate')
+            'mixture_eta_scale', 'mixture_scale_free', 'mixture_warmup', 'interval_adapt_rate',
+            'interval_warmup')
 DEFAULT_EXPERTS = list(live.SHIPPED_EXPERTS)
 DEFAULTS = live.Settings()
 
@@ -95,7 +98,27 @@ PARAMETERS = {
         'expert_models')),
     'expert_models': (DEFAULT_EXPERTS, _descriptor(
         'model artifacts of the adaptive mixture (paths, or names under the share models/); '
-        'the first is the start; all with one dt and p')),
+        'the first is the start; all with one dt and p; [] for the in-situ RLS experts alone '
+        '(a ship without a trained model)')),
+    'channels': (list(CHANNELS), _descriptor(
+        f'inputs this vessel may have, from {list(ALL_CHANNELS)} (roll_rate: the IMU '
+        'angular_velocity.x); adaptive: the node uses those that deliver in the first '
+        'input_settle s, leaves out each expert that needs another, and the RLS experts use '
+        'them all')),
+    'dt': (DEFAULTS.dt, _descriptor(
+        's: grid step when no model artifact fixes it (expert_models:=[])', low=1e-3, high=10.0)),
+    'lookback': (DEFAULTS.lookback, _descriptor(
+        'look-back steps d of the RLS experts when no model artifact fixes it')),
+    'horizon': (DEFAULTS.horizon, _descriptor(
+        'forecast steps p when no model artifact fixes it')),
+    'input_settle': (DEFAULTS.input_settle, _descriptor(
+        's of IMU stamps watched before the adaptive node chooses the inputs present',
+        low=0.0, high=600.0)),
+    'gap_factor': (DEFAULTS.gap_factor, _descriptor(
+        "a spacing above this many of an input's nominal sample intervals (its running median) "
+        'is a dropout, never interpolated over', low=1.0, high=100.0)),
+    'interval_warmup': (DEFAULTS.interval_warmup, _descriptor(
+        'adaptive intervals without a calibration: matured errors per step that start them')),
     'rls_expert': (True, _descriptor(
         'adaptive: add the in-situ recursive-least-squares ARX expert')),
     'rls_stacked': (True, _descriptor(
@@ -133,8 +156,8 @@ PARAMETERS = {
     'forecast_topic': ('roll_forecast', _descriptor(
         'Float64MultiArray output; the JointTrajectory goes to <forecast_topic>/trajectory')),
     'max_input_staleness': (grid.DEFAULT_MAX_GAP, _descriptor(
-        's: longest input dropout interpolated over (never more than one grid step), and the '
-        'age at which /diagnostics calls an input dropped out', read_only=False,
+        's: the longest spacing of samples ever interpolated over (the ceiling of the gap '
+        'rule), and the age at which /diagnostics calls an input dropped out', read_only=False,
         low=0.01, high=10.0)),
     'max_roll': (input_checks.DEFAULT_MAX_ROLL, _descriptor(
         'rad: an IMU roll beyond this is rejected as physically impossible', read_only=False,
@@ -183,14 +206,24 @@ class RollForecaster(Node):
         super().__init__('roll_forecaster')
         self.forecaster = None  # until the parameters are declared and the model is loaded
         self.add_on_set_parameters_callback(self._on_set_parameters)
-        try:
-            for name, (default, descriptor) in PARAMETERS.items():
+        value = {}
+        for name, (default, descriptor) in PARAMETERS.items():
+            try:
                 self.declare_parameter(name, default, descriptor)
-        except InvalidParameterValueException as error:
-            raise cli.UserError(str(error).splitlines()[0]) from None
-        value = {name: self.get_parameter(name).value for name in PARAMETERS}
+                value[name] = self.get_parameter(name).value
+            except ParameterUninitializedException:  # -p name:=[] (an untyped empty list)
+                if not isinstance(default, list):
+                    raise cli.UserError(f'parameter {name} has no value') from None
+                value[name] = []
+            except (InvalidParameterTypeException, InvalidParameterValueException) as error:
+                raise cli.UserError(str(error).splitlines()[0]) from None
+        for name in ('channels', 'lookback', 'horizon', 'interval_warmup', 'rls_warmup'):
+            reason = check_parameter(name, value[name])
+            if reason:
+                raise cli.UserError(reason)
         settings = live.Settings(**{name: value[name] for name in SETTINGS})
-        settings.gauge_names = tuple(settings.gauge_names)
+        settings.gauge_names, settings.channels = tuple(settings.gauge_names), tuple(
+            settings.channels)
         if value['model_path']:
             settings.rls_expert = settings.rls_stacked = False
             models = [value['model_path']]
@@ -216,7 +249,7 @@ class RollForecaster(Node):
         self.trajectory_pub = self._publisher(
             JointTrajectory, value['forecast_topic'] + '/trajectory')
         self.interval_pub = None
-        if fc.intervals is not None:
+        if fc.intervals is not None or fc.adaptive:
             self.interval_pub = self._publisher(
                 Float64MultiArray, value['forecast_topic'] + '/interval')
         self.weights_pub = None
@@ -226,10 +259,42 @@ class RollForecaster(Node):
         self._make_output_messages()
         self.diagnostics_pub = self._publisher(DiagnosticArray, '/diagnostics')
         self.diagnostics_timer = self.create_timer(value['diagnostics_period'], self._diagnose)
+        self.inputs_logged = False
+        if fc.chosen:
+            self._log_ready()
+        else:
+            rls = fc.settings.rls_expert or fc.settings.rls_stacked
+            self.get_logger().info(
+                f'waiting for inputs {self.topics} (the first {fc.settings.input_settle:g} s of '
+                f'IMU stamps choose those present); experts: '
+                f"{[e.name for e in fc.candidates] or 'none'}{' and in-situ RLS' if rls else ''}"
+                f'; p={self.p} dt={self.dt}')
+        self.left_out_logged = set()
+        self._log_left_out()
+
+    def _log_left_out(self):
+        for name, why in self.forecaster.left_out.items():
+            if name not in self.left_out_logged:
+                self.left_out_logged.add(name)
+                self.get_logger().warning(f'expert {name} left out: {why}')
+
+    def _log_ready(self):
+        """Say what forecasts, from which inputs (once they are chosen)."""
+        fc = self.forecaster
+        self.inputs_logged = True
+        self._log_left_out()
+        if fc.adaptive:
+            self.get_logger().info(
+                f'inputs present: {list(fc.inputs_present)} of {list(fc.inputs)}')
+        if fc.stalled:
+            self.get_logger().error(fc.stalled)
+            return
+        inputs = {c: self.topics[c] for c in fc.channels}
         self.get_logger().info(
-            f"model {self.meta['arch']} d={fc.d} p={self.p} dt={self.dt} channels="
-            f'{list(fc.channels)} from {fc.model_path}; runtime {fc.runtime_note}; inputs '
-            f'{self.topics}; intervals: {self._interval_summary()}')
+            f"model {self.meta['arch'] if not fc.experts else fc.experts[0].meta['arch']} "
+            f'd={fc.d} p={self.p} dt={self.dt} channels={list(fc.channels)} from '
+            f'{fc.model_path}; experts {fc.names}; runtime {fc.runtime_note}; inputs {inputs}; '
+            f'intervals: {fc.interval_source()}')
 
     def _publisher(self, message_type, topic):
         return self.create_publisher(
@@ -237,7 +302,7 @@ class RollForecaster(Node):
 
     def _make_output_messages(self):
         """Serialize the output messages once; each tick only writes its numbers into them."""
-        p, experts = self.p, len(self.forecaster.names)
+        p, experts = self.p, max(len(self.forecaster.names), 1)
         self.forecast_out = outputs.float64_array([('horizon', p, p)], p)
         self.interval_out = outputs.float64_array(
             [('bound', 2, 2 * p), ('horizon', p, p)], 2 * p)
@@ -338,8 +403,10 @@ class RollForecaster(Node):
         if msg.orientation_covariance[0] == -1.0:
             return  # REP-145: this IMU gives no orientation
         q = msg.orientation
+        # REP-145: a covariance of -1 says the IMU gives no angular velocity.
+        rate = None if msg.angular_velocity_covariance[0] == -1.0 else msg.angular_velocity.x
         restarts = self.forecaster.assembler.restarts
-        reason = self.forecaster.push_imu(self._stamp(msg.header), q.x, q.y, q.z, q.w)
+        reason = self.forecaster.push_imu(self._stamp(msg.header), q.x, q.y, q.z, q.w, rate)
         self._after_push('roll', reason, restarts)
 
     def _gauge_callback(self, channel):
@@ -364,12 +431,17 @@ class RollForecaster(Node):
             self.get_logger().warning(
                 f'{self.topics[channel]}: stamp went back in time; buffers reset',
                 throttle_duration_sec=WARN_THROTTLE)
+        if fc.chosen and not self.inputs_logged:
+            self._log_ready()
+            self._make_output_messages()  # the experts' count is known now
         not_finite = fc.not_finite
-        tick = fc.forecast()
-        if tick is not None:
+        for _ in range(live.TICKS_PER_SAMPLE):  # a sensor slower than the grid: several ticks
+            tick = fc.forecast()
+            if tick is None:
+                break
             self._publish(tick, fc.roll)
             fc.learn()  # the truths that matured at this tick: after the forecast is out
-        elif fc.not_finite != not_finite:
+        if fc.not_finite != not_finite:
             self.get_logger().error('the model returned a non-finite forecast; not published',
                                     throttle_duration_sec=WARN_THROTTLE)
 
@@ -379,9 +451,10 @@ class RollForecaster(Node):
             self.forecast_out.values[:] = roll
             self.forecast_pub.publish(self.forecast_out.serialized())
         if self.interval_pub is not None and self.interval_pub.get_subscription_count():
-            lower, upper = self.forecaster.interval()
-            self.interval_out.values[:self.p], self.interval_out.values[self.p:] = lower, upper
-            self.interval_pub.publish(self.interval_out.serialized())
+            bounds = self.forecaster.interval()  # None until adaptive intervals have started
+            if bounds is not None:
+                self.interval_out.values[:self.p], self.interval_out.values[self.p:] = bounds
+                self.interval_pub.publish(self.interval_out.serialized())
         if self.publish_trajectory and self.trajectory_pub.get_subscription_count():
             self.trajectory_out.set_stamp(*divmod(tick * self.dt_ns, 10**9))
             self.trajectory_out.values[:] = roll
@@ -391,11 +464,7 @@ class RollForecaster(Node):
             self.weights_pub.publish(self.weights_out.serialized())
 
     def _interval_summary(self):
-        fc = self.forecaster
-        if fc.intervals is None:
-            return 'none: the model carries no calibration, nothing is published on .../interval'
-        return (f"{fc.intervals['method']} scale={fc.intervals['scale']} "
-                f'level={fc.settings.interval_level:g}')
+        return self.forecaster.interval_source()
 
     def _input_status(self, channel, stale, staleness_limit, rejected):
         """Return (level, message) for one input over the last diagnostics period."""
@@ -450,8 +519,22 @@ class RollForecaster(Node):
             ticks_skipped=fc.assembler.skipped_ticks,
             samples_out_of_order=fc.assembler.out_of_order, restarts=fc.assembler.restarts,
             interval_level=fc.settings.interval_level if fc.intervals is not None else 'none',
-            intervals=self._interval_summary())
-        if fc.adaptive:
+            intervals=self._interval_summary(),
+            inputs_present=','.join(fc.inputs_present) if fc.chosen else 'choosing',
+            experts_left_out='; '.join(f'{n} {why}' for n, why in fc.left_out.items()) or 'none',
+            samples_of_inputs_left_out=sum(fc.ignored.values()),
+            warming_up_ticks=fc.warming_up)
+        if not fc.chosen:
+            watched, settle = fc.settle_progress()
+            model.message = (f'choosing the inputs: {watched:.3g} of {settle:g} s of IMU stamps '
+                             f'watched, waiting for {list(fc.inputs)}')
+        elif fc.stalled:
+            model.level, model.message = DiagnosticStatus.ERROR, fc.stalled
+        elif fc.adaptive and not fc.mixture.active.any():
+            updates = max((learner.updates for _, learner, _ in fc.learners), default=0)
+            model.message = (f'warming up: RLS {updates}/{fc.settings.rls_warmup} updates, '
+                             f'{fc.warming_up} ticks not published yet')
+        if fc.adaptive and fc.names:
             learning = fc.take_learn_latencies()
             model.values += _key_values(
                 learning_latency_mean_ms=1e3 * sum(learning) / len(learning) if learning else 0.0,
