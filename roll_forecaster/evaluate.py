@@ -13,7 +13,8 @@ import time
 
 from matplotlib.figure import Figure
 import numpy as np
-from roll_forecaster import cli, intervals
+from roll_forecaster import CHANNELS, cli, intervals
+from roll_forecaster.data import grid
 from roll_forecaster.data.dataset import load_series
 from roll_forecaster.forecast import artifact, studies, training
 from roll_forecaster.forecast.models import hyperparameters_of, make_config
@@ -538,28 +539,39 @@ def print_scores(result, prefix=''):
 
 def bag_command(args):
     """Score the live forecaster over a bag: the adaptive mixture, or one model (--model)."""
-    from roll_forecaster.forecast import live, scoring
+    from roll_forecaster.forecast import scoring
     if args.model:
         print_scores(scoring.score_bag_offline(args.model, args.bag))
         return
-    experts = args.experts or [install.shipped_model(name) for name in live.SHIPPED_EXPERTS]
-    settings = live.Settings(rls_expert=not args.no_rls, rls_stacked=not args.no_rls,
-                             interval_level=args.interval_level)
+    experts, settings = adaptive_setup(args)
     result = scoring.score_adaptive(args.bag, experts, settings)
     print(scoring.adaptive_table(result))
     if args.json:
         pathlib.Path(args.json).write_text(json.dumps(result, indent=1) + '\n')
 
 
+def adaptive_setup(args):
+    """Return (expert paths, live.Settings) of the node's adaptive forecaster from the options."""
+    from roll_forecaster.forecast import live
+    if args.no_experts:
+        experts = []
+    else:
+        experts = args.experts or [install.shipped_model(name) for name in live.SHIPPED_EXPERTS]
+    settings = live.Settings(
+        rls_expert=not args.no_rls, rls_stacked=not args.no_rls,
+        interval_level=args.interval_level, channels=tuple(args.channels.split(',')),
+        dt=args.dt, lookback=args.lookback, horizon=args.horizon, gap_factor=args.gap_factor,
+        max_input_staleness=args.max_gap)
+    return experts, settings
+
+
 def live_command(args):
     """Compare a node's recorded forecasts with the offline run over the same inputs."""
-    from roll_forecaster.forecast import live, scoring
+    from roll_forecaster.forecast import scoring
     if args.model:
         print_scores(scoring.score_live(args.recorded, args.inputs, args.model))
         return
-    experts = args.experts or [install.shipped_model(name) for name in live.SHIPPED_EXPERTS]
-    settings = live.Settings(rls_expert=not args.no_rls, rls_stacked=not args.no_rls,
-                             interval_level=args.interval_level)
+    experts, settings = adaptive_setup(args)
     result = scoring.score_live_adaptive(args.recorded, args.inputs, experts, settings)
     print(scoring.adaptive_table(result))
     print(f"live forecasts {result['live_forecasts']} of {result['eligible_ticks']} eligible "
@@ -608,6 +620,17 @@ def main(argv=None):
         sub.add_argument('--experts', nargs='+', help='expert model files (default: the '
                          'shipped all-heading and per-heading models, as the node)')
         sub.add_argument('--no-rls', action='store_true', help='without the two RLS experts')
+        sub.add_argument('--no-experts', action='store_true',
+                         help='no model: the in-situ RLS experts alone (expert_models:=[])')
+        sub.add_argument('--channels', default=','.join(CHANNELS),
+                         help="inputs the vessel may have (the node's channels; roll_rate too)")
+        sub.add_argument('--dt', type=float, default=0.1, help='grid step without a model [s]')
+        sub.add_argument('--lookback', type=int, default=20, help='RLS look-back without a model')
+        sub.add_argument('--horizon', type=int, default=20, help='forecast steps without a model')
+        sub.add_argument('--gap-factor', type=float, default=grid.GAP_FACTOR,
+                         help='a spacing above this many nominal intervals is a dropout')
+        sub.add_argument('--max-gap', type=float, default=grid.DEFAULT_MAX_GAP,
+                         help="the gap rule's ceiling [s] (the node's max_input_staleness)")
         sub.add_argument('--interval-level', type=float, default=0.9)
         sub.add_argument('--json', help='also write the scores here')
     args = parser.parse_args(argv)

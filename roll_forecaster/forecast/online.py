@@ -137,7 +137,7 @@ class ExponentialWeights:
         self.count[:, steps] = self.discount * self.count[:, steps] + self.active[:, None]
         self.scored[steps] += 1
         self.range = max(self.range, abs(float(truth)))
-        if self.range <= 0.0:
+        if self.range <= 0.0 or not self.active.any():  # no expert to weigh (all warming up)
             return
         ready = steps[self.scored[steps] >= self.warmup]
         if not len(ready):

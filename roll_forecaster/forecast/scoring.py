@@ -48,10 +48,10 @@ def offline_forecasts(module, meta, bag_path):
     return forecasts
 
 
-def roll_on_grid(bag_path, dt):
-    """Return the bag's roll on the grid: {tick: roll rad}."""
+def roll_on_grid(bag_path, dt, **gap_rule):
+    """Return the bag's roll on the grid: {tick: roll rad} (``gap_rule``: max_gap, gap_factor)."""
     truth = {}
-    for segment in grid.segments_from_bag(bag_path, dt, ['roll']):
+    for segment in grid.segments_from_bag(bag_path, dt, ['roll'], **gap_rule):
         truth.update(zip(_ticks(segment.time, dt).tolist(), segment.values[:, 0]))
     return truth
 
@@ -171,10 +171,10 @@ def score_live(recorded_bag, input_bag, model_path):
     }
 
 
-def grid_windows(bag_path, dt, channels, d):
+def grid_windows(bag_path, dt, channels, d, **gap_rule):
     """Return {tick: window [d, C]} of every window of the bag on the grid (float64)."""
     windows = {}
-    for segment in grid.segments_from_bag(bag_path, dt, channels):
+    for segment in grid.segments_from_bag(bag_path, dt, channels, **gap_rule):
         if len(segment.time) < d:
             continue
         view = np.lib.stride_tricks.sliding_window_view(segment.values, d, axis=0)
@@ -219,8 +219,10 @@ def _score_second_half(bag_path, forecaster, made, live_made=None):
     from roll_forecaster.forecast import baselines
 
     p, dt, d = forecaster.p, forecaster.dt, forecaster.d
-    truth = roll_on_grid(bag_path, dt)
-    windows = grid_windows(bag_path, dt, forecaster.channels, d)
+    rule = {'max_gap': forecaster.settings.max_input_staleness,
+            'gap_factor': forecaster.settings.gap_factor}
+    truth = roll_on_grid(bag_path, dt, **rule)
+    windows = grid_windows(bag_path, dt, forecaster.channels, d, **rule)
     # A recording that ends early (a killed recorder) is scored on the span it covers.
     ticks = sorted(k for k in made if live_made is None or k <= max(live_made, default=-1))
     if not ticks:
@@ -250,7 +252,16 @@ def _score_second_half(bag_path, forecaster, made, live_made=None):
 
     def rmse(forecast):
         return np.degrees(np.sqrt(np.mean((forecast - actual) ** 2, axis=0)))
+    # Every window of the grid without a dropout from the first forecast on (the warm-up and
+    # the input choice before it) is one the forecaster should have served.
+    clean = [k for k in windows if k >= ticks[0]]
+    served = source_ticks = set(made if live_made is None else live_made)
     result = {'bag': str(bag_path), 'forecasts_scored': len(scored), 'p': p, 'dt': dt,
+              'channels': list(forecaster.channels),
+              'clean_windows_from_first_forecast': len(clean),
+              'fraction_of_clean_windows_forecast': (
+                  len(served & set(clean)) / len(clean) if clean else 0.0),
+              'forecasts_outside_clean_windows': len(source_ticks - set(windows)),
               'rmse_deg_per_step': {name: rmse(f).tolist() for name, f in forecasts.items()}}
     source = live_made if live_made is not None else made
     if source[scored[0]][2] is not None:
@@ -317,8 +328,11 @@ def adaptive_table(result):
     for name, steps in result['rmse_deg_per_step'].items():
         rows.append(f'| {name} | {np.mean(steps):.4f} | {steps[0]:.4f} | '
                     f'{steps[min(9, len(steps) - 1)]:.4f} | {steps[-1]:.4f} |')
-    lines = [f"{result['bag']}: {result['forecasts_scored']} forecasts of the second half", '',
-             *rows]
+    lines = [f"{result['bag']}: {result['forecasts_scored']} forecasts of the second half; "
+             f"channels {result['channels']}; "
+             f"{100 * result['fraction_of_clean_windows_forecast']:.1f} % of the "
+             f"{result['clean_windows_from_first_forecast']} windows without a dropout from the "
+             'first forecast on were forecast', '', *rows]
     if 'coverage_per_step' in result:
         coverage = result['coverage_per_step']
         lines += ['', f"interval coverage at level {result['interval_level']:g} per step: "
