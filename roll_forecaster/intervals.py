@@ -5,7 +5,9 @@ Calibrated forecast intervals for a model file: calibrate, then check coverage o
 noisy runs with seeds of their own, never trained on) and writes split-conformal per-step
 quantiles into the file's ``meta.json`` (key ``intervals``); the scripted module is not touched.
 The score is normalised by the window's roll RMS when the residuals clearly grow with it
-(Spearman rank correlation above ``NORMALISE_ABOVE`` on the calibration windows), else plain.
+(Spearman rank correlation above ``NORMALISE_ABOVE`` on the calibration windows), else plain:
+``conformal.fit``, the rule ``train`` also applies to its validation slice when it writes a
+model, so a file from ``train`` is already calibrated and ``calibrate`` replaces that.
 ``check`` measures per heading and per step the empirical coverage and mean width on check runs
 with further fresh seeds, and writes ``docs/intervals.md``, ``docs/intervals.json`` and a figure.
 The calibration set is a separate recording rather than the validation slice of the training
@@ -21,11 +23,10 @@ import numpy as np
 from roll_forecaster import cli
 from roll_forecaster.data import dataset
 from roll_forecaster.forecast import artifact, conformal, training
-from scipy import stats
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
-NORMALISE_ABOVE = 0.3  # Spearman rho of |residual| vs window roll RMS that calls for scaling
-FLOOR_FRACTION = 0.1  # scale floor = this fraction of the median window roll RMS
+NORMALISE_ABOVE = conformal.NORMALISE_ABOVE
+FLOOR_FRACTION = conformal.FLOOR_FRACTION
 COVERAGE_GOAL = 0.03  # |empirical - nominal| per heading and step
 
 
@@ -49,15 +50,8 @@ def windows(meta, paths):
 def calibrate(module, meta, x, y, source, levels=conformal.DEFAULT_LEVELS):
     """Fit the interval metadata for ``module`` on calibration windows x [n, d, C], y [n, p]."""
     residuals = y - training.predict(module, x)
-    roll = _roll_windows(x, meta)
-    rms = conformal.window_scale(roll, 'roll_rms', 0.0)
-    rho = float(stats.spearmanr(np.abs(residuals).mean(axis=1), rms).statistic)
-    kind = 'roll_rms' if rho > NORMALISE_ABOVE else 'none'
-    floor = FLOOR_FRACTION * float(np.median(rms)) if kind == 'roll_rms' else 0.0
-    quantiles = conformal.calibrate(residuals, conformal.window_scale(roll, kind, floor), levels)
-    intervals = conformal.to_meta(quantiles, kind, floor, len(x), source)
-    intervals['spearman_abs_residual_vs_roll_rms'] = rho
-    return intervals
+    rms = conformal.window_scale(_roll_windows(x, meta), 'roll_rms', 0.0)
+    return conformal.fit(residuals, rms, source, levels)
 
 
 def calibrate_file(path, data, out=None):
@@ -158,12 +152,14 @@ def plot(path, module, meta, runs, level='0.9'):
 def markdown(model_path, meta, table):
     """Coverage table: worst per-step coverage error and mean width per heading and level."""
     intervals = meta['intervals']
+    rho = intervals.get('spearman_abs_residual_vs_roll_rms')
+    data = intervals['calibration_data']
     lines = [f'## Forecast intervals (`{pathlib.Path(model_path).name}`)', '',
              'Split conformal per horizon step, calibrated on '
-             f"{', '.join(f'`{p}`' for p in intervals['calibration_data'])} "
+             f"{', '.join(f'`{p}`' for p in ([data] if isinstance(data, str) else data))} "
              f"({intervals['n_calibration_windows']} windows). Score scale: "
              f"**{intervals['scale']}** (Spearman rho of |residual| vs window roll RMS on the "
-             f"calibration windows = {intervals['spearman_abs_residual_vs_roll_rms']:.2f}; "
+             f"calibration windows = {'undefined' if rho is None else f'{rho:.2f}'}; "
              f'normalised above {NORMALISE_ABOVE}). Checked on {len(table)} headings of check '
              'runs with fresh seeds, never used for training or calibration; goal: every '
              f'heading and step within ±{100 * COVERAGE_GOAL:.0f} points of nominal.', '',

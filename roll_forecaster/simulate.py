@@ -1,4 +1,4 @@
-"""
+r"""
 Simulate sea-state-7 roll datasets (physics-based seakeeping simulator): bags and series.
 
 This is a physics-based stand-in for the paper's STAR-CCM+ URANS CFD (linear potential flow from
@@ -17,7 +17,14 @@ roll restoring), not CFD. Presets:
   ``ship_000.npz`` ...), loading (KG), heading, Hs, Tp and seed drawn per ship and recorded in
   each bag's scenario; simulated in parallel over ``--jobs`` processes (default: every core).
 
-Without a preset, one scenario from the options (``--name`` sets the file names).
+Without a preset, one scenario from the options (``--name`` sets the file names); its bag can
+look like hardware: per-channel rates, sampling-instant jitter, dropouts, gyro noise, channels
+left out (options, meaning and examples: ``roll_forecaster/sim/timing.py``). E.g. IMU 10.8 Hz
+with 8 % jitter and noise, a 5 Hz bow gauge, two 1 s dropouts, 300 s::
+
+    python -m roll_forecaster.simulate --heading 120 --duration 300 --noise sea \
+        --noise-gyro-dps 0.05 --imu-rate 10.8 --jitter 0.08 --channels roll,wave_bow \
+        --gauge-rates bow=5 --dropout 100:1 --dropout 200:1 --out out/sim --name hw_120
 """
 
 from concurrent.futures import ProcessPoolExecutor
@@ -34,7 +41,7 @@ import numpy as np
 
 from roll_forecaster import CHANNELS
 from roll_forecaster.cli import parser as make_parser, run_main, UserError
-from roll_forecaster.sim import scenarios
+from roll_forecaster.sim import scenarios, timing
 from roll_forecaster.sim.ship import KCS_MODEL
 
 
@@ -55,8 +62,7 @@ def _write_outputs(out, scenario, run, bag, truth_dir=None):
 
     name = scenario['name']
     t, values = scenarios.to_grid(run, scenario['duration'], sensor=True)
-    stored = dict(scenario)
-    stored.pop('noise_si', None)
+    stored = {key: value for key, value in scenario.items() if key != 'noise_si'}
     dataset.save_series(out / f'{name}.npz', dataset.Series(
         time=t, values=values, channels=CHANNELS, dt=scenarios.GRID_DT, scenario=stored))
     if truth_dir is not None:
@@ -71,13 +77,8 @@ def _write_outputs(out, scenario, run, bag, truth_dir=None):
             if not (path / 'metadata.yaml').is_file():
                 raise UserError(f'{path} exists and is not a bag; not overwriting')
             shutil.rmtree(path)
-        gauges = {g: (run['gauge_t'], run['gauges_sensor'][g]) for g in scenarios.GAUGE_NAMES}
-        variance = scenario['noise_si']['roll_white'] ** 2 + \
-            scenario['noise_si']['roll_markov'] ** 2
-        bagio.write_bag(path, run['imu_t'], run['roll_sensor'], run['pitch_sensor'], gauges,
-                        stored, angular_velocity=run['angular_velocity'],
-                        linear_acceleration=run['linear_acceleration'],
-                        orientation_variance=variance)
+        imu_t, roll, pitch, gauges, options = scenarios.bag_streams(scenario, run)
+        bagio.write_bag(path, imu_t, roll, pitch, gauges, stored, **options)
 
 
 def _summary(scenario, run):
@@ -86,7 +87,8 @@ def _summary(scenario, run):
     return (f"{scenario['name']}: heading {scenario['heading_deg']:g} deg, "
             f'roll [{roll.min():.1f}, {roll.max():.1f}] deg'
             f" (std {roll.std():.2f}), {run['wall_seconds']:.1f} s wall, "
-            f'{sim / max(run["wall_seconds"], 1e-9):.0f} simulated s per wall s')
+            f'{sim / max(run["wall_seconds"], 1e-9):.0f} simulated s per wall s' +
+            (f"; {timing.describe(scenario['hardware'])}" if 'hardware' in scenario else ''))
 
 
 def _progress_bar(desc, enabled):
@@ -209,6 +211,7 @@ def build_parser():
     p.add_argument('--spread-seeds', type=int, default=10,
                    help='validation: further seeds per heading for the roll-range spread')
     p.add_argument('--quiet', action='store_true', help='no progress output')
+    timing.add_arguments(p)
     return p
 
 
@@ -216,15 +219,10 @@ def _noise_from_args(args, default):
     from roll_forecaster.sim import sensors
 
     base = {'none': sensors.NO_NOISE, 'sea': sensors.SEA_SENSORS, None: default}[args.noise]
-    changes = {}
-    if args.noise_roll_deg is not None:
-        changes['roll_white'] = float(np.deg2rad(args.noise_roll_deg))
-    if args.noise_roll_bias_deg is not None:
-        changes['roll_markov'] = float(np.deg2rad(args.noise_roll_bias_deg))
-    if args.noise_gauge_m is not None:
-        changes['gauge_white'] = args.noise_gauge_m
-    if args.noise_gauge_bias_m is not None:
-        changes['gauge_markov'] = args.noise_gauge_bias_m
+    given = {'roll_white': args.noise_roll_deg, 'roll_markov': args.noise_roll_bias_deg,
+             'gauge_white': args.noise_gauge_m, 'gauge_markov': args.noise_gauge_bias_m}
+    changes = {key: float(np.deg2rad(value)) if key.startswith('roll') else value
+               for key, value in given.items() if value is not None}
     for key, value in changes.items():
         if value < 0:
             raise UserError(f'noise {key} must be >= 0, got {value}')
@@ -249,11 +247,9 @@ def _validate_args(args):
     if not 0.05 <= args.kg <= KCS_MODEL.draft + 0.15:
         raise UserError(
             f'--kg {args.kg:g} m is outside the range the hull model supports (0.05..0.49)')
-    if args.dt > 0.05 or abs(round((1.0 / args.imu_rate) / args.dt)
-                             * args.dt - 1.0 / args.imu_rate) > 1e-9:
-        if args.dt > 0.05:
-            raise UserError(
-                f'--dt {args.dt:g} s is too large for RK4 on this model (at most 0.05)')
+    if args.dt > 0.05:
+        raise UserError(f'--dt {args.dt:g} s is too large for RK4 on this model (at most 0.05)')
+    args.hardware = timing.from_args(args)
     if args.preset == 'fleet' and not (args.ships >= 1 and args.jobs >= 1 and
                                        np.isfinite(args.hours) and args.hours > 0):
         raise UserError('--preset fleet needs --ships >= 1, --hours > 0 and --jobs >= 1')
@@ -263,12 +259,33 @@ def _validate_args(args):
         raise UserError('--out DIR is required')
 
 
-@run_main
-def main(argv=None):
-    """Entry point of ``simulate``."""
+def parse_args(argv=None):
+    """Parse and check the command line (a bad value raises UserError, one line)."""
     args = build_parser().parse_args(argv)
     _validate_args(args)
     args.duration_given = args.duration is not None
+    return args
+
+
+def single_scenario(args):
+    """Make the scenario of the options without a preset (``args`` from ``parse_args``)."""
+    from roll_forecaster.sim import sensors
+    noise = _noise_from_args(args, sensors.NO_NOISE)
+    duration = args.duration if args.duration_given else scenarios.DEFAULTS['duration']
+    spreading = (args.spreading_s or 15.0) if args.short_crested else None
+    name = args.name or f'sim_{scenarios.heading_name(args.heading)}_s{args.seed}'
+    if any(c in name for c in '/\\') or name.startswith('.'):
+        raise UserError(f'--name {name!r} must be a plain file name stem')
+    return scenarios.make_scenario(
+        name, args.heading, args.seed, duration, noise, args.hs, args.tp, args.speed, args.kg,
+        args.components, args.dt, args.imu_rate, args.gauge_rate, spreading,
+        hardware=args.hardware)
+
+
+@run_main
+def main(argv=None):
+    """Entry point of ``simulate``."""
+    args = parse_args(argv)
     from roll_forecaster.sim import sensors
 
     done = []
@@ -291,18 +308,9 @@ def main(argv=None):
             done = produce_parallel(out, runs, bags=not args.no_bags, jobs=args.jobs,
                                     quiet=args.quiet)
         else:
-            noise = _noise_from_args(args, sensors.NO_NOISE)
-            duration = args.duration if args.duration_given else scenarios.DEFAULTS['duration']
-            spreading = (args.spreading_s or 15.0) if args.short_crested else None
-            name = args.name or f'sim_{scenarios.heading_name(args.heading)}_s{args.seed}'
-            if any(c in name for c in '/\\') or name.startswith('.'):
-                raise UserError(f'--name {name!r} must be a plain file name stem')
-            scenario = scenarios.make_scenario(
-                name, args.heading, args.seed, duration, noise, args.hs, args.tp,
-                args.speed, args.kg, args.components, args.dt, args.imu_rate, args.gauge_rate,
-                spreading)
-            done = produce(out, [scenario], bags=not args.no_bags, truth=not noise.is_zero,
-                           quiet=args.quiet)
+            scenario = single_scenario(args)
+            noisy = not sensors.NoiseModel(**scenario['noise_si']).is_zero
+            done = produce(out, [scenario], bags=not args.no_bags, truth=noisy, quiet=args.quiet)
         if not args.quiet:
             total_sim = sum(s['duration'] + 30.0 for s, _ in done)
             print(f'simulate: {len(done)} run(s) in {time.time() - started:.1f} s wall '

@@ -10,6 +10,13 @@ the paper's studies); ``stream`` (bags, ``torchrun``, CUDA) forms windows on the
 first pass's cache, so memory stays flat in the data size, and runs PyTorch DDP when started by
 ``torchrun --nproc-per-node N -m roll_forecaster.train ...`` (docs/fleet.md). The artifact is
 always the CPU TorchScript file the node loads, written by rank 0.
+
+Every artifact carries a split-conformal interval calibration (meta ``intervals``, the format and
+scale rule of ``intervals calibrate``) on the chronological validation slice that early stopping
+uses (all its windows, or every k-th above ``training.CALIBRATION_WINDOWS``); under torchrun rank 0
+gathers the ranks' residuals first, so it is the one-process rule on the same windows. A slice
+too short for a level is still calibrated and marked (``small_calibration``). ``intervals
+calibrate`` on separate runs replaces it.
 """
 
 import json
@@ -202,8 +209,8 @@ def run(argv=None):
                                              hyperparameters, progress=progress)
         except ValueError as error:
             raise cli.UserError(str(error)) from None
-    validation = training.rmse_deg_per_step(training.predict(module, splits.validation.x),
-                                            splits.validation.y)
+    validation_forecast = training.predict(module, splits.validation.x)
+    validation = training.rmse_deg_per_step(validation_forecast, splits.validation.y)
     by_heading = training.test_rmse_by_group(module, splits, labels)
     info = {'data': [str(p) for p in args.data + args.bag], 'labels': labels,
             'seed': args.seed, 'epochs_run': history['epochs_run'],
@@ -214,6 +221,7 @@ def run(argv=None):
     meta['validation_rmse_deg_per_step'] = validation.tolist()
     meta['test_rmse_deg_per_step_by_heading'] = by_heading
     meta['baseline_test_rmse_deg_per_step_by_heading'] = baseline_rmse(splits, labels)
+    meta['intervals'] = training.splits_intervals(splits, validation_forecast)
     save(module, meta, args.out)
     if args.checkpoint:
         save_checkpoint(module, meta, args.checkpoint)
@@ -231,6 +239,14 @@ def report(args, meta, history, labels, validation, pooled=None, limit=None):
         print(f"highway ARX ridge chosen on validation: {chosen['ridge']:g} (validation RMSE "
               f"{chosen['validation_rmse_deg']:.4f} deg); best epoch {history['best_epoch']} "
               f"of {history['epochs_run']}")
+    calibration = meta.get('intervals')
+    if calibration is not None:
+        half = calibration['levels'].get('0.9')
+        small = (' (few windows: a rough calibration)' if calibration.get('small_calibration')
+                 else '')
+        print(f"intervals: split conformal on {calibration['calibration_data'][0]}{small}, "
+              f"scale {calibration['scale']}"
+              + (f', 90 % half-width step 1 / p: {half[0]:.4g} / {half[-1]:.4g}' if half else ''))
     by_heading = meta['test_rmse_deg_per_step_by_heading']
     shown = labels if limit is None else labels[:limit]
     for label in shown:
@@ -296,6 +312,7 @@ def _stream(context, args, channels, hyperparameters):
                 raise cli.UserError(str(error)) from None
         validation, by_label, pooled = fleet.evaluate(context, plan, module,
                                                       fleet.baseline_arx(plan))
+        intervals = fleet.validation_intervals(context, plan, module)  # None off rank 0
         failed = False
     finally:
         fleet.remove_cache_dir(context, cache, temporary, failed)
@@ -320,6 +337,7 @@ def _stream(context, args, channels, hyperparameters):
         name: {k: by_label[k][name] for k in kept if k in by_label}
         for name in pooled if name != 'model'}
     meta['test_rmse_deg_per_step'] = pooled
+    meta['intervals'] = intervals
     save(module, meta, args.out)
     if args.checkpoint:
         save_checkpoint(module, meta, args.checkpoint)

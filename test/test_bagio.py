@@ -31,11 +31,15 @@ def bag(tmp_path_factory):
 def test_rosbags_roundtrip(bag):
     path, imu_t, roll, _, gauges, scenario = bag
     series = bagio.read_bag(path)
-    assert list(series.channels) == ['roll', 'wave_bow', 'wave_port', 'wave_starboard']
+    assert list(series.channels) == ['roll', 'wave_bow', 'wave_port', 'wave_starboard',
+                                     'roll_rate']
     t, r = series.channels['roll']
     assert len(t) == len(imu_t)
     np.testing.assert_allclose(t - scenario['stamp_origin'], imu_t, atol=1e-6)
     np.testing.assert_allclose(r, roll, atol=1e-12)
+    rate_t, rate = series.channels['roll_rate']  # angular_velocity.x, given: covariance 0
+    np.testing.assert_array_equal(rate_t, t)
+    np.testing.assert_array_equal(rate, 2.9 * 0.3 * np.cos(2.9 * imu_t))
     for g in GAUGES:
         gt, gz = series.channels[f'wave_{g}']
         np.testing.assert_allclose(gz, gauges[g][1])
@@ -88,6 +92,26 @@ def test_mcap_library_reads_types_counts_and_stamps(bag):
     # angular velocity given: covariance known; linear acceleration not given: REP-145 -1
     assert imu[0][2].angular_velocity_covariance[0] == 0.0
     assert imu[0][2].linear_acceleration_covariance[0] == -1.0
+
+
+def test_without_angular_velocity_rep145_minus_one_and_no_roll_rate(tmp_path):
+    imu_t = np.arange(0, 2, 0.01)
+    path = tmp_path / 'no_omega'
+    bagio.write_bag(path, imu_t, 0.1 * np.sin(imu_t), None, {}, {})
+    (first,) = {m.angular_velocity_covariance[0] for _, _, _, m in mcap_messages(path)}
+    assert first == -1.0  # REP-145: not provided
+    assert list(bagio.read_bag(path).channels) == ['roll']
+
+
+def test_angular_velocity_variance_on_the_covariance_diagonal(tmp_path):
+    imu_t = np.arange(0, 1, 0.1)
+    omega = np.column_stack([np.sin(imu_t), np.zeros_like(imu_t), np.zeros_like(imu_t)])
+    bagio.write_bag(tmp_path / 'v', imu_t, 0 * imu_t, None, {}, {}, angular_velocity=omega,
+                    angular_velocity_variance=4e-6)
+    covariance = mcap_messages(tmp_path / 'v')[0][3].angular_velocity_covariance
+    np.testing.assert_array_equal(covariance, np.diag([4e-6] * 3).ravel())
+    t, rate = bagio.read_bag(tmp_path / 'v').channels['roll_rate']
+    np.testing.assert_array_equal(rate, omega[:, 0])
 
 
 def test_scenario_in_metadata(bag):

@@ -1,6 +1,7 @@
 """Fleet training: streamed first pass, shards, shuffle buffer, torchrun DDP, fleet preset."""
 import argparse
 import json
+import math
 import os
 import pathlib
 import socket
@@ -12,7 +13,7 @@ import pytest
 from roll_forecaster import bench, CHANNELS
 from roll_forecaster.data import bagio, grid
 from roll_forecaster.data.dataset import load_series, save_series
-from roll_forecaster.forecast import artifact, fleet, training
+from roll_forecaster.forecast import artifact, fleet, live, training
 from roll_forecaster.sim import scenarios, sensors
 from synthetic import oscillator_series
 import torch
@@ -264,6 +265,23 @@ def test_torchrun_two_processes_train_on_disjoint_shards_as_well_as_one(tmp_path
     persistence = np.mean(two_meta['baseline_test_rmse_deg_per_step_by_heading']['persistence']
                           ['ship_0#0'])
     assert rmse_two < 0.5 * persistence
+    # Both artifacts carry the interval calibration on the whole validation slice: under
+    # torchrun rank 0 fits it on every rank's residuals, the quantiles of |y - forecast| there.
+    series = [s for bag in bags for s in grid.segments_from_bag(bag, 0.1, list(CHANNELS))]
+    splits = training.make_splits(series, CHANNELS, 10, 10, training.Protocol(
+        **two_meta['training']['protocol']))
+    n = len(splits.validation.x)
+    assert n == seen['windows']['validation']
+    for module, meta in ((one_module, one_meta), (two_module, two_meta)):
+        calibration = meta['intervals']
+        assert live.check_intervals(calibration, 10) is None
+        assert calibration['n_calibration_windows'] == n
+        assert calibration['scale'] == 'none'
+        forecast = training.predict(module, splits.validation.x)
+        scores = np.sort(np.abs(splits.validation.y - forecast), axis=0)
+        for level, q in calibration['levels'].items():
+            np.testing.assert_allclose(q, scores[math.ceil((n + 1) * float(level)) - 1],
+                                       rtol=1e-6, atol=1e-9)
 
 
 @pytest.mark.parametrize('argv,code,crash', [

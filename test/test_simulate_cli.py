@@ -57,6 +57,24 @@ def test_bag_matches_the_series(short_run):
     gt, gz = bag.channels['wave_starboard']
     np.testing.assert_allclose(np.interp(series.time, gt - origin, gz), series.values[:, 3],
                                atol=1e-6)
+    assert list(bag.channels) == [*CHANNELS, 'roll_rate']  # the IMU carries angular velocity
+    np.testing.assert_array_equal(bag.channels['roll_rate'][0], t)
+    assert 'hardware' not in bag.scenario  # no hardware-like option: nominal streams
+
+
+def test_hardware_like_run_from_the_command_line(tmp_path):
+    result = simulate('--heading', 120, '--duration', 6, '--seed', 4, '--noise', 'sea',
+                      '--imu-rate', 10.8, '--jitter', 0.08, '--dropout', '2:1', '--imu-only',
+                      '--name', 'hw', '--out', tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert 'noise-free (no --noise-gyro-dps)' in result.stdout  # says so
+    bag = bagio.read_bag(tmp_path / 'hw')
+    assert list(bag.channels) == ['roll', 'roll_rate']
+    t = bag.channels['roll'][0] - bag.scenario['stamp_origin']
+    assert np.median(np.diff(t)) == pytest.approx(1 / 10.8, rel=0.02)
+    assert np.all(np.diff(t) > 0) and not np.any((t >= 2) & (t <= 3))
+    assert bag.scenario['hardware']['jitter_fraction'] == 0.08
+    assert load_series(tmp_path / 'hw.npz').channels == CHANNELS  # the grid keeps all four
 
 
 def test_deterministic_by_seed(short_run, tmp_path):
@@ -74,6 +92,10 @@ def test_deterministic_by_seed(short_run, tmp_path):
     (['--heading', 'north'], 'heading'),
     (['--duration', '-1'], 'duration'),
     (['--hs', '0'], 'hs'),
+    (['--jitter', '0.7'], 'jitter'),
+    (['--dropout', '5'], 'dropout'),
+    (['--channels', 'wave_bow'], 'channels'),
+    (['--gauge-rates', 'bow=-5'], 'gauge-rates'),
 ])
 def test_bad_arguments_give_one_line_and_nonzero_exit(tmp_path, args, needle):
     result = simulate(*args, '--out', tmp_path / 'o')

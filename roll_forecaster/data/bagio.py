@@ -7,6 +7,11 @@ intrinsic Z-Y-X) and ``/wave_height/{bow,port,starboard}`` (``geometry_msgs/msg/
 log time = ``scenario['stamp_origin'] + t``. The scenario travels in the bag metadata
 (``custom_data``): one key per scenario entry, each value JSON-encoded, plus the whole dict under
 ``scenario``.
+
+``read_bag`` gives the channels ``roll``, ``wave_bow``, ``wave_port``, ``wave_starboard`` and,
+where the IMU provides it, ``roll_rate`` (rad/s, ``angular_velocity.x``: the body x axis) from
+the IMU messages whose ``angular_velocity_covariance[0]`` is not -1 (REP-145: -1 means the field
+is not provided; ``write_bag`` sets it so when it gets no angular velocity).
 """
 
 from dataclasses import dataclass, field
@@ -67,7 +72,7 @@ def _encode_custom(scenario):
 
 
 def write_bag(path, imu_t, roll, pitch, gauges, scenario, angular_velocity=None,
-              linear_acceleration=None, orientation_variance=0.0):
+              linear_acceleration=None, orientation_variance=0.0, angular_velocity_variance=0.0):
     """
     Write a rosbag2 directory (metadata.yaml + one .mcap) at ``path`` (must not exist).
 
@@ -75,8 +80,9 @@ def write_bag(path, imu_t, roll, pitch, gauges, scenario, angular_velocity=None,
     'starboard': ...}`` (any subset). ``angular_velocity`` / ``linear_acceleration`` [N, 3] in
     base_link if the motion provides them; a field left out gets covariance[0] = -1 (REP-145).
     ``orientation_variance`` (rad^2) goes on the roll/pitch diagonal of the orientation
-    covariance (0: unknown). ``scenario['stamp_origin']`` (s) is set to STAMP_ORIGIN if absent.
-    Returns the scenario as stored.
+    covariance (0: unknown), ``angular_velocity_variance`` ((rad/s)^2) on the diagonal of the
+    angular velocity covariance when it is given. ``scenario['stamp_origin']`` (s) is set to
+    STAMP_ORIGIN if absent. Returns the scenario as stored.
     """
     from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
     from rosbags.rosbag2.errors import WriterError
@@ -115,6 +121,8 @@ def write_bag(path, imu_t, roll, pitch, gauges, scenario, angular_velocity=None,
     unknown_cov = np.zeros(9)
     unknown_cov[0] = -1.0
     zero_cov, zero_vec = np.zeros(9), vec_t(x=0.0, y=0.0, z=0.0)
+    omega_known_cov = np.zeros(9)
+    omega_known_cov[[0, 4, 8]] = float(angular_velocity_variance)
 
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -148,7 +156,8 @@ def write_bag(path, imu_t, roll, pitch, gauges, scenario, angular_velocity=None,
                 if angular_velocity is None:
                     omega, omega_cov = zero_vec, unknown_cov
                 else:
-                    omega, omega_cov = vec_t(*map(float, angular_velocity[i])), zero_cov
+                    omega = vec_t(*map(float, angular_velocity[i]))
+                    omega_cov = omega_known_cov
                 if linear_acceleration is None:
                     accel, accel_cov = zero_vec, unknown_cov
                 else:
@@ -207,9 +216,12 @@ def read_bag(path):
     Read a bag of the contract into a BagSeries.
 
     Roll comes from the IMU quaternion (Z-Y-X), stamps from header stamps (s); channels present
-    only. The MCAP is read itself (``bagfile.open_bag``): a missing or stale metadata.yaml, or a
-    recording cut off by a crash, still gives every complete message. A missing, corrupt or
-    empty bag raises UserError with one line.
+    only, in the order roll, wave_bow, wave_port, wave_starboard, roll_rate. ``roll_rate`` (rad/s)
+    is ``angular_velocity.x`` (body x axis) of the IMU messages that provide it (REP-145:
+    ``angular_velocity_covariance[0]`` is not -1). The MCAP is read itself
+    (``bagfile.open_bag``): a missing or stale metadata.yaml, or a recording cut off by a crash,
+    still gives every complete message. A missing, corrupt or empty bag raises UserError with
+    one line.
     """
     path = pathlib.Path(path)
     ts = _typestore()
@@ -230,6 +242,9 @@ def read_bag(path):
                 if channel == 'roll':
                     q = msg.orientation
                     value = float(roll_from_quaternion(q.x, q.y, q.z, q.w))
+                    if msg.angular_velocity_covariance[0] != -1.0:  # REP-145: -1 = not given
+                        stamps.setdefault('roll_rate', []).append(stamp)
+                        values.setdefault('roll_rate', []).append(msg.angular_velocity.x)
                 else:
                     value = msg.point.z
                 stamps.setdefault(channel, []).append(stamp)
@@ -240,7 +255,7 @@ def read_bag(path):
             raise UserError(f'{path}: cannot read bag ({reason})') from None
     if not stamps:
         raise UserError(f'{path}: bag holds no /imu or /wave_height/* messages')
-    order = ('roll', 'wave_bow', 'wave_port', 'wave_starboard')
+    order = ('roll', 'wave_bow', 'wave_port', 'wave_starboard', 'roll_rate')
     channels = {}
     for name in order:
         if name in stamps:

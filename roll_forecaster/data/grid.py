@@ -297,7 +297,7 @@ class WindowAssembler:
 
     @property
     def max_gap(self):
-        """The ceiling (s) of the gap rule, and the backward step that restarts the grid."""
+        """Return the ceiling (s) of the gap rule (a backward step beyond min(it, dt) restarts)."""
         return self._max_gap
 
     @max_gap.setter

@@ -31,6 +31,8 @@ in memory that grows with the data:
   CUDA), the model is wrapped in ``DistributedDataParallel`` (gradients averaged: the global
   batch is world size x batch size), validation losses are all-reduced so every rank takes the
   same early-stopping decision, and only rank 0 writes the artifact.
+- **Intervals.** The artifact's split-conformal calibration (``validation_intervals``) is fitted
+  on rank 0 from every rank's validation residuals, gathered in rank (= catalogue) order.
 """
 
 from dataclasses import asdict, dataclass, field, replace
@@ -168,6 +170,14 @@ class Context:
             return [obj]
         out = [None] * self.world_size
         torch.distributed.all_gather_object(out, obj)
+        return out
+
+    def gather_to_root(self, obj):
+        """Gather a picklable object on rank 0: every rank's, by rank, there; None elsewhere."""
+        if not self.distributed:
+            return [obj]
+        out = [None] * self.world_size if self.rank == 0 else None
+        torch.distributed.gather_object(obj, out, dst=0)
         return out
 
     def broadcast_object(self, obj):
@@ -1207,6 +1217,48 @@ def evaluate(context, plan, module, arx):
     pooled = {name: rmse(sums[:, k].sum(axis=0), counts.sum()) for k, name in enumerate(names)}
     plan.timing['evaluation_s'] = time.perf_counter() - started
     return rmse(validation[:p], validation[p]), labels, pooled
+
+
+def validation_intervals(context, plan, module):
+    """
+    Return the interval calibration on the validation slice (``training.validation_intervals``).
+
+    Each rank forecasts its contiguous share of the validation windows (``iterate_part``) and
+    keeps those of global index 0, k, 2k, ... (``training.calibration_stride``: all of them up
+    to ``training.CALIBRATION_WINDOWS``, so what is held stays bounded); their residuals [n, p]
+    and roll RMS [n] go to rank 0 in rank order, which is the catalogue order of a one-process
+    run, and rank 0 applies the one-process rule to them, so the result does not depend on which
+    rank scored which window. Returns the meta entry on rank 0, None elsewhere.
+    """
+    layout = plan.layout
+    total = plan.counts['validation']
+    stride = training.calibration_stride(total)
+    device = torch.device(context.device)
+    module = module.to(device)
+    position = total * context.rank // context.world_size  # part_pieces' share edges
+    residuals, rms = [np.zeros((0, layout.p))], [np.zeros(0)]
+    for _, x, y in iterate_part(plan, 'validation', context.rank, context.world_size):
+        keep = (position + np.arange(len(x))) % stride == 0
+        position += len(x)
+        if stride > 1:
+            x, y = x[keep], y[keep]
+        if not len(x):
+            continue
+        residuals.append(y - _forecast(module, x, device))
+        rms.append(training.roll_rms_of(x, layout.channels))
+    module.to('cpu')
+    with_roll = 'roll' in layout.channels
+    mine = (np.concatenate(residuals), np.concatenate(rms) if with_roll else None)
+    del residuals, rms
+    gathered = context.gather_to_root(mine)
+    del mine
+    if gathered is None:
+        return None
+
+    def joined(k):
+        parts = [entry[k] for entry in gathered]
+        return parts[0] if len(parts) == 1 else np.concatenate(parts)
+    return training.validation_intervals(joined(0), joined(1) if with_roll else None, total)
 
 
 def _forecast(module, x, device):

@@ -13,6 +13,8 @@ series' windows by the inverse variance of its normalised roll, so a heading wit
 counts as much in the loss as the beam-sea run with large ones.
 A highway net starts at the ARX whose ridge validates best (plain least squares included) and
 early stopping keeps epoch 0 unless a later epoch is strictly better on validation.
+The artifact carries a split-conformal interval calibration on the same validation slice
+(``validation_intervals``, the rule of ``conformal.fit``).
 """
 
 import copy
@@ -21,6 +23,7 @@ from dataclasses import asdict, dataclass, replace
 import numpy as np
 from roll_forecaster.cli import UserError
 from roll_forecaster.data.dataset import sliding_windows
+from roll_forecaster.forecast import conformal
 from roll_forecaster.forecast.baselines import ARX
 from roll_forecaster.forecast.models import Highway, make_model, ScaledForecaster
 import torch
@@ -331,6 +334,62 @@ def rolling_origin_folds(series_list, blocks=5, first=2):
                                      values=series.values[:stop]))
         rounds.append((truncated, k / (k + 1)))
     return rounds
+
+
+CALIBRATION_WINDOWS = 100_000  # above this, every k-th validation window calibrates
+
+
+def calibration_stride(n_windows, cap=None):
+    """
+    Return k: the validation windows 0, k, 2k, ... (in catalogue order) calibrate the intervals.
+
+    1 (all of them) up to ``cap`` windows; above it the residuals held for the calibration stay
+    bounded (the stream engine's memory must not grow with the fleet). A fixed stride picks
+    windows without looking at their values, so the split-conformal guarantee is kept.
+    """
+    cap = CALIBRATION_WINDOWS if cap is None else cap
+    return max(1, -(-int(n_windows) // int(cap)))
+
+
+def validation_intervals(residuals, rms, n_validation=None, levels=conformal.DEFAULT_LEVELS):
+    """
+    Return the ``meta['intervals']`` of the validation slice: residuals [n, p], roll RMS [n].
+
+    ``conformal.fit`` with ``clip``: a slice too short for a level still gives a finite (the
+    largest) score for it, and the entry says so (``small_calibration``,
+    ``levels_at_largest_score``). ``rms`` is None for a model without a roll input.
+    ``n_validation``: the slice's window count when the residuals are every k-th of them.
+    """
+    n = len(residuals)
+    total = n if n_validation is None else int(n_validation)
+    source = (f'train validation slice ({n} windows)' if total == n else
+              f'train validation slice ({n} of {total} windows: one in '
+              f'{calibration_stride(total)})')
+    intervals = conformal.fit(residuals, rms, [source], levels, clip=True)
+    intervals.update(calibrated_by='train', validation_windows=total,
+                     calibration_stride=calibration_stride(total))
+    return intervals
+
+
+def roll_rms_of(x, channels):
+    """Roll RMS [n] of raw windows x [n, d, C] (``conformal.window_scale``), None without roll."""
+    if 'roll' not in channels:
+        return None
+    return conformal.window_scale(x[:, :, list(channels).index('roll')], 'roll_rms', 0.0)
+
+
+def splits_intervals(splits, forecast):
+    """
+    Return the interval calibration of a model on ``splits.validation`` (forecasts [n, p]).
+
+    The windows in calibration (every ``calibration_stride``-th) are those the stream engine
+    takes: the validation windows of the series in order.
+    """
+    total = len(splits.validation.x)
+    keep = slice(None, None, calibration_stride(total))
+    residuals = splits.validation.y[keep] - np.asarray(forecast, dtype=np.float64)[keep]
+    return validation_intervals(
+        residuals, roll_rms_of(splits.validation.x[keep], splits.channels), total)
 
 
 def series_label(series, fallback):

@@ -534,18 +534,20 @@ class RollForecaster(Node):
             updates = max((learner.updates for _, learner, _ in fc.learners), default=0)
             model.message = (f'warming up: RLS {updates}/{fc.settings.rls_warmup} updates, '
                              f'{fc.warming_up} ticks not published yet')
-        if fc.adaptive and fc.names:
+        if fc.adaptive:
             learning = fc.take_learn_latencies()
+            ready = bool(fc.names)  # the experts exist once the inputs are chosen
             model.values += _key_values(
                 learning_latency_mean_ms=1e3 * sum(learning) / len(learning) if learning else 0.0,
                 learning_latency_max_ms=1e3 * max(learning, default=0.0),
-                experts=','.join(fc.names),
+                experts=','.join(fc.names) or 'none yet',
                 expert_weight_mean=','.join(
-                    f'{w:.4f}' for w in fc.expert_weights().mean(axis=1)),
+                    f'{w:.4f}' for w in fc.expert_weights().mean(axis=1)) if ready else 'none',
                 expert_trailing_rmse_deg=','.join(
-                    f'{math.degrees(r):.4f}' for r in fc.mixture.trailing_rmse()),
+                    f'{math.degrees(r):.4f}' for r in fc.mixture.trailing_rmse())
+                if ready else 'none',
                 rls_resets=','.join(str(learner.resets) for _, learner, _ in fc.learners)
-                or 'none')
+                if ready and fc.learners else 'none')
         jumps = fc.assembler.jumps_forward - self.jumps_reported
         self.jumps_reported = fc.assembler.jumps_forward
         channel = fc.assembler.last_jump_channel

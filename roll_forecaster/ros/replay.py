@@ -11,6 +11,12 @@ The recording is flushed to disk at least once a second and its metadata.yaml ke
 a replay killed at any moment leaves a bag every reader opens (``data.bagfile``);
 ``--reindex DIR`` makes such a bag whole again (like ``ros2 bag reindex``). A bag whose
 metadata.yaml is missing or stale, or whose MCAP was cut off, is played from the MCAP itself.
+
+Nothing is lost at the start: before the first message replay waits, bounded, until every
+played topic that has a subscriber in the ROS graph is matched by its publisher, and says on
+stderr what it waited for and how long (``wait_for_subscribers``). ``--wait-for-subscribers S``
+waits up to S seconds for a subscriber on every played topic (a node started at the same time);
+``--wait-for-subscribers 0`` does not wait.
 """
 
 import importlib
@@ -20,17 +26,22 @@ import time
 
 import rclpy
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos import (DurabilityPolicy, HistoryPolicy, qos_check_compatible, QoSCompatibility,
+                       QoSProfile, ReliabilityPolicy)
 from roll_forecaster import cli
 from roll_forecaster.data import bagfile
 from rosbags.typesys import get_typestore, Stores
 from tqdm import tqdm
 
 CLOCK_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)
+CLOCK_TYPE = 'rosgraph_msgs/msg/Clock'
 RECORD_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
 DEFAULT_RECORD_TOPICS = ('roll_forecast', 'roll_forecast/trajectory', 'roll_forecast/interval')
 DISCOVERY_PERIOD = 0.5  # s between looks for record topics that appeared in the graph
-SETTLE = 0.5  # s after the subscribers appeared, before the first message
+SETTLE = 0.5  # s the subscribers stay matched before the first message
+DEFAULT_WAIT = 5.0  # s: the default bound of the wait for the subscribers
+GRAPH_WINDOW = 3.5  # s from start-up the default wait gives the graph to show a subscriber
+WAIT_POLL = 0.02  # s between looks at the graph and the matches while waiting
 
 
 def message_class(msgtype):
@@ -165,6 +176,96 @@ def _wait(seconds, interval=0.05):
     return False
 
 
+def _graph_subscribers(node, publisher, msgtype):
+    """
+    Count the graph's subscriptions on ``publisher``'s topic: (can match it, cannot).
+
+    One that cannot match (another type, or a QoS incompatible with the recorded one, e.g. a
+    reliable reader of a best-effort topic) is never waited for: it would hold the start back
+    to the bound.
+    """
+    matchable = other = 0
+    for info in node.get_subscriptions_info_by_topic(publisher.topic_name):
+        compatibility, _ = qos_check_compatible(publisher.qos_profile, info.qos_profile)
+        if info.topic_type == msgtype and compatibility != QoSCompatibility.ERROR:
+            matchable += 1
+        else:
+            other += 1
+    return matchable, other
+
+
+def wait_for_subscribers(node, played, bound, every_topic, started):
+    """
+    Hold the first message back until the played topics' subscribers are matched; return a line.
+
+    ``played`` is ``(topic, publisher, msgtype, recorded)`` per played topic (``recorded``: a
+    bag topic, not ``/clock``). A topic is waited for when the graph shows a subscription that
+    can match its publisher (same type, compatible QoS), or, with ``every_topic`` (an explicit
+    ``--wait-for-subscribers S``, for a node started at the same time that will subscribe to
+    them), when it is a recorded topic; ``/clock`` is waited for only when it is subscribed. A
+    topic is matched when its publisher's own ``get_subscription_count()`` (the match made on the
+    publisher's side, which the graph alone does not tell) reaches the graph's count of its
+    matchable subscriptions (at least one). The wait ends once every waited-for topic has stayed
+    matched for ``SETTLE`` seconds (the subscribers' side of the match is not visible here and
+    needs its moment too; a subscriber that appears meanwhile restarts it), or at ``bound``
+    seconds, whichever comes first.
+
+    The graph itself needs time at start-up: a DDS participant learns of one that runs already
+    when that one next announces itself, which with Fast DDS's default announcement period is up
+    to 3 s after start-up (measured here: 0.3-0.7 s when the first exchange works, 3.0-3.1 s in
+    about half the starts, when it waits for the next announcement). So when the graph shows no
+    subscriber of a played topic, the default wait goes on until one appears or ``GRAPH_WINDOW``
+    (3.5 s: one announcement period and a margin, counted from ``started``, when the participant
+    was created) has passed, and then ends: a replay with nobody subscribing starts after about
+    3.5 s instead of the bound, 5 s. A shorter window (1 s) would miss a node that runs already
+    in about half the starts, and lose its first seconds of data, the very loss this wait is
+    for; the window is tied to the DDS announcement period, not to the bound, for that reason.
+
+    The line (one, for stderr) says what was waited for and how long, which topics were still
+    unmatched when the bound was reached, and which subscribed topics were not waited for
+    because their subscribers cannot match. ``None`` if ROS was shut down meanwhile.
+    """
+    begin = time.monotonic()
+    settled_since = None
+    while rclpy.ok():
+        now = time.monotonic()
+        waited, unmatched, unmatchable = [], [], []
+        for topic, publisher, msgtype, recorded in played:
+            matchable, other = _graph_subscribers(node, publisher, msgtype)
+            if matchable or (every_topic and recorded):
+                waited.append(topic)
+                if publisher.get_subscription_count() < max(matchable, 1):
+                    unmatched.append(topic)
+            elif other:
+                unmatchable.append(topic)
+        if waited and not unmatched:
+            settled_since = now if settled_since is None else settled_since
+            if now - settled_since >= SETTLE:
+                break
+        else:
+            settled_since = None
+            if not waited and now - started >= min(GRAPH_WINDOW, bound):
+                break
+        if now - begin >= bound:
+            break
+        time.sleep(WAIT_POLL)
+    else:
+        return None
+    seconds = time.monotonic() - begin
+    if waited:
+        line = f'replay: waited {seconds:.2f} s for the subscribers of {", ".join(waited)}'
+        if unmatched:
+            line += (f'; the bound ({bound:g} s) was reached with {", ".join(unmatched)} '
+                     'still unmatched')
+    else:
+        line = (f'replay: waited {seconds:.2f} s for nobody: no played topic has a subscriber '
+                'in the graph')
+    if unmatchable:
+        line += (f'; not waited for: {", ".join(unmatchable)} (subscribed with another type or '
+                 'an incompatible QoS)')
+    return line
+
+
 def play(node, reader, connections, publishers, args, recorder, clock_pub):
     """Publish the bag once; return False if interrupted."""
     begin = reader.start_time + round(args.start_offset * 1e9)
@@ -222,8 +323,11 @@ def main(argv=None):
     parser.add_argument('--record', metavar='OUT', help='record to this new MCAP bag directory')
     parser.add_argument('--record-topics', nargs='+', default=list(DEFAULT_RECORD_TOPICS),
                         metavar='TOPIC', help='topics to record (besides the played ones)')
-    parser.add_argument('--wait-for-subscribers', type=float, default=0.0, metavar='S',
-                        help='wait up to S seconds for a subscriber on every played topic')
+    parser.add_argument('--wait-for-subscribers', type=float, default=None, metavar='S',
+                        help='before the first message, wait up to S seconds until every played '
+                        'topic is matched by a subscriber (for a node started at the same time); '
+                        f'default: up to {DEFAULT_WAIT:g} s for the subscribers the graph shows '
+                        f'(up to {GRAPH_WINDOW:g} s for it to show one); 0: no wait')
     parser.add_argument('--linger', type=float, default=1.0, metavar='S',
                         help='with --record: keep recording S seconds after the last message')
     # FROM:=TO outside --ros-args would be taken by rcl as a (deprecated) remap: split by hand.
@@ -235,7 +339,7 @@ def main(argv=None):
         return reindex(args.reindex)
     if args.bag is None:
         parser.error('the following arguments are required: bag')
-    if args.rate < 0 or args.start_offset < 0 or args.wait_for_subscribers < 0:
+    if args.rate < 0 or args.start_offset < 0 or (args.wait_for_subscribers or 0) < 0:
         raise cli.UserError('--rate, --start-offset and --wait-for-subscribers must be >= 0')
     remaps = _parse_remaps(args.remap)
     reader = _open_bag(args.bag)
@@ -266,6 +370,7 @@ def main(argv=None):
 
 
 def _run(argv, args, reader, connections, remaps):
+    started = time.monotonic()  # the DDS participant's discovery starts with rclpy.init
     rclpy.init(args=argv)
     node = rclpy.create_node('replay')
     executor = SingleThreadedExecutor()
@@ -273,25 +378,28 @@ def _run(argv, args, reader, connections, remaps):
     spinner = threading.Thread(target=_spin, args=(executor,), daemon=True)
     recorder = None
     try:
-        publishers = {}
+        publishers, played = {}, {}
         for connection in connections:
             topic = remaps.get(connection.topic, connection.topic)
-            publishers[connection.topic] = (topic, node.create_publisher(
-                message_class(connection.msgtype), topic, recorded_qos(connection)))
+            publisher = node.create_publisher(
+                message_class(connection.msgtype), topic, recorded_qos(connection))
+            publishers[connection.topic] = (topic, publisher)
+            played[publisher.topic_name] = (publisher, connection.msgtype, True)
         clock_pub = None
         if args.clock:
-            clock_pub = node.create_publisher(message_class('rosgraph_msgs/msg/Clock'),
-                                              '/clock', CLOCK_QOS)
+            clock_pub = node.create_publisher(message_class(CLOCK_TYPE), '/clock', CLOCK_QOS)
+            played[clock_pub.topic_name] = (clock_pub, CLOCK_TYPE, False)
         if args.record:
             recorder = Recorder(node, args.record, args.record_topics,
                                 {'recorded_by': 'roll_forecaster replay', 'played': args.bag})
         spinner.start()
-        deadline = time.monotonic() + args.wait_for_subscribers
-        while (time.monotonic() < deadline and rclpy.ok()
-               and any(p.get_subscription_count() == 0 for _, p in publishers.values())):
-            time.sleep(0.05)
-        if args.wait_for_subscribers:
-            _wait(SETTLE)  # let the subscribers' side of discovery finish too
+        bound = DEFAULT_WAIT if args.wait_for_subscribers is None else args.wait_for_subscribers
+        if bound > 0:
+            line = wait_for_subscribers(
+                node, [(topic, *played[topic]) for topic in sorted(played)], bound,
+                args.wait_for_subscribers is not None, started)
+            if line is not None:
+                print(line, file=sys.stderr, flush=True)
         if recorder is not None:
             recorder.subscribe_new()
         while play(node, reader, connections, publishers, args, recorder, clock_pub):

@@ -2,8 +2,11 @@
 The simulator's scenarios: what each preset runs, and the runner that simulates one scenario.
 
 A scenario is a JSON-serialisable dict (stored in every bag and array ``simulate`` writes);
-``run_scenario`` turns it into the truth and sensor streams. ``simulate`` is the command line
-over this module, ``validation`` its report.
+``run_scenario`` turns it into the truth and sensor streams, ``bag_streams`` picks what its bag
+gets. ``simulate`` is the command line over this module, ``validation`` its report. A scenario
+with a ``hardware`` entry (``timing.from_args``) also gets hardware-like bag streams (per-channel
+rates, stamp jitter, dropouts, gyro noise, channels left out: ``timing``); without one,
+everything is as it always was.
 """
 
 import time
@@ -59,10 +62,12 @@ def run_scenario(scenario, progress=None):
     """
     Simulate one scenario dict; returns a dict of the truth and the sensor streams.
 
-    Keys: imu_t, roll, pitch, roll_rate (truth at the IMU rate), gauge_t, gauges (truth),
-    sensor roll/pitch/gauges (noisy), grid (Series values), wall time, model.
+    Keys: imu_t, roll, pitch, angular_velocity, linear_acceleration (truth at the nominal IMU
+    rate), gauge_t, gauges (truth at the nominal gauge rate), roll_sensor, pitch_sensor,
+    gauges_sensor (noisy), motion (the solver's MotionResult), model, field, wall_seconds; with a
+    ``hardware`` entry also ``streams`` (``timing.hardware_streams``: what the bag gets).
     """
-    from roll_forecaster.sim import hydro, motion, sensors, waves
+    from roll_forecaster.sim import hydro, motion, sensors, timing, waves
 
     s = scenario
     model = hydro.HullModel(kg=s['kg'], speed=s['speed'])
@@ -88,11 +93,40 @@ def run_scenario(scenario, progress=None):
     noise = sensors.NoiseModel(**s['noise_si'])
     roll_s, pitch_s = sensors.add_imu_noise(noise, s['seed'], imu_dt, roll, pitch)
     gauges_s = sensors.add_gauge_noise(noise, s['seed'], gauge_dt, gauges)
-    wall = time.time() - started
-    return {'model': model, 'field': field, 'motion': result, 'imu_t': imu_t, 'roll': roll,
-            'pitch': pitch, 'angular_velocity': omega_body, 'linear_acceleration': accel_body,
-            'gauge_t': gauge_t, 'gauges': gauges, 'roll_sensor': roll_s, 'pitch_sensor': pitch_s,
-            'gauges_sensor': gauges_s, 'wall_seconds': wall}
+    run = {'model': model, 'field': field, 'motion': result, 'imu_t': imu_t, 'roll': roll,
+           'pitch': pitch, 'angular_velocity': omega_body, 'linear_acceleration': accel_body,
+           'gauge_t': gauge_t, 'gauges': gauges, 'roll_sensor': roll_s, 'pitch_sensor': pitch_s,
+           'gauges_sensor': gauges_s}
+    if 'hardware' in s:
+        def gauge_truth(name, t):
+            return gauge_series(model, field, t)[:, GAUGE_NAMES.index(name)]
+        run['streams'] = timing.hardware_streams(s, result, gauge_truth, noise)
+    run['wall_seconds'] = time.time() - started
+    return run
+
+
+def bag_streams(scenario, run):
+    """
+    Give what ``bagio.write_bag`` gets for a run: (imu_t, roll, pitch, gauges, keywords).
+
+    The nominal sensor streams (every channel), or for a scenario with a ``hardware`` entry the
+    hardware-like ones (``run['streams']``: the channels kept, at their instants, without the
+    samples in a dropout, with the gyro noise and its variance).
+    """
+    noise = scenario['noise_si']
+    options = {'orientation_variance': noise['roll_white'] ** 2 + noise['roll_markov'] ** 2}
+    if 'streams' not in run:
+        gauges = {g: (run['gauge_t'], run['gauges_sensor'][g]) for g in GAUGE_NAMES}
+        options.update(angular_velocity=run['angular_velocity'],
+                       linear_acceleration=run['linear_acceleration'])
+        return run['imu_t'], run['roll_sensor'], run['pitch_sensor'], gauges, options
+    imu = run['streams']['imu']
+    gauges = {g: (gauge['t'], gauge['z_sensor']) for g, gauge in run['streams']['gauges'].items()}
+    gyro = float(np.deg2rad(scenario['hardware']['gyro_white_dps']))
+    options.update(angular_velocity=imu['angular_velocity_sensor'],
+                   linear_acceleration=imu['linear_acceleration'],
+                   angular_velocity_variance=gyro ** 2)
+    return imu['t'], imu['roll_sensor'], imu['pitch_sensor'], gauges, options
 
 
 def to_grid(run, duration, sensor=True):
@@ -107,8 +141,12 @@ def to_grid(run, duration, sensor=True):
 
 
 def make_scenario(name, heading, seed, duration, noise, hs, tp, speed, kg, components, dt,
-                  imu_rate, gauge_rate, spreading_s, dataset=None):
-    """Build the scenario dict stored with every output (JSON-serialisable)."""
+                  imu_rate, gauge_rate, spreading_s, dataset=None, hardware=None):
+    """
+    Build the scenario dict stored with every output (JSON-serialisable).
+
+    ``hardware`` (``timing.from_args``; None: nominal streams) becomes the ``hardware`` entry.
+    """
     from roll_forecaster.sim import waves
 
     if components is None:
@@ -133,6 +171,8 @@ def make_scenario(name, heading, seed, duration, noise, hs, tp, speed, kg, compo
     }
     if dataset is not None:
         scenario['paper_dataset'] = dataset
+    if hardware is not None:
+        scenario['hardware'] = hardware
     return scenario
 
 

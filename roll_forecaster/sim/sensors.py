@@ -5,6 +5,8 @@ Each channel gets white Gaussian noise of a stated standard deviation plus an op
 first-order Gauss-Markov (exponentially correlated) error of stated standard deviation and
 correlation time (a slowly wandering bias, as an AHRS or a wave radar shows). All noise is drawn
 from its own seeded generator, so a run is reproducible and the noise-free truth is kept apart.
+The IMU's angular velocity may get white gyro noise (``gyro_noise``, the hardware-like streams of
+``timing``); without it the angular velocity is the noise-free truth.
 """
 
 from dataclasses import asdict, dataclass
@@ -69,12 +71,34 @@ def add_imu_noise(model, seed, dt, roll, pitch):
     return roll_n, pitch_n
 
 
+def gauge_noise(model, seed, index, dt, n):
+    """
+    Draw the noise of one gauge: n samples at step dt, from the gauge's own generator.
+
+    ``index`` is the gauge's place in the sorted names (bow 0, port 1, starboard 2), so a gauge
+    gets the same noise whichever other gauges are simulated.
+    """
+    rng = np.random.default_rng([seed, 2, index])
+    return _noise(rng, n, dt, model.gauge_white, model.gauge_markov, model.gauge_tau)
+
+
 def add_gauge_noise(model, seed, dt, gauges):
     """Noisy copies of ``{name: z}`` gauge samples (independent noise per gauge)."""
     out = {}
     for i, name in enumerate(sorted(gauges)):
-        rng = np.random.default_rng([seed, 2, i])
         z = gauges[name]
-        out[name] = z + _noise(rng, len(z), dt, model.gauge_white,
-                               model.gauge_markov, model.gauge_tau)
+        out[name] = z + gauge_noise(model, seed, i, dt, len(z))
     return out
+
+
+def gyro_noise(seed, white, n):
+    """
+    White noise [n, 3] (rad/s, std ``white``) of the IMU's angular velocity, seeded by ``seed``.
+
+    Its generator is its own (apart from the roll, pitch and gauge noise), so adding gyro noise
+    leaves every other channel's noise as it was.
+    """
+    if white <= 0:
+        return np.zeros((n, 3))
+    rng = np.random.default_rng([seed, 3, 0])
+    return rng.standard_normal((n, 3)) * white
