@@ -180,7 +180,9 @@ def test_in_order_stamps_with_jumps_give_the_offline_windows_without_a_grid_acro
         ticks = np.rint(segment.time / DT).astype(int)
         for end in range(D - 1, len(ticks)):
             offline[ticks[end]] = segment.values[end - D + 1:end + 1]
-    assert sum(map(len, made)) <= min(len(samples[c][0]) for c in CHANNELS) + 1
+    # Each bridged spacing is at most the ceiling: a bounded number of grid times per sample.
+    per_sample = math.ceil(grid.DEFAULT_MAX_GAP / DT) + 1
+    assert sum(map(len, made)) <= min(len(samples[c][0]) for c in CHANNELS) * per_sample + 1
     assert sorted(live) == sorted(offline)
     for tick, window in offline.items():
         np.testing.assert_array_equal(live[tick], window)

@@ -276,12 +276,15 @@ class WindowAssembler:
         self.d = int(d)
         self.dt = float(dt)
         self.gap_factor = float(gap_factor)
-        self.history = self.d * self.dt + margin
+        self.margin = float(margin)
+        ceiling = DEFAULT_MAX_GAP if max_gap is None else float(max_gap)
+        # A tick waits for the slowest input's next sample (up to the ceiling later), so each
+        # buffer holds the look-back, the ceiling and the margin.
+        self.history = self.d * self.dt + ceiling + self.margin
         capacity = math.ceil(self.history * max_rate) + 2
         self.buffers = {c: ChannelBuffer(capacity, self.history) for c in self.channels}
-        self.cadences = {c: Cadence(self.gap_factor, DEFAULT_MAX_GAP, self.dt)
-                         for c in self.channels}
-        self.max_gap = DEFAULT_MAX_GAP if max_gap is None else float(max_gap)
+        self.cadences = {c: Cadence(self.gap_factor, ceiling, self.dt) for c in self.channels}
+        self.max_gap = ceiling
         self.dropouts = 0  # spacings the gap rule called a dropout
         self.next_tick = None
         self.out_of_order = 0
@@ -303,9 +306,16 @@ class WindowAssembler:
     @max_gap.setter
     def max_gap(self, seconds):
         self._max_gap = float(seconds)
+        self._set_history()
         for cadence in self.cadences.values():
             cadence.ceiling = self._max_gap
             cadence.always_fine = min(cadence.ceiling, cadence.floor)
+
+    def _set_history(self):
+        """Hold the look-back, the ceiling and the margin (within each buffer's capacity)."""
+        self.history = self.d * self.dt + self._max_gap + self.margin
+        for buffer in self.buffers.values():
+            buffer.history = self.history
 
     def push(self, channel, stamp, value):
         """
@@ -334,7 +344,7 @@ class WindowAssembler:
               and stamp - newest > self.max_gap):  # the cheap test first: far ahead of one
             latest = max(b.newest for b in self.buffers.values() if len(b))
             if stamp > latest + self.jump_after:  # ahead of every sample held
-                self.restart()
+                self.restart(same_sensors=True)
                 self.jumps_forward += 1
                 self.last_restart_channel = self.last_jump_channel = channel
                 previous = None
@@ -374,12 +384,18 @@ class WindowAssembler:
         else:  # neighbouring floats: nothing fits between, refuse the new sample instead
             buffer.invalidate_since(stamp)
 
-    def restart(self):
-        """Drop all samples and start the grid again (time jumped, or a new input source)."""
+    def restart(self, same_sensors=False):
+        """
+        Drop all samples and start the grid again (time jumped, or a new input source).
+
+        ``same_sensors`` (a jump forward: the inputs went on after a silence) keeps what the
+        gap rule knows of each sensor's cadence, as the offline rule does over a hole.
+        """
         for buffer in self.buffers.values():
             buffer.clear()
         for cadence in self.cadences.values():
-            cadence.reset()
+            if not same_sensors:
+                cadence.reset()
         self.next_tick = None
         self._unplaced.clear()
         self.restarts += 1
@@ -400,6 +416,7 @@ class WindowAssembler:
                 del self.buffers[channel], self.cadences[channel]
                 self._unplaced.discard(channel)
         self.d = int(d)
+        self._set_history()
 
     def fill(self, channel):
         """Return the seconds of history held for ``channel`` as a fraction of d*dt."""
