@@ -6,6 +6,7 @@
     expert_models: [convlstmpnet_d20_p20.pt, convlstmpnet_d20_p20_h150.pt, convlstmpnet_d20_p20_h120.pt, convlstmpnet_d20_p20_h090.pt]
     rls_expert: true                # in-situ recursive-least-squares ARX expert
     rls_stacked: true               # in-situ RLS on the window and the models' forecasts
+    rls_long: true                  # in-situ RLS ARX on two windows back to back (2d steps)
     rls_forgetting: 0.9999
     rls_ridge: 0.000001
     mixture_discount: 0.999         # per tick, on each expert's squared errors

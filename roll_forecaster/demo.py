@@ -157,7 +157,7 @@ def main(argv=None):
         models, settings = [args.model], live.Settings(rls_expert=False)
     else:
         models = [str(REPO / 'models' / name) for name in DEFAULT_EXPERTS]
-        settings = live.Settings(rls_expert=True, rls_stacked=True)
+        settings = live.Settings(rls_expert=True, rls_stacked=True, rls_long=True)
     if not (pathlib.Path(args.bag) / 'metadata.yaml').is_file():
         raise UserError(f'{args.bag}: no such bag (metadata.yaml missing)')
     env, lib = install.installed_environment(args.install)
@@ -178,8 +178,9 @@ def main(argv=None):
     meta = artifact.load(models[0])[1]
     title = (f'{pathlib.Path(args.bag).name}: live, '
              + (f"{meta['arch']} d={meta['d']} p={meta['p']}" if args.model else
-                f'adaptive mixture of the {len(DEFAULT_EXPERTS)} shipped models + 2 RLS'))
-    names = None if args.model else [n[:-3] for n in DEFAULT_EXPERTS] + ['rls', 'rls_stacked']
+                f'adaptive mixture of the {len(DEFAULT_EXPERTS)} shipped models + 3 RLS'))
+    names = None if args.model else [n[:-3] for n in DEFAULT_EXPERTS] + [
+        'rls', 'rls_long', 'rls_stacked']
     plot(out / 'forecast_vs_actual.png', recording, args.bag, score, float(meta['dt']),
          meta['p'], title, names)
     print(f"wrote {out / 'forecast_vs_actual.png'} and {out / 'score.json'} "

@@ -558,7 +558,7 @@ def adaptive_setup(args):
     else:
         experts = args.experts or [install.shipped_model(name) for name in live.SHIPPED_EXPERTS]
     settings = live.Settings(
-        rls_expert=not args.no_rls, rls_stacked=not args.no_rls,
+        rls_expert=not args.no_rls, rls_stacked=not args.no_rls, rls_long=not args.no_rls,
         interval_level=args.interval_level, channels=tuple(args.channels.split(',')),
         dt=args.dt, lookback=args.lookback, horizon=args.horizon, gap_factor=args.gap_factor,
         max_input_staleness=args.max_gap)
@@ -619,7 +619,7 @@ def main(argv=None):
     for sub in (bag, live):
         sub.add_argument('--experts', nargs='+', help='expert model files (default: the '
                          'shipped all-heading and per-heading models, as the node)')
-        sub.add_argument('--no-rls', action='store_true', help='without the two RLS experts')
+        sub.add_argument('--no-rls', action='store_true', help='without the RLS experts')
         sub.add_argument('--no-experts', action='store_true',
                          help='no model: the in-situ RLS experts alone (expert_models:=[])')
         sub.add_argument('--channels', default=','.join(CHANNELS),

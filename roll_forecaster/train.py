@@ -29,6 +29,7 @@ import traceback
 import numpy as np
 from roll_forecaster import CHANNELS, cli
 from roll_forecaster.data.dataset import load_series
+from roll_forecaster.data import grid
 from roll_forecaster.data.grid import segments_from_bag
 from roll_forecaster.forecast import fleet, training
 from roll_forecaster.forecast.artifact import save
@@ -48,7 +49,7 @@ def parse_channels(text):
     return [c for c in CHANNELS if c in channels]
 
 
-def read_data(data_paths, bag_paths, dt, channels):
+def read_data(data_paths, bag_paths, dt, channels, gap_rule=None):
     """Series and their labels from grid arrays or bags; all on one grid step."""
     series, labels = [], []
     for path in data_paths:
@@ -56,7 +57,8 @@ def read_data(data_paths, bag_paths, dt, channels):
         series.append(one)
         labels.append(training.series_label(one, pathlib.Path(path).stem))
     for path in bag_paths:
-        segments = segments_from_bag(path, dt, list(dict.fromkeys(['roll'] + channels)))
+        segments = segments_from_bag(path, dt, list(dict.fromkeys(['roll'] + channels)),
+                                     **(gap_rule or {}))
         for k, one in enumerate(segments):
             series.append(one)
             labels.append(f'{pathlib.Path(path).name}#{k}')
@@ -103,6 +105,12 @@ def build_parser():
     parser.add_argument('-d', '--lookback', type=int, default=20, help='look-back steps d')
     parser.add_argument('-p', '--horizon', type=int, default=20, help='forecast steps p')
     parser.add_argument('--dt', type=float, help='grid step [s] (bags; default 0.1)')
+    parser.add_argument('--gap-factor', type=float, default=grid.GAP_FACTOR,
+                        help="bags: a spacing above this many of a sensor's nominal sample "
+                        'intervals is a dropout (the node parameter gap_factor)')
+    parser.add_argument('--max-gap', type=float, default=grid.DEFAULT_MAX_GAP,
+                        help="bags: the gap rule's ceiling [s] (the node parameter "
+                        'max_input_staleness)')
     parser.add_argument('--seed', type=int, default=0)
     parser.add_argument('--max-epochs', type=int, default=training.Protocol.max_epochs)
     parser.add_argument('--patience', type=int, default=training.Protocol.patience)
@@ -194,7 +202,8 @@ def run(argv=None):
         raise cli.UserError('--engine memory trains on the CPU; use --engine stream for CUDA')
     dt = args.dt if args.dt is not None else (0.1 if args.bag and not args.data else None)
     bags = fleet.expand_bags(args.bag) if args.bag else []
-    series, labels = read_data(fleet.expand_data(args.data), bags, dt, channels)
+    series, labels = read_data(fleet.expand_data(args.data), bags, dt, channels,
+                               {'max_gap': args.max_gap, 'gap_factor': args.gap_factor})
     protocol = training.Protocol(max_epochs=3 if args.quick else args.max_epochs,
                                  patience=args.patience, balance=args.balance,
                                  max_fit_windows=args.max_fit_windows,
@@ -296,7 +305,8 @@ def _stream(context, args, channels, hyperparameters):
     cache, temporary = fleet.make_cache_dir(context, args.cache)
     failed = True
     try:
-        plan = fleet.prepare(context, sources, layout, protocol, dt, cache, args.workers)
+        plan = fleet.prepare(context, sources, layout, protocol, dt, cache, args.workers,
+                             args.max_gap, args.gap_factor)
         if args.dt is not None and abs(plan.dt - args.dt) > 1e-9:
             raise cli.UserError(f'data are on dt={plan.dt}, not --dt {args.dt}')
         rank0 = context.rank == 0

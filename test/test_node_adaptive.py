@@ -19,7 +19,7 @@ from test_node import wait_for
 
 EXPERTS = [str(REPO / 'models' / name) for name in live.SHIPPED_EXPERTS]
 # The node's defaults: both in-situ least-squares experts (rls_expert, rls_stacked).
-NODE_DEFAULTS = live.Settings(rls_expert=True, rls_stacked=True)
+NODE_DEFAULTS = live.Settings(rls_expert=True, rls_stacked=True, rls_long=True)
 INPUTS = ('/imu', '/wave_height/bow', '/wave_height/port', '/wave_height/starboard')
 
 

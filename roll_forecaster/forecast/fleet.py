@@ -451,7 +451,8 @@ class Source:
     index: int = 0
 
 
-def read_source(source, dt, layout, protocol, cache_dir, max_gap=None):
+def read_source(source, dt, layout, protocol, cache_dir, max_gap=None,
+                gap_factor=grid.GAP_FACTOR):
     """
     First pass over one source: cache its segments' grid arrays, return their records.
 
@@ -462,6 +463,7 @@ def read_source(source, dt, layout, protocol, cache_dir, max_gap=None):
     try:
         key_text = json.dumps([str(pathlib.Path(source.path).resolve()), source.kind,
                                _signature(source.path), dt, layout.columns, max_gap,
+                               'gap rule', gap_factor, grid.CADENCE_WINDOW,
                                protocol.train_fraction, protocol.validation_fraction,
                                protocol.max_fit_windows, layout.d, layout.p, layout.channels])
         key = hashlib.sha1(key_text.encode()).hexdigest()[:20]
@@ -469,7 +471,8 @@ def read_source(source, dt, layout, protocol, cache_dir, max_gap=None):
         if index_path.is_file():
             return json.loads(index_path.read_text())
         if source.kind == 'bag':
-            series_list = grid.segments_from_bag(source.path, dt, layout.columns, max_gap)
+            series_list = grid.segments_from_bag(source.path, dt, layout.columns, max_gap,
+                                                 gap_factor)
             labels = [f'{pathlib.Path(source.path).name}#{k}' for k in range(len(series_list))]
             series_dt = dt
         else:
@@ -585,7 +588,8 @@ def _fail_together(context, errors):
         raise UserError(everyone[0])
 
 
-def catalogue(context, sources, layout, protocol, dt, cache_dir, workers=0, max_gap=None):
+def catalogue(context, sources, layout, protocol, dt, cache_dir, workers=0, max_gap=None,
+              gap_factor=grid.GAP_FACTOR):
     """
     Run the first pass: every rank reads its sources (round robin), the records are gathered.
 
@@ -596,7 +600,8 @@ def catalogue(context, sources, layout, protocol, dt, cache_dir, workers=0, max_
     mine = [s for s in sources if s.index % context.world_size == context.rank]
 
     def one(source):
-        return source.index, read_source(source, dt, layout, protocol, cache_dir, max_gap)
+        return source.index, read_source(source, dt, layout, protocol, cache_dir, max_gap,
+                                         gap_factor)
 
     results, errors = {}, []
     for index, result in ordered_map(one, mine, workers):
@@ -799,9 +804,11 @@ def baseline_arx(plan):
     return _arx_of(_solve(plan.arx[name], plan.counts['fit'], 0.0, k))
 
 
-def prepare(context, sources, layout, protocol, dt, cache_dir, workers=0, max_gap=None):
+def prepare(context, sources, layout, protocol, dt, cache_dir, workers=0, max_gap=None,
+            gap_factor=grid.GAP_FACTOR):
     """First pass: the catalogue, the scaler, the balance weights and the ARX statistics."""
-    plan = catalogue(context, sources, layout, protocol, dt, cache_dir, workers, max_gap)
+    plan = catalogue(context, sources, layout, protocol, dt, cache_dir, workers, max_gap,
+                     gap_factor)
     accumulate_arx(context, plan, workers)
     return plan
 

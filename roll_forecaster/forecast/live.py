@@ -67,6 +67,7 @@ class Settings:
     # Adaptive mode (more than one model, or the RLS expert): see roll_forecaster.forecast.online.
     rls_expert: bool = False  # RLS ARX on the window
     rls_stacked: bool = False  # RLS on the window and the model experts' forecasts
+    rls_long: bool = False  # RLS ARX on two windows back to back (2d ticks; with rls_expert)
     rls_forgetting: float = 0.9999
     rls_ridge: float = 1e-6
     rls_warmup: int = 200  # updates before the RLS expert joins the mixture
@@ -269,10 +270,10 @@ class LiveForecaster:
         for expert in experts:
             expert(self.window_input)  # warm-up: the first call is the slow one
         stacked = s.rls_stacked and bool(experts)  # without models it is the ARX again
-        self.names = ([e.name for e in experts] + (['rls'] if s.rls_expert else [])
-                      + (['rls_stacked'] if stacked else []))
-        if self.names == [] and s.rls_stacked:
-            self.names = ['rls']
+        short = s.rls_expert or (s.rls_stacked and not stacked)
+        self.long = short and s.rls_long and d <= self.p  # its first window is in the ring
+        self.names = ([e.name for e in experts] + (['rls'] if short else [])
+                      + (['rls_long'] if self.long else []) + (['rls_stacked'] if stacked else []))
         calibrated = [e for e in experts if e.meta.get('intervals') is not None]
         self.intervals = calibrated[0].meta['intervals'] if calibrated else None
         for expert in calibrated:
@@ -312,17 +313,23 @@ class LiveForecaster:
     def _make_online(self, m, stacked):
         s, n = self.settings, len(self.names)
         window_features = self.d * len(self.channels)
-        # The in-situ least-squares experts, as (index in the mixture, RLS, stacked?): one on
-        # the window (ARX), one on the window and the model experts' forecasts of the tick
-        # (linear stacking; it nests the ARX, so it cannot lose to it by more than its noise).
+        # The in-situ least-squares experts, as (index in the mixture, RLS, kind): one on the
+        # window (the ARX, 'window'), one on the window of tick k - d and that of k back to
+        # back ('long': 2d ticks; it nests the ARX; where the earlier window is missing, after a
+        # start or a dropout, it forecasts as the ARX does), one on the window and the model
+        # experts' forecasts of the tick ('stacked': linear stacking, it nests the ARX too).
         self.learners = []
-        if s.rls_expert or (s.rls_stacked and not stacked):
+        if 'rls' in self.names:
             self.learners.append((m, online.RecursiveLeastSquares(
-                window_features, self.p, s.rls_forgetting, s.rls_ridge), False))
+                window_features, self.p, s.rls_forgetting, s.rls_ridge), 'window'))
+        if self.long:
+            self.learners.append((m + 1, online.RecursiveLeastSquares(
+                2 * window_features, self.p, s.rls_forgetting, s.rls_ridge), 'long'))
         if stacked:
             self.learners.append((n - 1, online.RecursiveLeastSquares(
-                window_features + m * self.p, self.p, s.rls_forgetting, s.rls_ridge), True))
-        self.rls = self.learners[0][1] if self.learners and not self.learners[0][2] else None
+                window_features + m * self.p, self.p, s.rls_forgetting, s.rls_ridge),
+                'stacked'))
+        self.rls = self.learners[0][1] if 'rls' in self.names else None
         self.mixture = online.ExponentialWeights(
             n, self.p, s.mixture_discount, s.mixture_eta_scale, s.mixture_warmup,
             scale_free=s.mixture_scale_free, held_out=tuple(i for i, _, _ in self.learners))
@@ -342,6 +349,8 @@ class LiveForecaster:
         self.ring_scale = np.ones(size)
         self.ring_q = np.full((size, self.p), np.inf)  # the q each interval was issued with
         self.ring_features = np.zeros((size, self.d * len(self.channels)))
+        self.ring_long = np.zeros((size, 2 * self.d * len(self.channels)))
+        self.ring_long_valid = np.zeros(size, dtype=bool)
         self.ring_roll = np.zeros((size, self.d))  # the roll column of each tick's window
         self.predictions = np.zeros((n, self.p))
         self.steps = np.arange(1, self.p + 1)  # the step-j forecast of tick k matures at k + j
@@ -381,6 +390,8 @@ class LiveForecaster:
     def _restart_online(self):
         self._learn_tick = None
         self.ring_valid[:] = False
+        if self.long:
+            self.ring_long_valid[:] = False
         for _, learner, _ in self.learners:
             learner.reset()
         self.mixture.reset()
@@ -543,11 +554,22 @@ class LiveForecaster:
         features = window.reshape(-1)
         predictions = self.predictions
         self.expert_set(self.window_input, predictions)
-        for index, learner, stacked in self.learners:
-            predictions[index] = learner.predict(
-                self._learner_features(features, predictions, stacked))
-        combined = self.mixture.combine(predictions)
         slot = tick % len(self.ring_tick)
+        if self.long:
+            earlier = (tick - self.d) % len(self.ring_tick)
+            known = self.ring_valid[earlier] and self.ring_tick[earlier] == tick - self.d
+            self.ring_long_valid[slot] = known
+            if known:
+                self.ring_long[slot, :len(features)] = self.ring_features[earlier]
+                self.ring_long[slot, len(features):] = features
+        for index, learner, kind in self.learners:
+            if kind == 'long':
+                predictions[index] = (learner.predict(self.ring_long[slot])
+                                      if self.ring_long_valid[slot] else predictions[index - 1])
+            else:
+                predictions[index] = learner.predict(
+                    self._learner_features(features, predictions, kind == 'stacked'))
+        combined = self.mixture.combine(predictions)
         self.ring_tick[slot], self.ring_valid[slot] = tick, True
         self.ring_predictions[slot] = predictions
         self.ring_combined[slot] = combined
@@ -593,9 +615,15 @@ class LiveForecaster:
         slot = (tick - self.p) % size
         if self.learners and self.ring_valid[slot] and self.ring_tick[slot] == tick - self.p:
             target = roll[-self.p:]
-            for index, learner, stacked in self.learners:
-                learner.update(self._learner_features(
-                    self.ring_features[slot], self.ring_predictions[slot], stacked), target)
+            for index, learner, kind in self.learners:
+                if kind == 'long':
+                    if not self.ring_long_valid[slot]:
+                        continue
+                    learner.update(self.ring_long[slot], target)
+                else:
+                    learner.update(self._learner_features(
+                        self.ring_features[slot], self.ring_predictions[slot],
+                        kind == 'stacked'), target)
                 if learner.updates == self.settings.rls_warmup:
                     self.mixture.join(index)
                 elif learner.updates == 0:  # it reset: out until it has warmed up again

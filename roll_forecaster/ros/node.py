@@ -73,7 +73,7 @@ EXECUTORS = {'lean': LeanExecutor, 'rclpy': SingleThreadedExecutor}
 SETTINGS = ('runtime', 'gauge_names', 'channels', 'dt', 'lookback', 'horizon', 'input_settle',
             'max_input_staleness', 'gap_factor', 'max_roll', 'max_wave_elevation',
             'gauge_frozen_after', 'interval_level', 'max_future_stamp', 'rls_expert',
-            'rls_stacked', 'rls_forgetting', 'rls_ridge', 'rls_warmup', 'mixture_discount',
+            'rls_long', 'rls_stacked', 'rls_forgetting', 'rls_ridge', 'rls_warmup', 'mixture_discount',
             'mixture_eta_scale', 'mixture_scale_free', 'mixture_warmup', 'interval_adapt_rate',
             'interval_warmup')
 DEFAULT_EXPERTS = list(live.SHIPPED_EXPERTS)
@@ -121,6 +121,9 @@ PARAMETERS = {
         'adaptive intervals without a calibration: matured errors per step that start them')),
     'rls_expert': (True, _descriptor(
         'adaptive: add the in-situ recursive-least-squares ARX expert')),
+    'rls_long': (True, _descriptor(
+        'adaptive: add the in-situ RLS ARX on two look-back windows back to back (2d steps; '
+        'it nests the ARX; needs rls_expert and d <= p)')),
     'rls_stacked': (True, _descriptor(
         "adaptive: add the in-situ RLS expert on the window and the model experts' forecasts "
         '(linear stacking)')),
@@ -225,7 +228,7 @@ class RollForecaster(Node):
         settings.gauge_names, settings.channels = tuple(settings.gauge_names), tuple(
             settings.channels)
         if value['model_path']:
-            settings.rls_expert = settings.rls_stacked = False
+            settings.rls_expert = settings.rls_stacked = settings.rls_long = False
             models = [value['model_path']]
         else:
             models = [install.shipped_model(name) for name in value['expert_models']]

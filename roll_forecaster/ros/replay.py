@@ -185,8 +185,12 @@ def _graph_subscribers(node, publisher, msgtype):
     to the bound.
     """
     matchable = other = 0
+    offered = publisher.qos_profile  # as asked for: 0 stands for a default (e.g. no deadline)
+    for info in node.get_publishers_info_by_topic(publisher.topic_name):
+        if (info.node_name, info.node_namespace) == (node.get_name(), node.get_namespace()):
+            offered = info.qos_profile  # as the graph reports it, the defaults resolved
     for info in node.get_subscriptions_info_by_topic(publisher.topic_name):
-        compatibility, _ = qos_check_compatible(publisher.qos_profile, info.qos_profile)
+        compatibility, _ = qos_check_compatible(offered, info.qos_profile)
         if info.topic_type == msgtype and compatibility != QoSCompatibility.ERROR:
             matchable += 1
         else:
