@@ -264,12 +264,14 @@ def _score_second_half(bag_path, forecaster, made, live_made=None):
               'forecasts_outside_clean_windows': len(source_ticks - set(windows)),
               'rmse_deg_per_step': {name: rmse(f).tolist() for name, f in forecasts.items()}}
     source = live_made if live_made is not None else made
-    if source[scored[0]][2] is not None:
-        lower = np.array([source[k][2][0] for k in scored])
-        upper = np.array([source[k][2][1] for k in scored])
+    bounded = np.array([source[k][2] is not None for k in scored])
+    if bounded.any():  # without a calibration, intervals start once enough errors matured
+        lower = np.array([source[k][2][0] for k in np.array(scored)[bounded]])
+        upper = np.array([source[k][2][1] for k in np.array(scored)[bounded]])
         result['interval_level'] = forecaster.settings.interval_level
-        result['coverage_per_step'] = (((actual >= lower) & (actual <= upper)).mean(axis=0)
-                                       .tolist())
+        result['intervals_scored'] = int(bounded.sum())
+        result['coverage_per_step'] = (((actual[bounded] >= lower) & (actual[bounded] <= upper))
+                                       .mean(axis=0).tolist())
     if forecaster.adaptive:
         result['final_weights_mean_over_steps'] = dict(zip(
             expert_names, forecaster.mixture.weights.mean(axis=1).round(4).tolist()))
@@ -281,8 +283,10 @@ def read_live_intervals(recorded_bag, forecasts, received):
     Pair the recorded ``roll_forecast/interval`` messages with the trajectories, in order.
 
     The node publishes a tick's interval just before its trajectory, on reliable topics; an
-    interval message carries no stamp, so the k-th interval belongs to the k-th trajectory.
-    Returns {tick: (lower [p], upper [p])}, or None when the counts differ.
+    interval message carries no stamp. Intervals are published from some forecast on (from the
+    first, with a calibration; without one, once enough errors matured) for every forecast
+    after it, so the last k intervals belong to the last k trajectories. Returns {tick: (lower
+    [p], upper [p])}, or None when there are more intervals than trajectories.
     """
     typestore = get_typestore(Stores.ROS2_JAZZY)
     bounds = []
@@ -292,7 +296,9 @@ def read_live_intervals(recorded_bag, forecasts, received):
                 values = np.array(typestore.deserialize_cdr(data, connection.msgtype).data)
                 bounds.append((values[:len(values) // 2], values[len(values) // 2:]))
     ticks = sorted(forecasts, key=lambda tick: received[tick])
-    return dict(zip(ticks, bounds)) if len(bounds) == len(ticks) else None
+    if not bounds or len(bounds) > len(ticks):
+        return None
+    return dict(zip(ticks[len(ticks) - len(bounds):], bounds))
 
 
 def score_live_adaptive(recorded_bag, input_bag, model_paths, settings=None):

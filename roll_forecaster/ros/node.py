@@ -192,6 +192,8 @@ PARAMETERS = {
 
 def check_parameter(name, value, meta=None):
     """Return why ``value`` is not acceptable for parameter ``name``, or None."""
+    if value is None and isinstance(PARAMETERS.get(name, (None,))[0], list):
+        value = []  # -p name:=[] is an untyped empty list (rclpy: not set)
     if name in ('imu_topic', 'wave_height_topic', 'forecast_topic'):
         try:
             validate_topic_name(value)

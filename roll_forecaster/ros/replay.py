@@ -40,7 +40,7 @@ DEFAULT_RECORD_TOPICS = ('roll_forecast', 'roll_forecast/trajectory', 'roll_fore
 DISCOVERY_PERIOD = 0.5  # s between looks for record topics that appeared in the graph
 SETTLE = 0.5  # s the subscribers stay matched before the first message
 DEFAULT_WAIT = 5.0  # s: the default bound of the wait for the subscribers
-GRAPH_WINDOW = 3.5  # s from start-up the default wait gives the graph to show a subscriber
+GRAPH_WINDOW = 4.0  # s from start-up the default wait gives the graph to show a subscriber
 WAIT_POLL = 0.02  # s between looks at the graph and the matches while waiting
 
 
@@ -214,16 +214,22 @@ def wait_for_subscribers(node, played, bound, every_topic, started):
     needs its moment too; a subscriber that appears meanwhile restarts it), or at ``bound``
     seconds, whichever comes first.
 
-    The graph itself needs time at start-up: a DDS participant learns of one that runs already
-    when that one next announces itself, which with Fast DDS's default announcement period is up
-    to 3 s after start-up (measured here: 0.3-0.7 s when the first exchange works, 3.0-3.1 s in
-    about half the starts, when it waits for the next announcement). So when the graph shows no
+    The graph itself needs time at start-up, and more than one might think: a new DDS participant
+    often learns of one that runs already only when that one next announces itself, every 3 s
+    with Fast DDS's defaults (measured here, loopback, rmw_fastrtps_cpp, about 50 starts against
+    a running subscriber: its subscriptions were in the graph 0.4-0.9 s after start-up in about
+    half the starts, and only at its next announcement, up to 3.1 s after, in the rest; one
+    announcing every 0.5 s was found within 0.9 s every time). So when the graph shows no
     subscriber of a played topic, the default wait goes on until one appears or ``GRAPH_WINDOW``
-    (3.5 s: one announcement period and a margin, counted from ``started``, when the participant
-    was created) has passed, and then ends: a replay with nobody subscribing starts after about
-    3.5 s instead of the bound, 5 s. A shorter window (1 s) would miss a node that runs already
-    in about half the starts, and lose its first seconds of data, the very loss this wait is
-    for; the window is tied to the DDS announcement period, not to the bound, for that reason.
+    has passed since ``started`` (when the participant was created), then ends. The window is
+    4 s, one announcement period and a second's margin for a loaded machine (the tests' own
+    subscriber is found about 2.9 s after start-up in most starts), not the 1 s that would make
+    a replay with nobody subscribing start sooner: a 1 s window misses a node that runs already
+    in about half the starts, and that node then loses its first seconds of data, the very loss
+    this wait is for. A replay with nobody subscribing starts about 3.8 s after its wait began
+    instead of the bound's 5 s; ``--wait-for-subscribers 0`` starts at once. With
+    ``every_topic`` the window plays no part: the recorded topics are waited for up to the bound
+    whatever the graph shows, as that option always did.
 
     The line (one, for stderr) says what was waited for and how long, which topics were still
     unmatched when the bound was reached, and which subscribed topics were not waited for
