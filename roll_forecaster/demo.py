@@ -32,11 +32,13 @@ RECORD_TOPICS = ('roll_forecast', 'roll_forecast/trajectory', 'roll_forecast/int
                  'roll_forecast/expert_weights')
 
 
-def run_live(lib, env, model, bag, rate, recording):
+def run_live(lib, env, model, bag, rate, recording, no_experts=False):
     """Run node and replay as processes; return once the recording is closed."""
     config = pathlib.Path(env['AMENT_PREFIX_PATH'].split(os.pathsep)[0]) / 'share' / \
         'roll_forecaster' / 'config' / 'roll_forecaster.yaml'
     model_args = ['-p', f'model_path:={model}'] if model else []  # none: the adaptive mixture
+    if no_experts:
+        model_args = ['-p', 'expert_models:=[]']  # the in-situ RLS experts alone
     node = subprocess.Popen(
         [str(lib / 'node'), '--ros-args', '--params-file', str(config),
          '-p', 'use_sim_time:=true', *model_args], env=env)
@@ -145,6 +147,8 @@ def main(argv=None):
     parser.add_argument('--bag', default=str(REPO / 'bags' / 'paper_150'), help='bag to replay')
     parser.add_argument('--model', help='one model the node runs alone (model_path); default: '
                         "the node's adaptive mixture of the shipped models")
+    parser.add_argument('--no-experts', action='store_true',
+                        help='the node with expert_models:=[] (the in-situ RLS experts alone)')
     parser.add_argument('--rate', type=float, default=1.0, help='replay speed (1: real time)')
     parser.add_argument('--install', default=str(REPO / 'install'),
                         help='colcon install base holding roll_forecaster')
@@ -156,7 +160,8 @@ def main(argv=None):
     if args.model:
         models, settings = [args.model], live.Settings(rls_expert=False)
     else:
-        models = [str(REPO / 'models' / name) for name in DEFAULT_EXPERTS]
+        models = [] if args.no_experts else [
+            str(REPO / 'models' / name) for name in DEFAULT_EXPERTS]
         settings = live.Settings(rls_expert=True, rls_stacked=True, rls_long=True)
     if not (pathlib.Path(args.bag) / 'metadata.yaml').is_file():
         raise UserError(f'{args.bag}: no such bag (metadata.yaml missing)')
@@ -168,21 +173,22 @@ def main(argv=None):
     print(f'node: {lib / "node"} with {args.model or "the adaptive mixture"}\nreplay: '
           f'{args.bag} at rate {args.rate:g} with --clock, recording to {recording}', flush=True)
     started = time.monotonic()
-    node_exit = run_live(lib, env, args.model, args.bag, args.rate, recording)
+    node_exit = run_live(lib, env, args.model, args.bag, args.rate, recording, args.no_experts)
     if node_exit != 0:
         raise UserError(f'the node exited with {node_exit} on SIGINT')
     score = scoring.score_live_adaptive(recording, args.bag, models, settings)
     score['node_exit_code'] = node_exit
     report(score)
     (out / 'score.json').write_text(json.dumps(score, indent=1))
-    meta = artifact.load(models[0])[1]
-    title = (f'{pathlib.Path(args.bag).name}: live, '
-             + (f"{meta['arch']} d={meta['d']} p={meta['p']}" if args.model else
-                f'adaptive mixture of the {len(DEFAULT_EXPERTS)} shipped models + 3 RLS'))
-    names = None if args.model else [n[:-3] for n in DEFAULT_EXPERTS] + [
-        'rls', 'rls_long', 'rls_stacked']
-    plot(out / 'forecast_vs_actual.png', recording, args.bag, score, float(meta['dt']),
-         meta['p'], title, names)
+    names = None if args.model else list(score['final_weights_mean_over_steps'])
+    title = f'{pathlib.Path(args.bag).name}: live, '
+    if args.model:
+        meta = artifact.load(models[0])[1]
+        title += f"{meta['arch']} d={meta['d']} p={meta['p']}"
+    else:
+        title += f"adaptive mixture of {', '.join(names)}"
+    plot(out / 'forecast_vs_actual.png', recording, args.bag, score, score['dt'], score['p'],
+         title, names)
     print(f"wrote {out / 'forecast_vs_actual.png'} and {out / 'score.json'} "
           f'(live part {time.monotonic() - started:.0f} s)')
     return 0

@@ -28,8 +28,8 @@ import traceback
 
 import numpy as np
 from roll_forecaster import CHANNELS, cli
-from roll_forecaster.data.dataset import load_series
 from roll_forecaster.data import grid
+from roll_forecaster.data.dataset import load_series
 from roll_forecaster.data.grid import segments_from_bag
 from roll_forecaster.forecast import fleet, training
 from roll_forecaster.forecast.artifact import save

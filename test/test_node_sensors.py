@@ -17,7 +17,8 @@ from conftest import matched
 from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
 import pytest
-from roll_forecaster.forecast import live, scoring
+from roll_forecaster.data import grid
+from roll_forecaster.forecast import artifact, live, scoring
 from test_node import collect, reliable, replay, REPO, start_node, stop, TIMEOUT, wait_for
 
 EXPERTS = [str(REPO / 'models' / name) for name in live.SHIPPED_EXPERTS]
@@ -115,3 +116,17 @@ def test_a_bad_list_or_value_is_one_line_and_exit_2(colcon_install, value, messa
     assert result.returncode == 2, result.stderr
     assert message in result.stderr and 'Traceback' not in result.stderr, result.stderr
     assert len(result.stderr.strip().splitlines()) == 1, result.stderr
+
+
+def test_train_on_an_imu_only_record_cuts_one_segment_per_real_dropout(runs, tmp_path):
+    """Two 1 s dropouts in a jittered 10.8 Hz IMU: three segments, not one per jitter."""
+    (first, second, third) = grid.segments_from_bag(runs['imu_only'], 0.1, ['roll'])
+    assert 39.0 < first.time[-1] - first.time[0] < 40.0  # 0..40 s, then 41..65 s, 66..90 s
+    result = subprocess.run(
+        [sys.executable, '-m', 'roll_forecaster.train', '--bag', str(runs['imu_only']),
+         '--channels', 'roll', '--arch', 'convlstmpnet', '--quick', '--out',
+         str(tmp_path / 'imu.pt')], cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr
+    assert 'all 3 series' in result.stdout, result.stdout
+    meta = artifact.load(tmp_path / 'imu.pt')[1]
+    assert live.check_intervals(meta['intervals'], meta['p']) is None  # every artifact has them
