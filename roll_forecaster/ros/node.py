@@ -74,8 +74,8 @@ SETTINGS = ('runtime', 'gauge_names', 'channels', 'dt', 'lookback', 'horizon', '
             'max_input_staleness', 'gap_factor', 'max_roll', 'max_wave_elevation',
             'gauge_frozen_after', 'interval_level', 'max_future_stamp', 'rls_expert',
             'rls_long', 'rls_stacked', 'rls_forgetting', 'rls_ridge', 'rls_warmup',
-            'mixture_discount', 'mixture_eta_scale', 'mixture_scale_free', 'mixture_warmup', 'interval_adapt_rate',
-            'interval_warmup')
+            'mixture_discount', 'mixture_eta_scale', 'mixture_scale_free', 'mixture_warmup',
+            'interval_adapt_rate', 'interval_warmup')
 DEFAULT_EXPERTS = list(live.SHIPPED_EXPERTS)
 DEFAULTS = live.Settings()
 
