@@ -123,7 +123,7 @@ PARAMETERS = {
         'adaptive: add the in-situ recursive-least-squares ARX expert')),
     'rls_long': (True, _descriptor(
         'adaptive: add the in-situ RLS ARX on two look-back windows back to back (2d steps; '
-        'it nests the ARX; needs rls_expert and d <= p)')),
+        'it nests the ARX; needs rls_expert and d = p)')),
     'rls_stacked': (True, _descriptor(
         "adaptive: add the in-situ RLS expert on the window and the model experts' forecasts "
         '(linear stacking)')),
