@@ -80,10 +80,11 @@ def test_the_adaptive_forecaster_is_deterministic_and_bounded_per_tick(tmp_path)
     for _ in range(2):
         forecaster = live.LiveForecaster(models, live.Settings(rls_expert=True,
                                                                rls_stacked=True))
-        assert forecaster.adaptive and forecaster.names == ['a', 'b', 'rls', 'rls_stacked']
+        assert forecaster.adaptive and forecaster.names == []  # until the inputs are chosen
         out = []
         live.drive(forecaster, _samples(),
                    lambda fc: out.append((fc.tick, fc.roll, fc.interval())))
+        assert forecaster.names == ['a', 'b', 'rls', 'rls_stacked']
         runs.append(out)
     assert runs[0] == runs[1] and len(runs[0]) > 300
     assert forecaster.mixture.scored.min() > 300  # every step's forecasts met their truth

@@ -280,8 +280,13 @@ class LiveForecaster:
             reason = check_intervals(expert.meta['intervals'], self.p)
             if reason:
                 raise UserError(f'{expert.path}: {reason}')
-        if experts and not self.candidates.index(experts[0]) == 0:
+        if experts and experts[0] is not self.candidates[0]:
             self.model_path, self.model = experts[0].path, experts[0].module
+            self.meta = dict(experts[0].meta, adaptive=self.adaptive)
+        elif not experts:  # the in-situ experts alone, on the inputs present
+            self.model_path, self.model = 'in-situ RLS (no model runs on these inputs)', None
+            self.meta = {'arch': 'rls', 'd': d, 'p': self.p, 'dt': self.dt,
+                         'channels': list(channels), 'adaptive': True}
         if self.adaptive:
             if d < self.p and rls:
                 raise UserError(f'the RLS expert needs a look-back d >= p ({d} < {self.p})')

@@ -296,7 +296,7 @@ class RollForecaster(Node):
             return
         inputs = {c: self.topics[c] for c in fc.channels}
         self.get_logger().info(
-            f"model {self.meta['arch'] if not fc.experts else fc.experts[0].meta['arch']} "
+            f"model {fc.meta['arch']} "
             f'd={fc.d} p={self.p} dt={self.dt} channels={list(fc.channels)} from '
             f'{fc.model_path}; experts {fc.names}; runtime {fc.runtime_note}; inputs {inputs}; '
             f'intervals: {fc.interval_source()}')
@@ -516,7 +516,7 @@ class RollForecaster(Node):
         model = DiagnosticStatus(name=f'{name}: model', hardware_id=name,
                                  level=DiagnosticStatus.OK, message='ok')
         model.values = _key_values(
-            arch=self.meta['arch'], d=fc.d, p=self.p, dt=self.dt,
+            arch=fc.meta['arch'], d=fc.d, p=self.p, dt=self.dt,
             channels=','.join(fc.channels), path=fc.model_path, runtime=fc.runtime_note,
             inference_latency_mean_ms=1e3 * sum(latencies) / len(latencies) if latencies else 0.0,
             inference_latency_max_ms=1e3 * max(latencies, default=0.0),
