@@ -11,6 +11,7 @@ whose span holds none is served, the live assembler hands out exactly the offlin
 from hypothesis import given, settings, strategies as st
 import numpy as np
 from roll_forecaster.data import grid
+import test_grid
 
 DT = 0.1
 D = 5
@@ -50,17 +51,8 @@ def sensors(draw):
 
 def live_windows(samples, ceiling):
     """Push every sample in stamp order as the node does; return {tick: window}."""
-    assembler = grid.WindowAssembler(CHANNELS, D, DT, max_gap=ceiling)
-    events = sorted((float(s), order, c, float(v)) for order, c in enumerate(CHANNELS)
-                    for s, v in zip(samples[c][0], samples[c][1]))
-    out, windows = np.empty((D, len(CHANNELS))), {}
-    for stamp, _, channel, value in events:
-        assembler.push(channel, stamp, value)
-        tick = assembler.next_window(out)
-        while tick is not None:
-            windows[tick] = out.copy()
-            tick = assembler.next_window(out)
-    return windows
+    return test_grid.live_windows({c: samples[c][:2] for c in CHANNELS},
+                                  grid.WindowAssembler(CHANNELS, D, DT, max_gap=ceiling))
 
 
 def clean_ticks(samples):
@@ -89,12 +81,7 @@ def test_no_window_spans_a_dropout_and_every_window_without_one_is_served(case):
 def test_live_windows_are_the_offline_windows_on_hardware_like_streams(case):
     samples, ceiling = case
     live = live_windows(samples, ceiling)
-    offline = {}
-    for segment in grid.segments_from_channels(
-            {c: samples[c][:2] for c in CHANNELS}, DT, CHANNELS, max_gap=ceiling):
-        ticks = np.rint(segment.time / DT).astype(int)
-        for end in range(D - 1, len(ticks)):
-            offline[ticks[end]] = segment.values[end - D + 1:end + 1]
+    offline = test_grid.offline_windows({c: samples[c][:2] for c in CHANNELS}, ceiling, D)
     assert sorted(live) == sorted(offline)
     for tick, window in offline.items():
         np.testing.assert_allclose(live[tick], window, rtol=0, atol=1e-12)

@@ -37,12 +37,12 @@ def live_windows(samples, assembler):
     return windows
 
 
-def offline_windows(samples, max_gap=grid.DEFAULT_MAX_GAP):
+def offline_windows(samples, max_gap=grid.DEFAULT_MAX_GAP, d=D):
     windows = {}
     for segment in grid.segments_from_channels(samples, DT, CHANNELS, max_gap):
         ticks = np.rint(segment.time / DT).astype(int)
-        for end in range(D - 1, len(ticks)):
-            windows[ticks[end]] = segment.values[end - D + 1:end + 1]
+        for end in range(d - 1, len(ticks)):
+            windows[ticks[end]] = segment.values[end - d + 1:end + 1]
     return windows
 
 

@@ -52,31 +52,28 @@ def imu_roll(x, y, z, w, max_roll=DEFAULT_MAX_ROLL):
     return (math.nan, reason) if reason else (roll, None)
 
 
+def _bounded_fault(value, bound, what, unit):
+    """Return why ``value`` is not a finite number within +-``bound``, or None."""
+    if not math.isfinite(value):
+        return f'non-finite {what}'
+    if abs(value) > bound:
+        return f'|{what}| {value:.3g} {unit} beyond the bound {bound:.3g} {unit}'
+    return None
+
+
 def roll_fault(roll, max_roll=DEFAULT_MAX_ROLL):
     """Return why a roll angle (rad) is rejected, or None."""
-    if not math.isfinite(roll):
-        return 'non-finite roll'
-    if abs(roll) > max_roll:
-        return f'|roll| {roll:.3g} rad beyond the bound {max_roll:.3g} rad'
-    return None
+    return _bounded_fault(roll, max_roll, 'roll', 'rad')
 
 
 def roll_rate_fault(rate, max_rate=DEFAULT_MAX_ROLL_RATE):
     """Return why a roll rate (rad/s, the IMU's angular_velocity.x) is rejected, or None."""
-    if not math.isfinite(rate):
-        return 'non-finite roll rate'
-    if abs(rate) > max_rate:
-        return f'|roll rate| {rate:.3g} rad/s beyond the bound {max_rate:.3g} rad/s'
-    return None
+    return _bounded_fault(rate, max_rate, 'roll rate', 'rad/s')
 
 
 def gauge_fault(elevation, max_elevation=DEFAULT_MAX_ELEVATION):
     """Return why a wave elevation sample (m) is rejected, or None."""
-    if not math.isfinite(elevation):
-        return 'non-finite elevation'
-    if abs(elevation) > max_elevation:
-        return f'|elevation| {elevation:.3g} m beyond the bound {max_elevation:.3g} m'
-    return None
+    return _bounded_fault(elevation, max_elevation, 'elevation', 'm')
 
 
 class FrozenDetector:
