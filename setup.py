@@ -4,7 +4,7 @@ from glob import glob
 from setuptools import find_packages, setup
 
 package_name = 'roll_forecaster'
-TOOLS = ['node', 'replay', 'simulate', 'train', 'evaluate', 'export', 'bench']
+TOOLS = ['node', 'replay', 'simulate', 'train', 'evaluate', 'export', 'intervals', 'bench', 'demo']
 
 setup(
     name=package_name,

@@ -5,7 +5,7 @@ import subprocess
 
 import pytest
 
-TOOLS = ['node', 'replay', 'simulate', 'train', 'evaluate', 'export', 'bench']
+TOOLS = ['node', 'replay', 'simulate', 'train', 'evaluate', 'export', 'intervals', 'bench', 'demo']
 
 
 @pytest.mark.parametrize('tool', TOOLS)

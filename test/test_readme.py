@@ -50,3 +50,22 @@ def test_a_readme_command_runs_from_an_empty_environment(line, command, tmp_path
         cwd=REPO, capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, f'{line}\n{command}\n{result.stderr[-2000:]}'
     assert result.stdout.startswith('usage:'), result.stdout[:500]
+
+
+def readme_tools():
+    """Return the tools the README says are console scripts."""
+    text = ' '.join((REPO / 'README.md').read_text().split())
+    sentence = text[text.index('Every tool is a console script'):]
+    marker = '(`python -m roll_forecaster.<tool>`):'
+    sentence = sentence[sentence.index(marker) + len(marker):]
+    return re.findall(r'`(\w+)`', sentence[:sentence.index('.')])
+
+
+@pytest.mark.parametrize('tool', readme_tools())
+def test_every_tool_the_readme_names_resolves_as_ros2_run_would(tool, colcon_install):
+    """get_package_prefix('roll_forecaster')/lib/roll_forecaster/<tool>, after colcon build."""
+    executable = colcon_install['lib'] / tool
+    assert executable.is_file(), f'the README names {tool}, but colcon installed no {executable}'
+    result = subprocess.run([str(executable), '--help'], capture_output=True, text=True,
+                            timeout=120, env=colcon_install['env'])
+    assert result.returncode == 0 and result.stdout.startswith('usage:'), result.stderr
