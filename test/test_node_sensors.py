@@ -118,15 +118,31 @@ def test_a_bad_list_or_value_is_one_line_and_exit_2(colcon_install, value, messa
     assert len(result.stderr.strip().splitlines()) == 1, result.stderr
 
 
-def test_train_on_an_imu_only_record_cuts_one_segment_per_real_dropout(runs, tmp_path):
+@pytest.fixture(scope='module')
+def imu_model(runs, tmp_path_factory):
+    """``train --bag`` on the IMU-only record: (the artifact, what train printed)."""
+    out = tmp_path_factory.mktemp('imu_model') / 'imu.pt'
+    result = subprocess.run(
+        [sys.executable, '-m', 'roll_forecaster.train', '--bag', str(runs['imu_only']),
+         '--channels', 'roll', '--arch', 'convlstmpnet', '--quick', '--out', str(out)],
+        cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr
+    return out, result.stdout
+
+
+def test_train_on_an_imu_only_record_cuts_one_segment_per_real_dropout(runs, imu_model):
     """Two 1 s dropouts in a jittered 10.8 Hz IMU: three segments, not one per jitter."""
     (first, second, third) = grid.segments_from_bag(runs['imu_only'], 0.1, ['roll'])
     assert 39.0 < first.time[-1] - first.time[0] < 40.0  # 0..40 s, then 41..65 s, 66..90 s
-    result = subprocess.run(
-        [sys.executable, '-m', 'roll_forecaster.train', '--bag', str(runs['imu_only']),
-         '--channels', 'roll', '--arch', 'convlstmpnet', '--quick', '--out',
-         str(tmp_path / 'imu.pt')], cwd=REPO, capture_output=True, text=True, timeout=600)
-    assert result.returncode == 0, result.stderr
-    assert 'all 3 series' in result.stdout, result.stdout
-    meta = artifact.load(tmp_path / 'imu.pt')[1]
+    assert 'all 3 series' in imu_model[1], imu_model[1]
+    meta = artifact.load(imu_model[0])[1]
     assert live.check_intervals(meta['intervals'], meta['p']) is None  # every artifact has them
+
+
+def test_the_node_publishes_the_intervals_of_a_model_train_wrote(
+        colcon_install, runs, imu_model, probe, tmp_path):
+    record, model, _ = run_live(colcon_install, probe, runs['imu_only'], tmp_path,
+                                '-p', f'model_path:={imu_model[0]}')
+    check_live(record, runs['imu_only'], [str(imu_model[0])], live.Settings())
+    intervals = {kv.key: kv.value for kv in model[-1].values}['intervals']
+    assert 'on train validation slice (' in intervals, intervals

@@ -372,7 +372,9 @@ class LiveForecaster:
     def interval_source(self):
         """Say where the intervals come from (for the log and ``/diagnostics``)."""
         if self.intervals is not None:
-            return (f"{self.intervals['method']} scale={self.intervals['scale']} "
+            data = self.intervals.get('calibration_data') or []
+            source = data[0] if len(data) == 1 else f'{len(data)} calibration files'
+            return (f"{self.intervals['method']} on {source} scale={self.intervals['scale']} "
                     f'level={self.settings.interval_level:g}')
         if self.adaptive and self.chosen and self.names:
             state = ('started' if self.tracker is not None else
