@@ -133,7 +133,8 @@ def test_a_bad_bag_ends_the_replay_with_one_line(colcon_install, good_bag, tmp_p
     lines = result.stderr.strip().splitlines()
     assert reason in lines[-1] and lines[-1].startswith('replay: error: ')
     assert 'Traceback' not in result.stderr
-    assert [line for line in lines[:-1] if not line.startswith('replay:')] == []  # progress only
+    # progress only (tqdm's leading carriage return reads as an empty line in text mode)
+    assert [line for line in lines[:-1] if line.strip() and not line.startswith('replay:')] == []
 
 
 def test_extra_and_unknown_topics_are_ignored_unless_selected(colcon_install, tmp_path, probe):

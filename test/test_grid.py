@@ -100,7 +100,7 @@ def test_buffers_stay_bounded_by_the_window_history():
     buffer = assembler.buffers['roll']
     assert len(buffer) <= buffer.capacity
     assert buffer.newest - buffer.oldest <= assembler.history + 0.001
-    assert assembler.history == D * DT + grid.BUFFER_MARGIN
+    assert assembler.history == D * DT + grid.DEFAULT_MAX_GAP + grid.BUFFER_MARGIN
 
 
 def test_segments_from_bag_put_a_recorded_bag_on_the_grid(tmp_path):
