@@ -119,12 +119,6 @@ class Cadence:
         held = self._spacings[:min(self._count, len(self._spacings))]
         return min(self.ceiling, max(self.floor, self.factor * float(np.median(held))))
 
-    def nominal(self):
-        """Return the estimated sample interval (s), or None before two samples."""
-        if self._count == 0:
-            return None
-        return float(np.median(self._spacings[:min(self._count, len(self._spacings))]))
-
     def take(self, stamp):
         """Record a sample newer than the last; return True if the spacing before it is a gap."""
         if self.last is None:
@@ -285,7 +279,6 @@ class WindowAssembler:
         self.buffers = {c: ChannelBuffer(capacity, self.history) for c in self.channels}
         self.cadences = {c: Cadence(self.gap_factor, ceiling, self.dt) for c in self.channels}
         self.max_gap = ceiling
-        self.dropouts = 0  # spacings the gap rule called a dropout
         self.next_tick = None
         self.out_of_order = 0
         self.restarts = 0
@@ -351,9 +344,7 @@ class WindowAssembler:
         if buffer.newest is not None and stamp <= buffer.newest:
             self.out_of_order += 1
             return False
-        gap = self.cadences[channel].take(stamp)
-        self.dropouts += gap
-        buffer.push(stamp, value, gap)
+        buffer.push(stamp, value, self.cadences[channel].take(stamp))
         if self._unplaced and channel in self._unplaced:
             self._unplaced.discard(channel)
             if previous is not None:  # a rejected sample between the last two: block windows

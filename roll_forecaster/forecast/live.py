@@ -149,7 +149,8 @@ class LiveForecaster:
         rls = settings.rls_expert or settings.rls_stacked
         if not paths and not rls:
             raise UserError('no expert models and no RLS expert: nothing to forecast with')
-        self.candidates = load_experts(paths, settings.runtime)[0] if paths else []
+        self.candidates, bound_channels, bound_d = (
+            load_experts(paths, settings.runtime) if paths else ([], (), 0))
         self.adaptive = len(self.candidates) > 1 or rls
         if self.candidates:
             first = self.candidates[0]
@@ -193,6 +194,7 @@ class LiveForecaster:
             gap_factor=settings.gap_factor)
         self.channels, self.d, self.experts, self.names = self.inputs, d_probe, [], []
         self.chosen = False
+        self.ready = False  # inputs chosen and some expert can run
         self.inputs_present = None
         self.ignored = dict.fromkeys(self.inputs, 0)  # samples of inputs left out after the choice
         self.warming_up = 0  # ticks forecast but not published (no expert ready yet)
@@ -219,6 +221,10 @@ class LiveForecaster:
         self.clock = None  # callable giving the receiving clock (s), for the stamp check
         self.intervals = None
         self.tracker = None
+        self._prebuilt = None  # the fused set of every candidate, built at start-up
+        if self.adaptive and self.candidates:
+            self._prebuilt = (bound_channels, bound_d, ExpertSet(
+                self.candidates, (1, bound_d, len(bound_channels))))
         if not self.adaptive:
             self.choose_inputs(self.inputs)
 
@@ -274,6 +280,7 @@ class LiveForecaster:
         self.long = short and s.rls_long and d <= self.p  # its first window is in the ring
         self.names = ([e.name for e in experts] + (['rls'] if short else [])
                       + (['rls_long'] if self.long else []) + (['rls_stacked'] if stacked else []))
+        self.ready = bool(self.names) if self.adaptive else bool(experts)
         calibrated = [e for e in experts if e.meta.get('intervals') is not None]
         self.intervals = calibrated[0].meta['intervals'] if calibrated else None
         for expert in calibrated:
@@ -290,7 +297,12 @@ class LiveForecaster:
         if self.adaptive:
             if d < self.p and rls:
                 raise UserError(f'the RLS expert needs a look-back d >= p ({d} < {self.p})')
-            self.expert_set = ExpertSet(experts, self.window_input.shape)
+            if self._prebuilt is not None and self._prebuilt[:2] == (channels, d) and (
+                    experts == self.candidates):
+                self.expert_set = self._prebuilt[2]  # every expert kept, bound as at start-up
+            else:  # a subset, or another window: built now, once
+                self.expert_set = ExpertSet(experts, self.window_input.shape)
+            self._prebuilt = None
             self.runtime_note = (experts[0].runtime_note + '; ' if experts else '') + (
                 f'experts: {self.expert_set.note}')
             self._make_online(len(experts), stacked)
@@ -298,7 +310,7 @@ class LiveForecaster:
     @property
     def stalled(self):
         """Return why nothing can ever be forecast on the inputs present, or None."""
-        if self.chosen and not self.names and not (self.experts and not self.adaptive):
+        if self.chosen and not self.ready:
             return (f'no expert can run on the inputs present ({", ".join(self.channels)}): '
                     + '; '.join(f'{name} {why}' for name, why in self.left_out.items()))
         return None
@@ -522,7 +534,7 @@ class LiveForecaster:
         may be published yet (``warming_up``), is worked through and not returned; one call
         works through at most ``MAX_TICKS_PER_CALL`` ticks.
         """
-        if not self.chosen or not (self.names or not self.adaptive):
+        if not self.ready:
             return None
         for _ in range(MAX_TICKS_PER_CALL):
             tick = self.assembler.next_window(self.window_array)
