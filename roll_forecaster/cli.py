@@ -28,7 +28,7 @@ def exit_without_teardown(code):
 
     For a process whose work is done and whose files are closed, where the interpreter's
     teardown costs time (the node's torch and ONNX Runtime finalizers) or can abort (a torchrun
-    worker's gloo threads): ``ros.node.exit_now`` and ``forecast.fleet.leave`` say why.
+    worker's gloo threads): ``ros.process.exit_now`` and ``forecast.fleet.leave`` say why.
     """
     sys.stdout.flush()
     sys.stderr.flush()

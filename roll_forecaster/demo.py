@@ -21,13 +21,14 @@ import numpy as np
 
 from roll_forecaster import cli
 from roll_forecaster.cli import UserError
-from roll_forecaster.forecast import artifact, live, scoring
+from roll_forecaster.forecast import artifact, scoring
+from roll_forecaster.forecast.settings import Settings, SHIPPED_EXPERTS
 from roll_forecaster.ros import install
 import torch
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 STARTUP_TIMEOUT = 60.0  # s the replay waits for the node's subscriptions
-DEFAULT_EXPERTS = live.SHIPPED_EXPERTS  # the node's default
+DEFAULT_EXPERTS = SHIPPED_EXPERTS  # the node's default
 RECORD_TOPICS = ('roll_forecast', 'roll_forecast/trajectory', 'roll_forecast/interval',
                  'roll_forecast/expert_weights')
 
@@ -64,11 +65,11 @@ def run_live(lib, env, model, bag, rate, recording, no_experts=False):
 
 def read_weights(recording):
     """Return (receive times s, weights [n, N, p]) of the recorded expert_weights topic."""
-    from roll_forecaster.data import bagfile
+    from roll_forecaster.data import bagread
     from rosbags.typesys import get_typestore, Stores
     typestore = get_typestore(Stores.ROS2_JAZZY)
     times, weights = [], []
-    with bagfile.open_bag(recording) as reader:
+    with bagread.open_bag(recording) as reader:
         for connection, log_time, data in reader.messages():
             if connection.topic.endswith('roll_forecast/expert_weights'):
                 msg = typestore.deserialize_cdr(data, connection.msgtype)
@@ -158,11 +159,11 @@ def main(argv=None):
     if args.rate <= 0:
         raise UserError('--rate must be > 0: the demo measures real-time latency')
     if args.model:
-        models, settings = [args.model], live.Settings(rls_expert=False)
+        models, settings = [args.model], Settings(rls_expert=False)
     else:
         models = [] if args.no_experts else [
             str(REPO / 'models' / name) for name in DEFAULT_EXPERTS]
-        settings = live.Settings(rls_expert=True, rls_stacked=True, rls_long=True)
+        settings = Settings(rls_expert=True, rls_stacked=True, rls_long=True)
     if not (pathlib.Path(args.bag) / 'metadata.yaml').is_file():
         raise UserError(f'{args.bag}: no such bag (metadata.yaml missing)')
     env, lib = install.installed_environment(args.install)

@@ -25,135 +25,20 @@ with 8 % jitter and noise, a 5 Hz bow gauge, two 1 s dropouts, 300 s::
     python -m roll_forecaster.simulate --heading 120 --duration 300 --noise sea \
         --noise-gyro-dps 0.05 --imu-rate 10.8 --jitter 0.08 --channels roll,wave_bow \
         --gauge-rates bow=5 --dropout 100:1 --dropout 200:1 --out out/sim --name hw_120
+
+This module is the command line only: what each preset runs is ``sim.scenarios``, running and
+writing them ``sim.batch``, the validation report ``sim.validation_report``.
 """
 
-from concurrent.futures import ProcessPoolExecutor
-from dataclasses import replace
-import json
-import multiprocessing
 import os
 import pathlib
-import shutil
 import sys
-import time
 
 import numpy as np
 
-from roll_forecaster import CHANNELS
 from roll_forecaster.cli import parser as make_parser, run_main, UserError
-from roll_forecaster.sim import scenarios, timing
+from roll_forecaster.sim import batch, scenarios, timing
 from roll_forecaster.sim.ship import KCS_MODEL
-
-
-def _check_out(out):
-    out = pathlib.Path(out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        probe = out / '.simulate_write_test'
-        probe.write_text('')
-        probe.unlink()
-    except OSError as error:
-        raise UserError(f'{out}: output directory is not writable ({error.strerror})') from None
-    return out
-
-
-def _write_outputs(out, scenario, run, bag, truth_dir=None):
-    from roll_forecaster.data import bagio, dataset
-
-    name = scenario['name']
-    t, values = scenarios.to_grid(run, scenario['duration'], sensor=True)
-    stored = {key: value for key, value in scenario.items() if key != 'noise_si'}
-    dataset.save_series(out / f'{name}.npz', dataset.Series(
-        time=t, values=values, channels=CHANNELS, dt=scenarios.GRID_DT, scenario=stored))
-    if truth_dir is not None:
-        truth_dir.mkdir(parents=True, exist_ok=True)
-        t, values = scenarios.to_grid(run, scenario['duration'], sensor=False)
-        clean = dict(stored, truth_of=f'{name}.npz', noise='none (truth)')
-        dataset.save_series(truth_dir / f'{name}.npz', dataset.Series(
-            time=t, values=values, channels=CHANNELS, dt=scenarios.GRID_DT, scenario=clean))
-    if bag:
-        path = out / name
-        if path.exists():
-            if not (path / 'metadata.yaml').is_file():
-                raise UserError(f'{path} exists and is not a bag; not overwriting')
-            shutil.rmtree(path)
-        imu_t, roll, pitch, gauges, options = scenarios.bag_streams(scenario, run)
-        bagio.write_bag(path, imu_t, roll, pitch, gauges, stored, **options)
-
-
-def _summary(scenario, run):
-    roll = np.rad2deg(run['roll'])
-    sim = scenario['duration'] + 30.0
-    return (f"{scenario['name']}: heading {scenario['heading_deg']:g} deg, "
-            f'roll [{roll.min():.1f}, {roll.max():.1f}] deg'
-            f" (std {roll.std():.2f}), {run['wall_seconds']:.1f} s wall, "
-            f'{sim / max(run["wall_seconds"], 1e-9):.0f} simulated s per wall s' +
-            (f"; {timing.describe(scenario['hardware'])}" if 'hardware' in scenario else ''))
-
-
-def _progress_bar(desc, enabled):
-    if not enabled:
-        return None, None
-    from tqdm import tqdm
-    bar = tqdm(total=100, desc=desc, unit='%', file=sys.stderr, leave=False, disable=None,
-               bar_format='{desc}: {percentage:3.0f}%|{bar}| {elapsed}<{remaining}')
-
-    def update(fraction):
-        bar.n = int(100 * fraction)
-        bar.refresh()
-    return bar, update
-
-
-def produce(out, runs, bags, truth=False, quiet=False):
-    """Simulate and write every scenario; returns [(scenario, run)]."""
-    done = []
-    for scenario in runs:
-        bar, update = _progress_bar(scenario['name'], not quiet)
-        try:
-            run = scenarios.run_scenario(scenario, progress=update)
-        except FloatingPointError as error:
-            raise UserError(f"{scenario['name']}: {error}") from None
-        finally:
-            if bar is not None:
-                bar.close()
-        _write_outputs(out, scenario, run, bags, truth_dir=(out / 'truth') if truth else None)
-        if not quiet:
-            print(_summary(scenario, run), flush=True)
-        done.append((scenario, run))
-    return done
-
-
-def _produce_one(out, scenario, bags):
-    """Simulate and write one scenario (a worker of ``produce_parallel``); return its summary."""
-    try:
-        run = scenarios.run_scenario(scenario)
-    except FloatingPointError as error:
-        raise UserError(f"{scenario['name']}: {error}") from None
-    _write_outputs(out, scenario, run, bags)
-    return _summary(scenario, run)
-
-
-def produce_parallel(out, runs, bags, jobs, quiet=False):
-    """Simulate the scenarios over ``jobs`` processes; returns [(scenario, None)] in order."""
-    jobs = max(1, min(jobs, len(runs)))
-    done = []
-    bar = None
-    if not quiet:
-        from tqdm import tqdm
-        bar = tqdm(total=len(runs), desc=f'fleet ({jobs} processes)', unit='ship',
-                   file=sys.stderr, leave=False, disable=None)
-    context = multiprocessing.get_context('fork')
-    with ProcessPoolExecutor(max_workers=jobs, mp_context=context) as pool:
-        futures = [pool.submit(_produce_one, out, scenario, bags) for scenario in runs]
-        for scenario, future in zip(runs, futures):
-            summary = future.result()
-            if bar is not None:
-                bar.update(1)
-                bar.write(summary)
-            done.append((scenario, None))
-    if bar is not None:
-        bar.close()
-    return done
 
 
 def build_parser():
@@ -215,20 +100,6 @@ def build_parser():
     return p
 
 
-def _noise_from_args(args, default):
-    from roll_forecaster.sim import sensors
-
-    base = {'none': sensors.NO_NOISE, 'sea': sensors.SEA_SENSORS, None: default}[args.noise]
-    given = {'roll_white': args.noise_roll_deg, 'roll_markov': args.noise_roll_bias_deg,
-             'gauge_white': args.noise_gauge_m, 'gauge_markov': args.noise_gauge_bias_m}
-    changes = {key: float(np.deg2rad(value)) if key.startswith('roll') else value
-               for key, value in given.items() if value is not None}
-    for key, value in changes.items():
-        if value < 0:
-            raise UserError(f'noise {key} must be >= 0, got {value}')
-    return replace(base, **changes)
-
-
 def _validate_args(args):
     if not (0.0 <= args.heading <= 360.0) or not np.isfinite(args.heading):
         raise UserError(f'--heading {args.heading:g} is outside 0..360 deg')
@@ -267,61 +138,15 @@ def parse_args(argv=None):
     return args
 
 
-def single_scenario(args):
-    """Make the scenario of the options without a preset (``args`` from ``parse_args``)."""
-    from roll_forecaster.sim import sensors
-    noise = _noise_from_args(args, sensors.NO_NOISE)
-    duration = args.duration if args.duration_given else scenarios.DEFAULTS['duration']
-    spreading = (args.spreading_s or 15.0) if args.short_crested else None
-    name = args.name or f'sim_{scenarios.heading_name(args.heading)}_s{args.seed}'
-    if any(c in name for c in '/\\') or name.startswith('.'):
-        raise UserError(f'--name {name!r} must be a plain file name stem')
-    return scenarios.make_scenario(
-        name, args.heading, args.seed, duration, noise, args.hs, args.tp, args.speed, args.kg,
-        args.components, args.dt, args.imu_rate, args.gauge_rate, spreading,
-        hardware=args.hardware)
-
-
 @run_main
 def main(argv=None):
     """Entry point of ``simulate``."""
     args = parse_args(argv)
-    from roll_forecaster.sim import sensors
-
-    done = []
-    started = time.time()
-    if args.out is not None:
-        out = _check_out(args.out)
-        if args.preset == 'paper':
-            runs = scenarios.paper_scenarios(args)
-            done = produce(out, runs, bags=not args.no_bags, quiet=args.quiet)
-        elif args.preset == 'benchmark':
-            noise = _noise_from_args(args, sensors.SEA_SENSORS)
-            runs = scenarios.benchmark_scenarios(args, noise)
-            done = produce(out, runs, bags=args.bags and not args.no_bags, truth=True,
-                           quiet=args.quiet)
-        elif args.preset == 'intervals':
-            runs = scenarios.interval_scenarios(args, _noise_from_args(args, sensors.SEA_SENSORS))
-            done = produce(out, runs, bags=args.bags and not args.no_bags, quiet=args.quiet)
-        elif args.preset == 'fleet':
-            runs = scenarios.fleet_scenarios(args, _noise_from_args(args, sensors.SEA_SENSORS))
-            done = produce_parallel(out, runs, bags=not args.no_bags, jobs=args.jobs,
-                                    quiet=args.quiet)
-        else:
-            scenario = single_scenario(args)
-            noisy = not sensors.NoiseModel(**scenario['noise_si']).is_zero
-            done = produce(out, [scenario], bags=not args.no_bags, truth=noisy, quiet=args.quiet)
-        if not args.quiet:
-            total_sim = sum(s['duration'] + 30.0 for s, _ in done)
-            print(f'simulate: {len(done)} run(s) in {time.time() - started:.1f} s wall '
-                  f'({total_sim / max(time.time() - started, 1e-9):.0f} simulated s per wall s, '
-                  f'30 s warm-up per run included) -> {out}')
-        index = [{k: v for k, v in s.items() if k != 'noise_si'} for s, _ in done]
-        (out / 'scenarios.json').write_text(json.dumps(index, indent=1) + '\n')
+    done = batch.run_preset(args) if args.out is not None else []
     if args.validate or args.figures or args.report:
-        from roll_forecaster.sim import validation
-        validation.main_report(done, figures=args.figures, report=args.report, kg=args.kg,
-                               quiet=args.quiet, n_spread_seeds=max(0, args.spread_seeds))
+        from roll_forecaster.sim import validation_report
+        validation_report.main_report(done, figures=args.figures, report=args.report, kg=args.kg,
+                                      quiet=args.quiet, n_spread_seeds=max(0, args.spread_seeds))
     return 0
 
 

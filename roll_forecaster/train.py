@@ -5,9 +5,8 @@ Data come from the simulator's grid arrays (``--data``) or from rosbag2 bags of 
 (``--bag``: bags, directories of bags, globs), placed on the model grid by the node's own grid
 code; each contiguous bag segment is split chronologically like a simulated run.
 
-Two engines (``--engine``): ``memory`` holds every window in memory (grid arrays in one process:
-the paper's studies); ``stream`` (bags, ``torchrun``, CUDA) forms windows on the fly from a
-first pass's cache, so memory stays flat in the data size, and runs PyTorch DDP when started by
+One engine (``forecast.engine``) trains everything: it forms windows on the fly from a first
+pass's cache, so memory stays flat in the data size, and runs PyTorch DDP when started by
 ``torchrun --nproc-per-node N -m roll_forecaster.train ...`` (docs/fleet.md). The artifact is
 always the CPU TorchScript file the node loads, written by rank 0.
 
@@ -30,11 +29,10 @@ import numpy as np
 from roll_forecaster import CHANNELS, cli
 from roll_forecaster.data import grid
 from roll_forecaster.data.dataset import load_series
-from roll_forecaster.data.grid import segments_from_bag
-from roll_forecaster.forecast import fleet, training
+from roll_forecaster.forecast import (catalogue, distributed, engine, layout, sources, stream,
+                                      training, tsqr)
 from roll_forecaster.forecast.artifact import save
 from roll_forecaster.forecast.artifact import save_checkpoint
-from roll_forecaster.forecast.baselines import ARX, persistence_forecast
 from roll_forecaster.forecast.models import ARCHS, hyperparameters_of, make_config
 import torch
 from tqdm import tqdm
@@ -47,44 +45,6 @@ def parse_channels(text):
     if unknown or not channels:
         raise cli.UserError(f'channels {unknown or text!r} not among {list(CHANNELS)}')
     return [c for c in CHANNELS if c in channels]
-
-
-def read_data(data_paths, bag_paths, dt, channels, gap_rule=None):
-    """Series and their labels from grid arrays or bags; all on one grid step."""
-    series, labels = [], []
-    for path in data_paths:
-        one = load_series(path)
-        series.append(one)
-        labels.append(training.series_label(one, pathlib.Path(path).stem))
-    for path in bag_paths:
-        segments = segments_from_bag(path, dt, list(dict.fromkeys(['roll'] + channels)),
-                                     **(gap_rule or {}))
-        for k, one in enumerate(segments):
-            series.append(one)
-            labels.append(f'{pathlib.Path(path).name}#{k}')
-    steps = {round(one.dt, 9) for one in series}
-    if len(steps) > 1:
-        raise cli.UserError(f'data have different grid steps {sorted(steps)}')
-    if dt is not None and series and abs(series[0].dt - dt) > 1e-9:
-        raise cli.UserError(f'data are on dt={series[0].dt}, not --dt {dt}')
-    return series, labels
-
-
-def baseline_rmse(splits, labels):
-    """Per-heading test RMSE (deg) of ARX and persistence on the same windows."""
-    arx = ARX().fit(splits.fit.x, splits.fit.y)
-    rows = {}
-    for name, forecast in (('arx', arx.predict(splits.test.x)),
-                           ('persistence', persistence_forecast(splits.test.x, splits.p))):
-        if name == 'persistence' and splits.channels[0] != 'roll':
-            continue
-        rows[name] = {label: training.rmse_deg_per_step(
-            forecast[splits.test.group == g], splits.test.y[splits.test.group == g]).tolist()
-            for g, label in enumerate(labels)}
-    return rows
-
-
-ENGINES = ('auto', 'memory', 'stream')
 
 
 def build_parser():
@@ -122,18 +82,15 @@ def build_parser():
     parser.add_argument('--out', required=True, help='TorchScript model file to write')
     parser.add_argument('--checkpoint', help='also save the eager weights here (for export)')
     fleet_group = parser.add_argument_group('streaming and distributed training (docs/fleet.md)')
-    fleet_group.add_argument('--engine', choices=ENGINES, default='auto',
-                             help='auto: stream for bags, under torchrun or on CUDA; memory for '
-                             'grid arrays in one process (as before)')
-    fleet_group.add_argument('--device', choices=fleet.DEVICES, default='auto',
-                             help='auto: CUDA if available (stream engine), else CPU')
+    fleet_group.add_argument('--device', choices=distributed.DEVICES, default='auto',
+                             help='auto: CUDA if available, else CPU')
     fleet_group.add_argument('--batch-size', type=int, default=training.Protocol.batch_size,
                              help='windows per step per process (global batch: x world size)')
-    fleet_group.add_argument('--lr-scaling', choices=fleet.LR_SCALINGS, default='sqrt',
+    fleet_group.add_argument('--lr-scaling', choices=engine.LR_SCALINGS, default='sqrt',
                              help='learning rate 1e-3 x sqrt (or x, or 1) of global batch / 50')
     fleet_group.add_argument('--workers', type=int, default=0,
                              help='DataLoader worker processes per process (0: in process)')
-    fleet_group.add_argument('--shuffle-buffer', type=int, default=fleet.SHUFFLE_BUFFER,
+    fleet_group.add_argument('--shuffle-buffer', type=int, default=stream.SHUFFLE_BUFFER,
                              help='windows in the bounded shuffle buffer of each stream')
     fleet_group.add_argument('--cache', help="keep the first pass's grid cache here (reused "
                              'for unchanged bags; default: a temporary folder, removed)')
@@ -146,10 +103,10 @@ def main(argv=None):
     """
     Command line: see ``train --help``.
 
-    A torchrun worker ends here, through ``fleet.leave``, whatever happened: the exit status is
-    the tool's (0, 2 for a one-line error, 1 after a traceback, argparse's own).
+    A torchrun worker ends here, through ``distributed.leave``, whatever happened: the exit
+    status is the tool's (0, 2 for a one-line error, 1 after a traceback, argparse's own).
     """
-    if not fleet.launched_by_torchrun():
+    if not distributed.launched_by_torchrun():
         return run(argv)
     code = 1
     try:
@@ -159,7 +116,7 @@ def main(argv=None):
     except BaseException:  # printed; the worker ends with status 1
         traceback.print_exc()
     finally:
-        fleet.leave(code)
+        distributed.leave(code)
 
 
 @cli.run_main
@@ -189,52 +146,15 @@ def run(argv=None):
         raise cli.UserError(f'bad --hyperparameters: {error}') from None
     hyperparameters = hyperparameters_of(config)
     channels = parse_channels(args.channels)
-    engine = args.engine
-    if engine == 'auto':
-        stream = (args.bag or fleet.launched_by_torchrun()
-                  or fleet.resolve_device(args.device) == 'cuda')
-        engine = 'stream' if stream else 'memory'
-    if engine == 'stream':
-        return main_stream(args, channels, hyperparameters)
-    if fleet.launched_by_torchrun() and int(os.environ['WORLD_SIZE']) > 1:
-        raise cli.UserError('--engine memory runs in one process; under torchrun use stream')
-    if args.device == 'cuda':
-        raise cli.UserError('--engine memory trains on the CPU; use --engine stream for CUDA')
-    dt = args.dt if args.dt is not None else (0.1 if args.bag and not args.data else None)
-    bags = fleet.expand_bags(args.bag) if args.bag else []
-    series, labels = read_data(fleet.expand_data(args.data), bags, dt, channels,
-                               {'max_gap': args.max_gap, 'gap_factor': args.gap_factor})
-    protocol = training.Protocol(max_epochs=3 if args.quick else args.max_epochs,
-                                 patience=args.patience, balance=args.balance,
-                                 max_fit_windows=args.max_fit_windows,
-                                 batch_size=args.batch_size)
-    splits = training.make_splits(series, channels, args.lookback, args.horizon, protocol)
-    with tqdm(total=protocol.max_epochs, desc=f'train {args.arch}', unit='epoch') as bar:
-        def progress(epoch, loss):
-            bar.update(1)
-            bar.set_postfix(val_loss=f'{loss:.3g}')
-        try:
-            module, history = training.train(args.arch, splits, args.seed, protocol,
-                                             hyperparameters, progress=progress)
-        except ValueError as error:
-            raise cli.UserError(str(error)) from None
-    validation_forecast = training.predict(module, splits.validation.x)
-    validation = training.rmse_deg_per_step(validation_forecast, splits.validation.y)
-    by_heading = training.test_rmse_by_group(module, splits, labels)
-    info = {'data': [str(p) for p in args.data + args.bag], 'labels': labels,
-            'seed': args.seed, 'epochs_run': history['epochs_run'],
-            'best_epoch': history['best_epoch'], 'protocol': history['protocol']}
-    if 'highway_arx' in history:
-        info['highway_arx'] = history['highway_arx']
-    meta = training.model_meta(args.arch, hyperparameters, splits, series[0].dt, info)
-    meta['validation_rmse_deg_per_step'] = validation.tolist()
-    meta['test_rmse_deg_per_step_by_heading'] = by_heading
-    meta['baseline_test_rmse_deg_per_step_by_heading'] = baseline_rmse(splits, labels)
-    meta['intervals'] = training.splits_intervals(splits, validation_forecast)
-    save(module, meta, args.out)
-    if args.checkpoint:
-        save_checkpoint(module, meta, args.checkpoint)
-    report(args, meta, history, labels, validation)
+    context = distributed.start(args.device)
+    try:
+        return _train(context, args, channels, hyperparameters)
+    except cli.UserError:
+        if context.rank == 0:
+            raise
+        return 2  # rank 0 prints the one line
+    finally:
+        distributed.stop(context)
 
 
 def report(args, meta, history, labels, validation, pooled=None, limit=None):
@@ -273,40 +193,28 @@ def report(args, meta, history, labels, validation, pooled=None, limit=None):
         print(f"test RMSE deg, all {len(labels)} series: {', '.join(row)}")
 
 
-def main_stream(args, channels, hyperparameters):
-    """Run the stream engine (one process, or every rank under torchrun); rank 0 writes."""
-    context = fleet.start(args.device)
-    try:
-        return _stream(context, args, channels, hyperparameters)
-    except cli.UserError:
-        if context.rank == 0:
-            raise
-        return 2  # rank 0 prints the one line
-    finally:
-        fleet.stop(context)
-
-
-def _stream(context, args, channels, hyperparameters):
+def _train(context, args, channels, hyperparameters):
+    """Train on this rank through the one engine; rank 0 writes the artifact and reports."""
     started = time.perf_counter()
-    data = fleet.expand_data(args.data) if args.data else []
-    bags = fleet.expand_bags(args.bag) if args.bag else []
-    sources = [fleet.Source(str(p), 'data', i) for i, p in enumerate(data)]
-    sources += [fleet.Source(str(p), 'bag', len(sources) + i) for i, p in enumerate(bags)]
+    data = sources.expand_data(args.data) if args.data else []
+    bags = sources.expand_bags(args.bag) if args.bag else []
+    found = [sources.Source(str(p), 'data', i) for i, p in enumerate(data)]
+    found += [sources.Source(str(p), 'bag', len(found) + i) for i, p in enumerate(bags)]
     dt = args.dt
     if dt is None:
         dt = load_series(data[0]).dt if data else 0.1
-    layout = fleet.Layout(list(dict.fromkeys(['roll'] + channels)), channels, args.lookback,
-                          args.horizon)
+    columns = layout.Layout(list(dict.fromkeys(['roll'] + channels)), channels, args.lookback,
+                            args.horizon)
     protocol = training.Protocol(max_epochs=3 if args.quick else args.max_epochs,
                                  patience=args.patience, balance=args.balance,
                                  max_fit_windows=args.max_fit_windows)
-    options = fleet.Options(batch_size=args.batch_size, workers=args.workers,
-                            lr_scaling=args.lr_scaling, shuffle_buffer=args.shuffle_buffer)
-    cache, temporary = fleet.make_cache_dir(context, args.cache)
+    options = engine.Options(batch_size=args.batch_size, workers=args.workers,
+                             lr_scaling=args.lr_scaling, shuffle_buffer=args.shuffle_buffer)
+    cache, temporary = sources.make_cache_dir(context, args.cache)
     failed = True
     try:
-        plan = fleet.prepare(context, sources, layout, protocol, dt, cache, args.workers,
-                             args.max_gap, args.gap_factor)
+        plan = engine.prepare(context, found, columns, protocol, dt, cache, args.workers,
+                              args.max_gap, args.gap_factor)
         if args.dt is not None and abs(plan.dt - args.dt) > 1e-9:
             raise cli.UserError(f'data are on dt={plan.dt}, not --dt {args.dt}')
         rank0 = context.rank == 0
@@ -316,17 +224,17 @@ def _stream(context, args, channels, hyperparameters):
                 bar.update(1)
                 bar.set_postfix(val_loss=f'{loss:.3g}')
             try:
-                module, history = fleet.fit(context, plan, args.arch, hyperparameters,
-                                            args.seed, protocol, options, progress=progress)
+                module, history = engine.fit(context, plan, args.arch, hyperparameters,
+                                             args.seed, protocol, options, progress=progress)
             except ValueError as error:
                 raise cli.UserError(str(error)) from None
-        validation, by_label, pooled = fleet.evaluate(context, plan, module,
-                                                      fleet.baseline_arx(plan))
-        intervals = fleet.validation_intervals(context, plan, module)  # None off rank 0
+        validation, by_label, pooled = engine.evaluate(context, plan, module,
+                                                       tsqr.baseline_arx(plan))
+        intervals = engine.validation_intervals(context, plan, module)  # None off rank 0
         failed = False
     finally:
-        fleet.remove_cache_dir(context, cache, temporary, failed)
-    peaks = context.gather_objects(fleet.peak_rss_mb())
+        sources.remove_cache_dir(context, cache, temporary, failed)
+    peaks = context.gather_objects(distributed.peak_rss_mb())
     if context.rank != 0:
         return 0
     labels = plan.labels
@@ -334,13 +242,13 @@ def _stream(context, args, channels, hyperparameters):
     history['timing'].update(evaluation_s=plan.timing['evaluation_s'],
                              total_s=time.perf_counter() - started)
     arguments = args.data + args.bag
-    info = {'data': [str(p) for p in arguments], 'labels': labels[:fleet.DETAIL_LIMIT],
-            'seed': args.seed, **history, 'data_seen': fleet.data_summary(plan, arguments)}
+    info = {'data': [str(p) for p in arguments], 'labels': labels[:catalogue.DETAIL_LIMIT],
+            'seed': args.seed, **history, 'data_seen': catalogue.data_summary(plan, arguments)}
     splits = training.Splits(fit=None, validation=None, test=None, scaler=plan.scaler,
                              channels=tuple(channels), d=args.lookback, p=args.horizon)
     meta = training.model_meta(args.arch, hyperparameters, splits, plan.dt, info)
     meta['validation_rmse_deg_per_step'] = validation
-    kept = labels[:fleet.DETAIL_LIMIT]
+    kept = labels[:catalogue.DETAIL_LIMIT]
     meta['test_rmse_deg_per_step_by_heading'] = {k: by_label[k]['model'] for k in kept
                                                  if k in by_label}
     meta['baseline_test_rmse_deg_per_step_by_heading'] = {
@@ -353,7 +261,7 @@ def _stream(context, args, channels, hyperparameters):
         save_checkpoint(module, meta, args.checkpoint)
     report(args, meta, history, kept, validation, pooled, limit=20)
     timing, run = history['timing'], history['distributed']
-    print(f"stream engine: {run['world_size']} process(es) on {run['device']}, batch "
+    print(f"engine: {run['world_size']} process(es) on {run['device']}, batch "
           f"{run['batch_size_per_process']} x {run['world_size']}, lr {run['learning_rate']:.3g}; "
           f"{timing['windows_per_s']:.0f} windows/s over {history['epochs_run']} epoch(s); "
           f"first pass {timing['catalogue_s'] + timing['arx_statistics_s']:.1f} s, "

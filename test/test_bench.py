@@ -2,6 +2,9 @@
 import json
 
 from roll_forecaster import bench
+from roll_forecaster.data.dataset import save_series
+from roll_forecaster.forecast import bench_report, benchmarks
+from synthetic import oscillator_series
 import torch
 
 
@@ -20,7 +23,7 @@ def test_macs_are_counted_from_the_layer_shapes():
 
     lstm = 10 * 4 * 8 * (4 + 8)
     conv = (10 - 2) * 6 * 4 * 3
-    assert bench.count_macs(Net(), torch.zeros(1, 10, 4)) == lstm + conv + 10 * 5
+    assert benchmarks.count_macs(Net(), torch.zeros(1, 10, 4)) == lstm + conv + 10 * 5
 
 
 def test_model_benchmark_writes_markdown_and_json(tmp_path):
@@ -55,3 +58,43 @@ def test_node_benchmark_runs_every_variant_against_the_installed_node(colcon_ins
     assert all(f['exit_code'] == 0 for f in results['floor'].values())
     text = (tmp_path / 'benchmarks.md').read_text()
     assert 'floor: no-op rclpy node' in text and 'all three outputs subscribed' in text
+
+
+def test_train_part_alternates_the_baseline_and_this_checkout(colcon_install, tmp_path):
+    data = tmp_path / 'series.npz'
+    save_series(data, oscillator_series(500))
+    assert bench.main(['train', '--no-fleet', '--epochs', '2', '--train-repeats', '2', '--data',
+                       str(data), '--baseline-install', str(colcon_install['install']),
+                       '--baseline-label', 'the fixture install', '--out', str(tmp_path)]) == 0
+    train = json.loads((tmp_path / 'benchmarks.json').read_text())['train']
+    before = train['baseline']
+    assert before['package'].startswith(str(colcon_install['install']))
+    assert train['package'] == str(benchmarks.CHECKOUT)
+    assert before['label'] == 'the fixture install'
+    for side in (train, before):
+        assert len(side['runs']) == 2 and side['epochs'] == 2 and side['train_windows'] > 100
+        for run in side['runs']:
+            assert run['windows_per_s'] == run['fit_windows'] * run['epochs'] / run['wall_s']
+    assert train['ratio']['windows_per_s'] == train['windows_per_s'] / before['windows_per_s']
+    assert train['ratio']['wall_s'] == train['wall_s'] / before['wall_s']
+    text = (tmp_path / 'benchmarks.md').read_text()
+    assert '| before: the fixture install (`' in text and '| this checkout / before |' in text
+
+
+def test_train_section_shows_both_sides_and_the_ratio():
+    side = {'epochs': 5, 'train_windows': 474, 'wall_s': 4.0, 'windows_per_s': 592.5,
+            'runs': [{}, {}, {}]}
+    results = {'train': dict(side, arch='convlstmpnet', data=['a.npz'], repeats=3,
+                             command='python -m roll_forecaster.train --data a.npz',
+                             baseline=dict(side, wall_s=5.0, windows_per_s=474.0, label='v0',
+                                           install='/tmp/base/install'),
+                             ratio={'windows_per_s': 1.25, 'wall_s': 0.8})}
+    text = '\n'.join(bench_report.train_section(results))
+    assert '5 epochs over 474 windows in 4.0 s = 592 windows/s' in text
+    assert 'Median of 3 runs of `python -m roll_forecaster.train --data a.npz`' in text
+    assert '| before: v0 (`/tmp/base/install`) | 5 x 474 | 5.00 | 474 |' in text
+    assert '| this checkout | 5 x 474 | 4.00 | 592 |' in text
+    assert '| this checkout / before | | 0.80 | 1.25 |' in text
+    old = {'train': {'arch': 'convlstmpnet', 'data': ['a.npz'], 'epochs': 5,
+                     'train_windows': 474, 'wall_s': 1.5, 'windows_per_s': 1564.0}}
+    assert bench_report.train_section(old)[2].endswith('= 1564 windows/s (one thread).')

@@ -6,10 +6,10 @@ import sys
 
 import numpy as np
 import pytest
-from roll_forecaster import CHANNELS, evaluate
+from roll_forecaster import CHANNELS
 from roll_forecaster.data import bagio
 from roll_forecaster.data.dataset import save_series
-from roll_forecaster.forecast import artifact, training
+from roll_forecaster.forecast import artifact, engine, report, training
 from synthetic import oscillator_series
 import torch
 
@@ -85,7 +85,7 @@ def test_report_rewrites_the_same_markdown_from_the_json(study_run, tmp_path):
 def test_evaluate_bag_scores_every_window(tmp_path):
     series = oscillator_series(400)
     splits = training.make_splits([series], CHANNELS, 10, 10, training.Protocol(max_epochs=1))
-    module, _ = training.train('cnn', splits, 0, training.Protocol(max_epochs=1))
+    module, _ = engine.train('cnn', splits, 0, training.Protocol(max_epochs=1))
     meta = training.model_meta('cnn', {}, splits, 0.1, {'data': ['synthetic']})
     artifact.save(module, meta, tmp_path / 'm.pt')
     imu_t = np.arange(0.0, 39.9, 0.01)
@@ -107,5 +107,5 @@ def test_evaluate_fails_with_one_line_on_missing_data(tmp_path):
 
 
 def test_paper_numbers_are_the_published_ones():
-    assert evaluate.PAPER_TABLE6['120']['convlstmpnet'] == 3.22126
-    assert evaluate.PAPER_TABLE5['090']['20']['roll+waves'] == 1.46759
+    assert report.PAPER_TABLE6['120']['convlstmpnet'] == 3.22126
+    assert report.PAPER_TABLE5['090']['20']['roll+waves'] == 1.46759

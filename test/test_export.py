@@ -12,7 +12,7 @@ from roll_forecaster import CHANNELS
 from roll_forecaster.cli import UserError
 from roll_forecaster.export import (load_checkpoint, model_for_heading, PER_HEADING_MODELS,
                                     save_checkpoint)
-from roll_forecaster.forecast import artifact, training
+from roll_forecaster.forecast import artifact, engine, training
 from roll_forecaster.forecast.models import ARCHS
 from synthetic import oscillator_series
 import torch
@@ -28,7 +28,7 @@ def splits():
 
 
 def write_model(splits, arch, path):
-    module, _ = training.train(arch, splits, 0, QUICK)
+    module, _ = engine.train(arch, splits, 0, QUICK)
     meta = training.model_meta(arch, {}, splits, 0.1, {'data': ['synthetic'], 'seed': 0})
     return module, artifact.save(module, meta, path)
 

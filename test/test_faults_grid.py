@@ -8,7 +8,10 @@ rejected (NaN) sample in its span, and is finite; for in-order input it is the o
 from hypothesis import given, settings, strategies as st
 import numpy as np
 
-from roll_forecaster.data import grid
+from roll_forecaster.data.assembler import WindowAssembler
+from roll_forecaster.data.gaps import DEFAULT_MAX_GAP, GAP_FACTOR, gap_flags
+from roll_forecaster.data.segments import segments_from_channels
+from roll_forecaster.data.ticks import bracket_indices, tick_times
 
 DT = 0.1
 D = 5
@@ -72,20 +75,20 @@ def feed(assembler, events):
 @settings(max_examples=300, deadline=None)
 @given(streams())
 def test_every_window_is_on_the_grid_gap_free_finite_and_from_accepted_samples(stream):
-    assembler = grid.WindowAssembler(CHANNELS, D, DT)
+    assembler = WindowAssembler(CHANNELS, D, DT)
     previous = (None, None)
     for tick, window, accepted, restarts in feed(assembler, stamped(stream)):
         assert restarts != previous[1] or tick > previous[0]  # each tick once per epoch
         previous = (tick, restarts)
-        times = grid.tick_times(tick - D + 1, tick, DT)
+        times = tick_times(tick - D + 1, tick, DT)
         assert np.isfinite(window).all()
         for column, channel in enumerate(CHANNELS):
             stamps, values = accepted[channel][:, 0], accepted[channel][:, 1]
             assert np.all(np.diff(stamps) > 0)
             assert stamps[0] <= times[0] and times[-1] <= stamps[-1]
-            left, right = grid.bracket_indices(stamps, times)
-            assert np.all(stamps[right] - stamps[left] <= grid.DEFAULT_MAX_GAP)
-            gaps = grid.gap_flags(stamps, grid.GAP_FACTOR, grid.DEFAULT_MAX_GAP, DT)
+            left, right = bracket_indices(stamps, times)
+            assert np.all(stamps[right] - stamps[left] <= DEFAULT_MAX_GAP)
+            gaps = gap_flags(stamps, GAP_FACTOR, DEFAULT_MAX_GAP, DT)
             assert not np.any(gaps[right] & (left != right))  # no dropout by the gap rule
             assert np.isfinite(values[left[0]:right[-1] + 1]).all()
             np.testing.assert_array_equal(window[:, column], np.interp(times, stamps, values))
@@ -96,11 +99,11 @@ def test_every_window_is_on_the_grid_gap_free_finite_and_from_accepted_samples(s
 def test_in_order_input_gives_exactly_the_offline_windows(stream):
     events = sorted(stamped(stream), key=lambda event: event[1])  # as a node receives them
     live = {tick: window
-            for tick, window, _, _ in feed(grid.WindowAssembler(CHANNELS, D, DT), events)}
+            for tick, window, _, _ in feed(WindowAssembler(CHANNELS, D, DT), events)}
     samples = {c: ([s for other, s, _, _ in events if other == c],
                    [v for other, _, v, _ in events if other == c]) for c in CHANNELS}
     offline = {}
-    for segment in grid.segments_from_channels(samples, DT, CHANNELS):
+    for segment in segments_from_channels(samples, DT, CHANNELS):
         assert np.isfinite(segment.values).all()
         ticks = np.rint(segment.time / DT).astype(int)
         for end in range(D - 1, len(ticks)):
@@ -111,7 +114,7 @@ def test_in_order_input_gives_exactly_the_offline_windows(stream):
 
 
 def test_a_rejected_sample_between_grid_times_blocks_every_window_over_it():
-    assembler = grid.WindowAssembler(CHANNELS, D, DT)
+    assembler = WindowAssembler(CHANNELS, D, DT)
     stream = [(c, 0.01, np.nan if i == 100 and c == 'roll' else 0.5)
               for i in range(300) for c in CHANNELS]  # roll sample 100 at 1001.005 s is NaN
     windows = feed(assembler, stamped(stream, start=1000.0 - 0.005))
@@ -121,7 +124,7 @@ def test_a_rejected_sample_between_grid_times_blocks_every_window_over_it():
 
 
 def test_a_burst_of_samples_much_faster_than_the_grid_keeps_the_buffer_bounded():
-    assembler = grid.WindowAssembler(CHANNELS, D, DT)
+    assembler = WindowAssembler(CHANNELS, D, DT)
     out = np.empty((D, len(CHANNELS)))
     ticks = []
     for i in range(10_000):  # 10 s at 1 kHz on one channel, 20 Hz on the other
@@ -136,7 +139,7 @@ def test_a_burst_of_samples_much_faster_than_the_grid_keeps_the_buffer_bounded()
     assert ticks == list(range(ticks[0], ticks[0] + len(ticks))) and len(ticks) >= 90
 
 
-class FullCheckOnly(grid.WindowAssembler):
+class FullCheckOnly(WindowAssembler):
     """The assembler without its common-case shortcut: every window through the full check."""
 
     def _place_clean(self, stamps, values, gaps, times, out):
@@ -147,7 +150,7 @@ class FullCheckOnly(grid.WindowAssembler):
 @given(streams())
 def test_the_common_case_shortcut_hands_out_the_windows_the_full_check_does(stream):
     events = stamped(stream)
-    fast, full = grid.WindowAssembler(CHANNELS, D, DT), FullCheckOnly(CHANNELS, D, DT)
+    fast, full = WindowAssembler(CHANNELS, D, DT), FullCheckOnly(CHANNELS, D, DT)
     fast_windows, full_windows = feed(fast, events), feed(full, events)
     assert [(t, r) for t, _, _, r in fast_windows] == [(t, r) for t, _, _, r in full_windows]
     for (_, window, _, _), (_, expected, _, _) in zip(fast_windows, full_windows):

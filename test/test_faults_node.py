@@ -18,7 +18,9 @@ from rclpy.parameter import Parameter
 from rclpy.parameter_client import AsyncParameterClient
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from roll_forecaster import CHANNELS
-from roll_forecaster.data import bagio, grid
+from roll_forecaster.data import bagio
+from roll_forecaster.data.assembler import WindowAssembler
+from roll_forecaster.data.segments import segments_from_bag
 from roll_forecaster.forecast import artifact, conformal
 from sensor_msgs.msg import Imu
 from std_msgs.msg import Float64MultiArray
@@ -204,7 +206,7 @@ def window_holds(tick, stamps, bad_stamp):
 def expected_forecasts(model_path, events, rejected):
     """Feed the same samples, rejected ones as NaN, to the grid core and the model: {tick: f}."""
     module, meta = artifact.load(model_path)
-    assembler = grid.WindowAssembler(meta['channels'], D, DT)
+    assembler = WindowAssembler(meta['channels'], D, DT)
     out = np.empty((D, len(meta['channels'])), dtype=np.float32)
     forecasts = {}
     for index, (stamp, topic, value) in enumerate(events):
@@ -425,7 +427,7 @@ def test_intervals_bracket_the_forecast_and_equal_the_offline_bounds(
              and matched(rig, *OUTPUTS), node)
     module, meta = artifact.load(models['intervals'])
     windows = {}
-    for segment in grid.segments_from_bag(bag, DT, meta['channels']):
+    for segment in segments_from_bag(bag, DT, meta['channels']):
         ticks = np.rint(segment.time / DT).astype(int)
         for end in range(D - 1, len(ticks)):
             windows[ticks[end]] = segment.values[end - D + 1:end + 1]

@@ -11,7 +11,7 @@ import shutil
 from geometry_msgs.msg import PointStamped
 import numpy as np
 import pytest
-from roll_forecaster.data import bagfile, bagio
+from roll_forecaster.data import bagio, bagread, bagwrite
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import get_types_from_msg, get_typestore, Stores
 from sensor_msgs.msg import CameraInfo
@@ -155,7 +155,7 @@ def crashed(path, count=40, flush_every=10):
     """Write a recording whose process died: chunks of ``flush_every`` messages, then a cut."""
     typestore = get_typestore(Stores.ROS2_JAZZY)
     types = typestore.types
-    writer = bagfile.BagWriter(path, flush_period=3600)
+    writer = bagwrite.BagWriter(path, flush_period=3600)
     gauge = writer.add_connection('/wave_height/bow', bagio.POINT_TYPE, typestore)
     for i in range(count):
         point = types[bagio.POINT_TYPE](
@@ -184,7 +184,7 @@ def test_a_crashed_recording_plays_every_complete_message_with_a_warning(
                for line in warnings), result.stderr
     assert any('no metadata.yaml' in line for line in warnings)
     wait_for(lambda: len(received) == 40)
-    with bagfile.open_bag(bag, warn=None) as reader:
+    with bagread.open_bag(bag, warn=None) as reader:
         assert received == [bytes(raw) for _, _, raw in reader.messages()]
     result = replay(colcon_install, '--reindex', bag, wait=False)
     assert result.returncode == 0 and 'reindexed' in result.stdout, result.stderr

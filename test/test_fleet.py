@@ -10,10 +10,16 @@ import sys
 
 import numpy as np
 import pytest
-from roll_forecaster import bench, CHANNELS
-from roll_forecaster.data import bagio, grid
+from roll_forecaster import CHANNELS
+from roll_forecaster.cli import UserError
+from roll_forecaster.data import bagio
 from roll_forecaster.data.dataset import load_series, save_series
-from roll_forecaster.forecast import artifact, fleet, live, training
+from roll_forecaster.data.segments import segments_from_bag
+from roll_forecaster.forecast import (artifact, distributed, engine, layout, live, sources, stream,
+                                      training, tsqr)
+from roll_forecaster.forecast.baselines import ARX
+from roll_forecaster.forecast.bench_report import fleet_section
+from roll_forecaster.forecast.train_runs import FLEET_YEAR_WINDOWS
 from roll_forecaster.sim import scenarios, sensors
 from synthetic import oscillator_series
 import torch
@@ -38,11 +44,53 @@ def write_ship_bag(path, seed, n=1200, noise=2e-3):
 
 
 def make_plan(paths, protocol, tmp_path, d=20, p=20, channels=CHANNELS):
-    layout = fleet.Layout(list(dict.fromkeys(['roll', *channels])), list(channels), d, p)
-    sources = [fleet.Source(str(path), 'data', i) for i, path in enumerate(paths)]
+    columns = layout.Layout(list(dict.fromkeys(['roll', *channels])), list(channels), d, p)
+    found = [sources.Source(str(path), 'data', i) for i, path in enumerate(paths)]
     cache = tmp_path / f'cache_{len(list(tmp_path.iterdir()))}'
     cache.mkdir()
-    return fleet.prepare(fleet.Context(), sources, layout, protocol, 0.1, str(cache))
+    return engine.prepare(distributed.Context(), found, columns, protocol, 0.1, str(cache))
+
+
+def memory_series_weights(splits, groups):
+    """Return the balance weights of windows in memory (the catalogue streams them): 1/var."""
+    weights = np.ones(len(groups))
+    variance = {}
+    for g in np.unique(splits.fit.group):
+        variance[g] = np.var(splits.scaler.roll(splits.fit.y[splits.fit.group == g]))
+    for g, var in variance.items():
+        weights[groups == g] = 1.0 / max(var, 1e-12)
+    return weights / np.mean(weights[np.isin(groups, list(variance))])
+
+
+def memory_select_arx(splits, fit_weights=None, validation_weights=None,
+                      ridges=training.HIGHWAY_RIDGES):
+    """
+    Return the highway ARX of the whole design in memory: what the streaming QR must match.
+
+    Fits the ARX (normalised units) whose ridge scores best on validation; returns it, a report.
+
+    Each candidate is solved by ``lstsq`` on the (ridge-augmented) design in float64, never by
+    normal equations: on a smooth, collinear series plain least squares has large coefficients
+    that still forecast best, and a fixed ridge would bias them. The score is the early-stopping
+    loss (weighted mean squared error of the normalised roll), so epoch 0 of a highway net is the
+    best validated ARX. Ties go to the smaller ridge.
+    """
+    scaler = splits.scaler
+    x_fit, y_fit, x_val, y_val = (
+        np.asarray(transform(values), dtype=np.float64) for transform, values in (
+            (scaler.inputs, splits.fit.x), (scaler.roll, splits.fit.y),
+            (scaler.inputs, splits.validation.x), (scaler.roll, splits.validation.y)))
+    val_weights = (np.ones(len(x_val)) if validation_weights is None
+                   else np.asarray(validation_weights, dtype=np.float64))
+
+    def candidates():
+        for ridge in ridges:
+            arx = ARX(ridge=ridge).fit(x_fit, y_fit, fit_weights)
+            error = arx.predict(x_val) - y_val
+            loss = float(np.mean(np.mean(error ** 2, axis=1) * val_weights))
+            rmse = training.rmse_deg_per_step(error * scaler.roll_range, 0.0)
+            yield ridge, arx, loss, float(np.mean(rmse))
+    return training.choose_ridge(candidates())
 
 
 @pytest.mark.parametrize('balance,max_fit_windows', [(False, 0), (True, 200)])
@@ -71,13 +119,13 @@ def test_streamed_first_pass_matches_the_in_memory_protocol(tmp_path, balance,
             assert np.array_equal(y, memory.y[memory.group == segment.index])
     fit_weights = validation_weights = None
     if balance:
-        fit_weights = training.series_weights(splits, splits.fit.group)
-        validation_weights = training.series_weights(splits, splits.validation.group)
+        fit_weights = memory_series_weights(splits, splits.fit.group)
+        validation_weights = memory_series_weights(splits, splits.validation.group)
         streamed = np.array([s.fit_weight for s in plan.segments])[splits.fit.group]
         np.testing.assert_allclose(streamed, fit_weights, rtol=1e-12)
     # The ARX of the streaming QR: the same ridge and, to rounding, the same losses and forecasts.
-    memory_arx, memory_report = training.select_arx(splits, fit_weights, validation_weights)
-    streamed_arx, streamed_report = fleet.select_arx(plan)
+    memory_arx, memory_report = memory_select_arx(splits, fit_weights, validation_weights)
+    streamed_arx, streamed_report = tsqr.select_arx(plan)
     assert streamed_report['ridge'] == memory_report['ridge']
     for a, b in zip(memory_report['grid'], streamed_report['grid']):
         assert a['ridge'] == b['ridge']
@@ -85,8 +133,8 @@ def test_streamed_first_pass_matches_the_in_memory_protocol(tmp_path, balance,
         assert np.isclose(a['validation_rmse_deg'], b['validation_rmse_deg'], rtol=1e-6)
     x = splits.scaler.inputs(splits.test.x)
     np.testing.assert_allclose(streamed_arx.predict(x), memory_arx.predict(x), atol=1e-7)
-    plain = training.ARX().fit(splits.fit.x, splits.fit.y)  # train's raw-unit baseline ARX
-    baseline = fleet.baseline_arx(plan).predict(x) * plan.scaler.roll_range + \
+    plain = ARX().fit(splits.fit.x, splits.fit.y)  # train's raw-unit baseline ARX
+    baseline = tsqr.baseline_arx(plan).predict(x) * plan.scaler.roll_range + \
         plan.scaler.roll_min
     # Solved in normalised units instead of raw ones: an ill-conditioned least squares (roll
     # noise 1e-3 rad) whose forecasts agree to 1e-5 rad and whose test RMSE agrees to 0.1 %.
@@ -103,13 +151,13 @@ def test_the_shards_of_ranks_and_workers_cover_every_fit_window_once(tmp_path):
         save_series(paths[-1], oscillator_series(n, seed=k))
     plan = make_plan(paths, training.Protocol(), tmp_path, d=10, p=10)
     world, workers, batch = 2, 2, 32
-    steps = fleet.steps_per_epoch(plan, world, batch)
+    steps = engine.steps_per_epoch(plan, world, batch)
     seen = {}
     for rank in range(world):
-        stream = fleet.FitWindows(plan, rank, world, workers, batch, steps, seed=5,
-                                  buffer_size=300, block=100)
-        stream.set_epoch(1)
-        batches = [b for w in range(workers) for b in stream.batches(w)]
+        windows = stream.FitWindows(plan, rank, world, workers, batch, steps, seed=5,
+                                    buffer_size=300, block=100)
+        windows.set_epoch(1)
+        batches = [b for w in range(workers) for b in windows.batches(w)]
         assert len(batches) == steps and all(len(b['x']) == batch for b in batches)
         for b in batches:
             for g, j, cycle, x in zip(b['segment'].tolist(), b['window'].tolist(),
@@ -127,8 +175,8 @@ def test_the_shards_of_ranks_and_workers_cover_every_fit_window_once(tmp_path):
     shares = [sum(1 for r in seen.values() if r == rank) for rank in range(world)]
     assert abs(shares[0] - shares[1]) <= 1
     # Another epoch visits the windows in another order; the same epoch in the same one.
-    again = fleet.FitWindows(plan, 0, world, workers, batch, steps, seed=5, buffer_size=300,
-                             block=100)
+    again = stream.FitWindows(plan, 0, world, workers, batch, steps, seed=5, buffer_size=300,
+                              block=100)
     again.set_epoch(1)
     order = [b['window'] for b in again.batches(0)]
     again.set_epoch(2)
@@ -140,7 +188,7 @@ def test_the_shards_of_ranks_and_workers_cover_every_fit_window_once(tmp_path):
 
 def test_the_shuffle_buffer_is_bounded_and_passes_every_row_once():
     rng = np.random.default_rng(0)
-    buffer = fleet.ShuffleBuffer(64, 10, rng)
+    buffer = stream.ShuffleBuffer(64, 10, rng)
     out = []
     for start in range(0, 500, 37):
         rows = {'i': np.arange(start, min(500, start + 37))}
@@ -157,16 +205,16 @@ def test_the_shuffle_buffer_is_bounded_and_passes_every_row_once():
 
 def test_same_seed_gives_the_same_model_and_workers_do_not_change_it(tmp_path):
     paths = [write_ship_bag(tmp_path / f'ship_{k}', seed=k, n=700) for k in range(2)]
-    layout = fleet.Layout(list(CHANNELS), list(CHANNELS), 10, 10)
-    sources = [fleet.Source(str(p), 'bag', i) for i, p in enumerate(paths)]
+    columns = layout.Layout(list(CHANNELS), list(CHANNELS), 10, 10)
+    found = [sources.Source(str(p), 'bag', i) for i, p in enumerate(paths)]
     protocol = training.Protocol(max_epochs=2, patience=2)
-    context = fleet.Context()
+    context = distributed.Context()
     (tmp_path / 'cache').mkdir()
-    plan = fleet.prepare(context, sources, layout, protocol, 0.1, str(tmp_path / 'cache'))
+    plan = engine.prepare(context, found, columns, protocol, 0.1, str(tmp_path / 'cache'))
     states = []
     for workers in (0, 0, 1):
-        options = fleet.Options(batch_size=25, workers=workers)
-        module, info = fleet.fit(context, plan, 'convlstmpnet', TINY, 3, protocol, options)
+        options = engine.Options(batch_size=25, workers=workers)
+        module, info = engine.fit(context, plan, 'convlstmpnet', TINY, 3, protocol, options)
         states.append(module.state_dict())
         assert info['distributed']['world_size'] == 1
     for other in states[1:]:
@@ -179,21 +227,21 @@ def test_bags_directories_and_globs_expand_to_bags(tmp_path):
         write_ship_bag(fleet_dir / f'ship_{k}', seed=k, n=200)
     write_ship_bag(fleet_dir / 'deeper' / 'ship_9', seed=9, n=200)
     (fleet_dir / 'notes.txt').write_text('not a bag')
-    names = [p.name for p in fleet.expand_bags([fleet_dir])]
+    names = [p.name for p in sources.expand_bags([fleet_dir])]
     assert names == ['ship_9', 'ship_0', 'ship_1', 'ship_2']
-    matched = fleet.expand_bags([str(fleet_dir / 'ship_[12]')])
+    matched = sources.expand_bags([str(fleet_dir / 'ship_[12]')])
     assert [p.name for p in matched] == ['ship_1', 'ship_2']
-    assert len(fleet.expand_bags([str(fleet_dir / '**'), fleet_dir / 'ship_0'])) == 4
-    assert fleet.expand_bags([fleet_dir / 'ship_1'])[0].name == 'ship_1'
-    with pytest.raises(fleet.UserError, match='matches no bag'):
-        fleet.expand_bags([str(tmp_path / 'nothing*')])
+    assert len(sources.expand_bags([str(fleet_dir / '**'), fleet_dir / 'ship_0'])) == 4
+    assert sources.expand_bags([fleet_dir / 'ship_1'])[0].name == 'ship_1'
+    with pytest.raises(UserError, match='matches no bag'):
+        sources.expand_bags([str(tmp_path / 'nothing*')])
 
 
 def test_learning_rate_scaling_keeps_the_paper_rate_at_batch_50():
-    for scaling in fleet.LR_SCALINGS:
-        assert fleet.scaled_learning_rate(1e-3, 50, scaling) == 1e-3
-    assert np.isclose(fleet.scaled_learning_rate(1e-3, 200, 'sqrt'), 2e-3)
-    assert np.isclose(fleet.scaled_learning_rate(1e-3, 200, 'linear'), 4e-3)
+    for scaling in engine.LR_SCALINGS:
+        assert engine.scaled_learning_rate(1e-3, 50, scaling) == 1e-3
+    assert np.isclose(engine.scaled_learning_rate(1e-3, 200, 'sqrt'), 2e-3)
+    assert np.isclose(engine.scaled_learning_rate(1e-3, 200, 'linear'), 4e-3)
 
 
 def free_port():
@@ -217,7 +265,7 @@ def run_train(args, processes=None):
 
 def held_out_rmse(module, bag, d, p):
     errors = []
-    for series in grid.segments_from_bag(bag, 0.1, list(CHANNELS)):
+    for series in segments_from_bag(bag, 0.1, list(CHANNELS)):
         inputs, roll = series.select(list(CHANNELS)), series.select(['roll'])[:, 0]
         x = np.lib.stride_tricks.sliding_window_view(inputs, d, axis=0)[:len(roll) - d - p + 1]
         y = np.lib.stride_tricks.sliding_window_view(roll, p)[d:]
@@ -235,7 +283,7 @@ def test_torchrun_two_processes_train_on_disjoint_shards_as_well_as_one(tmp_path
     assert one.returncode == 0, one.stderr[-3000:]
     two = run_train([*common, '--out', tmp_path / 'two.pt'], processes=2)
     assert two.returncode == 0, two.stderr[-3000:]
-    assert 'stream engine: 2 process(es) on cpu' in two.stdout
+    assert 'engine: 2 process(es) on cpu' in two.stdout
     one_module, one_meta = artifact.load(tmp_path / 'one.pt')
     two_module, two_meta = artifact.load(tmp_path / 'two.pt')
     run = two_meta['training']['distributed']
@@ -267,7 +315,7 @@ def test_torchrun_two_processes_train_on_disjoint_shards_as_well_as_one(tmp_path
     assert rmse_two < 0.5 * persistence
     # Both artifacts carry the interval calibration on the whole validation slice: under
     # torchrun rank 0 fits it on every rank's residuals, the quantiles of |y - forecast| there.
-    series = [s for bag in bags for s in grid.segments_from_bag(bag, 0.1, list(CHANNELS))]
+    series = [s for bag in bags for s in segments_from_bag(bag, 0.1, list(CHANNELS))]
     splits = training.make_splits(series, CHANNELS, 10, 10, training.Protocol(
         **two_meta['training']['protocol']))
     n = len(splits.validation.x)
@@ -290,7 +338,7 @@ def test_torchrun_two_processes_train_on_disjoint_shards_as_well_as_one(tmp_path
     (['--bag', 'b', '--out', 'x.pt'], 1, True),  # an unexpected exception: a traceback
 ])
 def test_a_torchrun_worker_ends_without_the_interpreter_teardown(tmp_path, argv, code, crash):
-    # Gloo's threads can abort the teardown (fleet.leave): a worker must exit before it, with
+    # Gloo's threads can abort the teardown (distributed.leave): a worker must exit before it, with
     # the tool's own status and its output flushed, on every path out of main().
     script = ('import atexit, sys\n'
               'atexit.register(lambda: print("TEARDOWN", file=sys.stderr))\n'
@@ -364,16 +412,15 @@ def test_the_benchmark_report_has_the_fleet_section():
     results = {'fleet_train': {
         'fleet': {'command': 'simulate --preset fleet', 'ships': 100, 'hours': 0.05,
                   'wall_s': 334.0, 'jobs': 2},
-        'throughput_bags': 10, 'epochs': 3, 'fleet_year_windows': bench.FLEET_YEAR_WINDOWS,
+        'throughput_bags': 10, 'epochs': 3, 'fleet_year_windows': FLEET_YEAR_WINDOWS,
         'throughput': [row, dict(row, processes=2, global_batch=100, windows_per_s=8000.0)],
         'independent': [{'processes': 2, 'batch_per_process': 50, 'windows_per_s': 9000.0}],
-        'gpu': 'none: no CUDA device', 'memory_engine': {'windows_per_s': 4000.0, 'epochs': 3,
-                                                         'train_windows': 100, 'wall_s': 1.0},
+        'gpu': 'none: no CUDA device',
         'memory_rss': [{'bags': 10, 'engine': 'stream', 'peak_rss_mb': 370.0, 'wall_s': 10,
                         'windows': {'fit': 1, 'validation': 1, 'test': 1}},
                        {'bags': 100, 'engine': 'stream', 'peak_rss_mb': 373.7, 'wall_s': 80,
                         'windows': {'fit': 10, 'validation': 10, 'test': 10}}]}}
-    text = '\n'.join(bench.fleet_section(results))
+    text = '\n'.join(fleet_section(results))
     assert '| 2 (torchrun, DDP) | cpu | 50 (100) |' in text and '| 1.60 | 0.80 |' in text
     assert "the machine's ceiling" in text and '37 days' in text
     assert 'from 10 to 100 bags: +1.0 %' in text and 'none: no CUDA device' in text

@@ -10,7 +10,10 @@ whose span holds none is served, the live assembler hands out exactly the offlin
 """
 from hypothesis import given, settings, strategies as st
 import numpy as np
-from roll_forecaster.data import grid
+from roll_forecaster.data.assembler import WindowAssembler
+from roll_forecaster.data.gaps import Cadence, DEFAULT_MAX_GAP, GAP_FACTOR, gap_flags
+from roll_forecaster.data.segments import segments_from_channels
+from roll_forecaster.data.ticks import first_tick, last_tick, tick_times
 import test_grid
 
 DT = 0.1
@@ -27,14 +30,14 @@ def sensors(draw):
     rates = [draw(st.floats(1.0, 200.0)) for _ in CHANNELS]
     jitter = draw(st.floats(0.0, 0.2))
     # A sensor slower than the default ceiling needs a ceiling above its interval (a parameter).
-    ceiling = max(grid.DEFAULT_MAX_GAP, 2.0 / min(rates))
+    ceiling = max(DEFAULT_MAX_GAP, 2.0 / min(rates))
     streams = {}
     for rate in rates:
         interval = 1.0 / rate
         nominal = START + np.arange(int(DURATION * rate) + 1) * interval
         stamps = nominal + rng.uniform(-jitter, jitter, len(nominal)) * interval
         # The longest spacing the rule may still bridge for this sensor: a hole must be longer.
-        bridged = min(ceiling, max(DT, grid.GAP_FACTOR * interval * (1 + 2 * jitter)))
+        bridged = min(ceiling, max(DT, GAP_FACTOR * interval * (1 + 2 * jitter)))
         keep = np.ones(len(stamps), bool)
         for _ in range(draw(st.integers(0, 3))):
             begin = rng.uniform(START + 2.0, START + DURATION - 3.0)
@@ -52,16 +55,16 @@ def sensors(draw):
 def live_windows(samples, ceiling):
     """Push every sample in stamp order as the node does; return {tick: window}."""
     return test_grid.live_windows({c: samples[c][:2] for c in CHANNELS},
-                                  grid.WindowAssembler(CHANNELS, D, DT, max_gap=ceiling))
+                                  WindowAssembler(CHANNELS, D, DT, max_gap=ceiling))
 
 
 def clean_ticks(samples):
     """Every tick whose window lies within every channel's samples and spans no dropout."""
-    first = max(grid.first_tick(samples[c][0][0], DT) for c in CHANNELS) + D - 1
-    last = min(grid.last_tick(samples[c][0][-1], DT) for c in CHANNELS)
+    first = max(first_tick(samples[c][0][0], DT) for c in CHANNELS) + D - 1
+    last = min(last_tick(samples[c][0][-1], DT) for c in CHANNELS)
     ticks = set()
     for tick in range(first, last + 1):
-        times = grid.tick_times(tick - D + 1, tick, DT)
+        times = tick_times(tick - D + 1, tick, DT)
         if not any(np.any((times > a) & (times < b)) for c in CHANNELS
                    for a, b in samples[c][2]):
             ticks.add(tick)
@@ -93,9 +96,9 @@ def test_offline_gap_flags_are_the_live_cadence_decisions(case):
     samples, ceiling = case
     for channel in CHANNELS:
         stamps = samples[channel][0]
-        cadence = grid.Cadence(grid.GAP_FACTOR, ceiling, DT)
+        cadence = Cadence(GAP_FACTOR, ceiling, DT)
         live = [cadence.take(float(s)) for s in stamps]
-        offline = grid.gap_flags(stamps, grid.GAP_FACTOR, ceiling, DT)
+        offline = gap_flags(stamps, GAP_FACTOR, ceiling, DT)
         assert live == offline.tolist()
         assert sum(live) == len(samples[channel][2])  # each dropout once, no jitter flagged
 
@@ -106,11 +109,11 @@ def test_a_jittered_imu_at_10_8_hz_is_one_segment_and_a_5_hz_gauge_is_interpolat
     imu = START + np.cumsum(rng.uniform(0.092, 0.107, 3000))
     gauge = START + np.arange(0.0, 280.0, 0.2) + rng.uniform(-0.01, 0.01, 1400)
     samples = {'roll': (imu, np.sin(imu)), 'wave_bow': (gauge, np.cos(gauge))}
-    (segment,) = grid.segments_from_channels(samples, DT, CHANNELS)
+    (segment,) = segments_from_channels(samples, DT, CHANNELS)
     assert segment.time[0] - max(imu[0], gauge[0]) < DT
     assert min(imu[-1], gauge[-1]) - segment.time[-1] < DT
     # Linear interpolation between samples at most 0.22 s apart of a 1 rad/s cosine: h^2 / 8.
     np.testing.assert_allclose(segment.values[:, 1], np.cos(segment.time), atol=0.22 ** 2 / 8)
     # With the old rule (one grid step) both would be cut into hundreds of pieces.
-    flags = grid.gap_flags(imu, 1.0, DT, DT)
+    flags = gap_flags(imu, 1.0, DT, DT)
     assert flags.sum() > 300

@@ -2,7 +2,11 @@
 from hypothesis import given, settings, strategies as st
 import numpy as np
 
-from roll_forecaster.data import bagio, grid
+from roll_forecaster.data import bagio
+from roll_forecaster.data.assembler import BUFFER_MARGIN, WindowAssembler
+from roll_forecaster.data.gaps import DEFAULT_MAX_GAP
+from roll_forecaster.data.segments import segments_from_bag, segments_from_channels
+from roll_forecaster.data.ticks import first_tick, last_tick
 
 DT = 0.1
 D = 20
@@ -37,9 +41,9 @@ def live_windows(samples, assembler):
     return windows
 
 
-def offline_windows(samples, max_gap=grid.DEFAULT_MAX_GAP, d=D):
+def offline_windows(samples, max_gap=DEFAULT_MAX_GAP, d=D):
     windows = {}
-    for segment in grid.segments_from_channels(samples, DT, CHANNELS, max_gap):
+    for segment in segments_from_channels(samples, DT, CHANNELS, max_gap):
         ticks = np.rint(segment.time / DT).astype(int)
         for end in range(d - 1, len(ticks)):
             windows[ticks[end]] = segment.values[end - d + 1:end + 1]
@@ -48,15 +52,15 @@ def offline_windows(samples, max_gap=grid.DEFAULT_MAX_GAP, d=D):
 
 @given(st.floats(-1e4, 1e9, allow_nan=False))
 def test_ticks_bracket_any_time(t):
-    assert grid.first_tick(t, DT) * DT >= t > (grid.first_tick(t, DT) - 1) * DT
-    assert grid.last_tick(t, DT) * DT <= t < (grid.last_tick(t, DT) + 1) * DT
+    assert first_tick(t, DT) * DT >= t > (first_tick(t, DT) - 1) * DT
+    assert last_tick(t, DT) * DT <= t < (last_tick(t, DT) + 1) * DT
 
 
 @settings(max_examples=10, deadline=None)
 @given(st.integers(0, 2**16))
 def test_live_windows_equal_offline_windows(seed):
     samples = recording(seed)
-    live = live_windows(samples, grid.WindowAssembler(CHANNELS, D, DT))
+    live = live_windows(samples, WindowAssembler(CHANNELS, D, DT))
     offline = offline_windows(samples)
     assert sorted(live) == sorted(offline)
     for tick, window in offline.items():
@@ -66,24 +70,24 @@ def test_live_windows_equal_offline_windows(seed):
 def test_window_interpolates_between_neighbouring_samples():
     stamps = np.array([0.0, 0.25, 0.5, 1.0, 3.0])
     samples = {c: (stamps, 2 * stamps + 1) for c in CHANNELS}
-    (segment,) = grid.segments_from_channels(samples, DT, CHANNELS, max_gap=2.5, gap_factor=20)
+    (segment,) = segments_from_channels(samples, DT, CHANNELS, max_gap=2.5, gap_factor=20)
     np.testing.assert_allclose(segment.time, np.arange(31) * DT)
     np.testing.assert_allclose(segment.values[:, 0], 2 * segment.time + 1)
 
 
 def test_dropout_splits_the_grid_and_live_skips_the_same_ticks():
     samples = recording(3, drop=(1004.0, 1005.0))
-    segments = grid.segments_from_channels(samples, DT, CHANNELS)
+    segments = segments_from_channels(samples, DT, CHANNELS)
     assert len(segments) == 2
     assert segments[0].time[-1] < 1004.0 and segments[1].time[0] > 1005.0
-    assembler = grid.WindowAssembler(CHANNELS, D, DT)
+    assembler = WindowAssembler(CHANNELS, D, DT)
     live = live_windows(samples, assembler)
     assert sorted(live) == sorted(offline_windows(samples))
     assert assembler.skipped_ticks > 0
 
 
 def test_out_of_order_samples_are_dropped_and_a_time_jump_back_restarts():
-    assembler = grid.WindowAssembler(CHANNELS, D, DT)
+    assembler = WindowAssembler(CHANNELS, D, DT)
     assert assembler.push('roll', 10.0, 1.0)
     assert not assembler.push('roll', 9.99, 1.0)
     assert not assembler.push('roll', 10.0, 1.0)
@@ -94,13 +98,13 @@ def test_out_of_order_samples_are_dropped_and_a_time_jump_back_restarts():
 
 
 def test_buffers_stay_bounded_by_the_window_history():
-    assembler = grid.WindowAssembler(CHANNELS, D, DT)
+    assembler = WindowAssembler(CHANNELS, D, DT)
     for i in range(20000):
         assembler.push('roll', i * 0.001, 0.0)
     buffer = assembler.buffers['roll']
     assert len(buffer) <= buffer.capacity
     assert buffer.newest - buffer.oldest <= assembler.history + 0.001
-    assert assembler.history == D * DT + grid.DEFAULT_MAX_GAP + grid.BUFFER_MARGIN
+    assert assembler.history == D * DT + DEFAULT_MAX_GAP + BUFFER_MARGIN
 
 
 def test_segments_from_bag_put_a_recorded_bag_on_the_grid(tmp_path):
@@ -108,7 +112,7 @@ def test_segments_from_bag_put_a_recorded_bag_on_the_grid(tmp_path):
     t_gauge = np.arange(0, 5.0, 0.05)
     bagio.write_bag(tmp_path / 'bag', t, 0.1 * np.sin(t), None,
                     {'bow': (t_gauge, 0.05 * np.cos(t_gauge))}, {'name': 'grid-test'})
-    (segment,) = grid.segments_from_bag(tmp_path / 'bag', DT, CHANNELS)
+    (segment,) = segments_from_bag(tmp_path / 'bag', DT, CHANNELS)
     assert segment.channels == CHANNELS and segment.scenario['name'] == 'grid-test'
     ticks = segment.time / DT
     np.testing.assert_allclose(ticks, np.round(ticks), atol=1e-6)

@@ -15,8 +15,8 @@ import sys
 import numpy as np
 from roll_forecaster import CHANNELS
 from roll_forecaster.data.dataset import Series
-from roll_forecaster.data.grid import segments_from_bag
-from roll_forecaster.forecast import artifact, training
+from roll_forecaster.data.segments import segments_from_bag
+from roll_forecaster.forecast import artifact, engine, training, tsqr
 from roll_forecaster.forecast.baselines import ARX
 import torch
 
@@ -53,8 +53,8 @@ def rmse_deg(forecast, actual):
 
 def epoch_zero(splits, seed=0):
     """Return the highway net as training starts it (no epoch run) and its history."""
-    return training.train('convlstmpnet_highway', splits, seed,
-                          training.Protocol(max_epochs=0))
+    return engine.train('convlstmpnet_highway', splits, seed,
+                        training.Protocol(max_epochs=0))
 
 
 def test_epoch_zero_is_plain_least_squares_on_a_smooth_collinear_series():
@@ -82,7 +82,7 @@ def test_float32_highway_reproduces_the_float64_lstsq_solution():
                               n_gauges=3)
     splits = training.make_splits([series], CHANNELS, 20, 20)
     module, history = epoch_zero(splits)
-    arx, chosen = training.select_arx(splits)
+    arx, chosen = tsqr.select_arx(engine.plan_of(splits, arx=True))
     assert chosen['ridge'] == history['highway_arx']['ridge'] == 0.0
     assert chosen['max_abs_coef'] > 10
     linear = module.net.linear
@@ -103,7 +103,7 @@ def test_early_stopping_never_returns_weights_worse_than_epoch_zero():
     start, _ = epoch_zero(splits, seed=1)
     ruinous = training.Protocol(max_epochs=3, patience=5, learning_rate=0.05,
                                 highway_lr_factor=1.0)
-    module, history = training.train('convlstmpnet_highway', splits, 1, ruinous)
+    module, history = engine.train('convlstmpnet_highway', splits, 1, ruinous)
     losses = history['validation_loss']
     assert history['epochs_run'] == 3 and min(losses[1:]) > losses[0]
     assert history['best_epoch'] == 0

@@ -12,11 +12,13 @@ import math
 
 import numpy as np
 import pytest
-from roll_forecaster.forecast import live
+from roll_forecaster.cli import UserError
+from roll_forecaster.forecast import feed, live
+from roll_forecaster.forecast.settings import Settings, SHIPPED_EXPERTS
 
-SETTINGS = live.Settings(rls_expert=True, rls_stacked=True, rls_long=True, rls_warmup=50,
-                         interval_warmup=40)
-REPO_MODELS = [f'models/{name}' for name in live.SHIPPED_EXPERTS]
+SETTINGS = Settings(rls_expert=True, rls_stacked=True, rls_long=True, rls_warmup=50,
+                    interval_warmup=40)
+REPO_MODELS = [f'models/{name}' for name in SHIPPED_EXPERTS]
 
 
 def sea(duration=120.0, imu_rate=10.8, gauge_rate=5.0, seed=3, gauges=('bow',)):
@@ -42,7 +44,7 @@ def sea(duration=120.0, imu_rate=10.8, gauge_rate=5.0, seed=3, gauges=('bow',)):
 def run(models, samples, settings=SETTINGS):
     forecaster = live.LiveForecaster(models, dataclasses.replace(settings))
     made = {}
-    live.drive(forecaster, samples, lambda fc: made.setdefault(fc.tick, fc.interval()))
+    feed.drive(forecaster, samples, lambda fc: made.setdefault(fc.tick, fc.interval()))
     return forecaster, made
 
 
@@ -53,7 +55,7 @@ def test_an_imu_and_one_gauge_leave_out_the_models_that_need_three():
     assert forecaster.inputs_present == ('roll', 'wave_bow')
     assert forecaster.channels == ('roll', 'wave_bow')
     assert forecaster.names == ['rls', 'rls_long']  # no stacking without models
-    assert set(forecaster.left_out) == {name[:-3] for name in live.SHIPPED_EXPERTS}
+    assert set(forecaster.left_out) == {name[:-3] for name in SHIPPED_EXPERTS}
     assert all(why == 'needs wave_port, wave_starboard (no samples)'
                for why in forecaster.left_out.values())
     assert forecaster.warming_up > 0 and made  # silent while the RLS warmed up, then forecasts
@@ -77,8 +79,8 @@ def test_no_model_runs_the_rls_experts_alone_with_the_dt_lookback_and_horizon_gi
 
 
 def test_without_a_model_or_an_rls_expert_there_is_nothing_to_forecast_with():
-    with pytest.raises(live.UserError, match='nothing to forecast with'):
-        live.LiveForecaster([], live.Settings())
+    with pytest.raises(UserError, match='nothing to forecast with'):
+        live.LiveForecaster([], Settings())
 
 
 def test_the_roll_rate_is_used_when_listed_and_present():
@@ -103,6 +105,6 @@ def test_a_gauge_that_starts_after_the_choice_is_ignored_and_counted():
 
 def test_a_static_model_waits_for_its_inputs_and_never_leaves_itself_out():
     samples = sea(gauges=())
-    forecaster, made = run(REPO_MODELS[0], samples, live.Settings())
+    forecaster, made = run(REPO_MODELS[0], samples, Settings())
     assert forecaster.chosen and not made and forecaster.forecasts == 0
     assert forecaster.channels == ('roll', 'wave_bow', 'wave_port', 'wave_starboard')

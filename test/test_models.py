@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 from roll_forecaster import CHANNELS
-from roll_forecaster.forecast import training
+from roll_forecaster.forecast import engine, training
 from roll_forecaster.forecast.baselines import ARX, persistence_forecast
 from roll_forecaster.forecast.models import ARCHS, Highway, make_model, ScaledForecaster
 from synthetic import oscillator_series
@@ -57,9 +57,10 @@ def noisy_series(seed=0, n=800):
 
 def test_highway_starts_at_the_arx_fit():
     splits = training.make_splits([noisy_series()], CHANNELS, 20, 20)
-    net = make_model('convlstmpnet_highway', 4, 20, 20)
-    weights = np.ones(len(splits.fit.x))
-    chosen = training._init_highway(net, splits, weights)
+    module, history = engine.train('convlstmpnet_highway', splits, 0,
+                                   training.Protocol(max_epochs=0))  # the start, no epoch run
+    net = module.net
+    chosen = history['highway_arx']
     assert chosen['ridge'] in training.HIGHWAY_RIDGES
     scaler = splits.scaler
     arx = ARX(ridge=chosen['ridge']).fit(scaler.inputs(splits.fit.x), scaler.roll(splits.fit.y))

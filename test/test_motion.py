@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from roll_forecaster.sim import hull, hydro, motion, validation, waves
+from roll_forecaster.sim import hull, hydro, motion, restoring, validation, waves
 from roll_forecaster.sim.hydro import ROLL
 from roll_forecaster.sim.ship import KCS_MODEL
 
@@ -23,8 +23,8 @@ def test_section_integrals_are_exact_for_a_box():
     # a 1 m x 0.5 m box section (z from -0.5 to +0.5), G at the waterline, heeled 10 deg
     y = np.array([0.5, 0.5, -0.5, -0.5])
     z = np.array([-0.5, 0.5, 0.5, -0.5])
-    area, moment = hydro.clipped_section_integrals(y, z, 0.0, np.array([0.0]),
-                                                   np.deg2rad([0.0, 10.0]))
+    area, moment = restoring.clipped_section_integrals(y, z, 0.0, np.array([0.0]),
+                                                       np.deg2rad([0.0, 10.0]))
     assert area[0, 0] == pytest.approx(0.5)
     assert moment[0, 0] == pytest.approx(0.0, abs=1e-12)
     # wall-sided formula: GZ = sin(phi) (KB + BM - KG + BM tan^2(phi) / 2), here per unit length

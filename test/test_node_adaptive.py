@@ -12,14 +12,15 @@ from conftest import matched
 from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
 import pytest
-from roll_forecaster.forecast import live, scoring
+from roll_forecaster.forecast import scoring
+from roll_forecaster.forecast.settings import Settings, SHIPPED_EXPERTS
 from std_msgs.msg import Float64MultiArray
 from test_node import collect, make_bag, reliable, replay, REPO, start_node, stop, TIMEOUT
 from test_node import wait_for
 
-EXPERTS = [str(REPO / 'models' / name) for name in live.SHIPPED_EXPERTS]
+EXPERTS = [str(REPO / 'models' / name) for name in SHIPPED_EXPERTS]
 # The node's defaults: both in-situ least-squares experts (rls_expert, rls_stacked).
-NODE_DEFAULTS = live.Settings(rls_expert=True, rls_stacked=True, rls_long=True)
+NODE_DEFAULTS = Settings(rls_expert=True, rls_stacked=True, rls_long=True)
 INPUTS = ('/imu', '/wave_height/bow', '/wave_height/port', '/wave_height/starboard')
 
 

@@ -17,12 +17,14 @@ from conftest import matched
 from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
 import pytest
-from roll_forecaster.data import grid
-from roll_forecaster.forecast import artifact, live, scoring
+from roll_forecaster.data.segments import segments_from_bag
+from roll_forecaster.forecast import artifact, scoring
+from roll_forecaster.forecast.experts import check_intervals
+from roll_forecaster.forecast.settings import Settings, SHIPPED_EXPERTS
 from test_node import collect, reliable, replay, REPO, start_node, stop, TIMEOUT, wait_for
 
-EXPERTS = [str(REPO / 'models' / name) for name in live.SHIPPED_EXPERTS]
-DEFAULTS = live.Settings(rls_expert=True, rls_stacked=True, rls_long=True)
+EXPERTS = [str(REPO / 'models' / name) for name in SHIPPED_EXPERTS]
+DEFAULTS = Settings(rls_expert=True, rls_stacked=True, rls_long=True)
 HARDWARE = ('--duration', '90', '--noise', 'sea', '--noise-gyro-dps', '0.05', '--imu-rate',
             '10.8', '--jitter', '0.08', '--dropout', '40:1', '--dropout', '65:1')
 
@@ -132,17 +134,17 @@ def imu_model(runs, tmp_path_factory):
 
 def test_train_on_an_imu_only_record_cuts_one_segment_per_real_dropout(runs, imu_model):
     """Two 1 s dropouts in a jittered 10.8 Hz IMU: three segments, not one per jitter."""
-    (first, second, third) = grid.segments_from_bag(runs['imu_only'], 0.1, ['roll'])
+    (first, second, third) = segments_from_bag(runs['imu_only'], 0.1, ['roll'])
     assert 39.0 < first.time[-1] - first.time[0] < 40.0  # 0..40 s, then 41..65 s, 66..90 s
     assert 'all 3 series' in imu_model[1], imu_model[1]
     meta = artifact.load(imu_model[0])[1]
-    assert live.check_intervals(meta['intervals'], meta['p']) is None  # every artifact has them
+    assert check_intervals(meta['intervals'], meta['p']) is None  # every artifact has them
 
 
 def test_the_node_publishes_the_intervals_of_a_model_train_wrote(
         colcon_install, runs, imu_model, probe, tmp_path):
     record, model, _ = run_live(colcon_install, probe, runs['imu_only'], tmp_path,
                                 '-p', f'model_path:={imu_model[0]}')
-    check_live(record, runs['imu_only'], [str(imu_model[0])], live.Settings())
+    check_live(record, runs['imu_only'], [str(imu_model[0])], Settings())
     intervals = {kv.key: kv.value for kv in model[-1].values}['intervals']
     assert 'on train validation slice (' in intervals, intervals

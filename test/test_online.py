@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 from roll_forecaster import CHANNELS
 from roll_forecaster.cli import UserError
-from roll_forecaster.forecast import artifact, live, online, training
+from roll_forecaster.forecast import artifact, engine, feed, live, online, training
+from roll_forecaster.forecast.settings import Settings
 from synthetic import oscillator_series
 
 
@@ -59,7 +60,7 @@ def _model(tmp_path, name, seed, p=5, d=10):
     series = oscillator_series(400, seed=seed)
     protocol = training.Protocol(max_epochs=1)
     splits = training.make_splits([series], CHANNELS, d, p, protocol)
-    module, _ = training.train('cnn', splits, seed, protocol)
+    module, _ = engine.train('cnn', splits, seed, protocol)
     meta = training.model_meta('cnn', {}, splits, 0.1, {'data': ['synthetic']})
     artifact.save(module, meta, tmp_path / f'{name}.pt')
     return str(tmp_path / f'{name}.pt')
@@ -78,11 +79,11 @@ def test_the_adaptive_forecaster_is_deterministic_and_bounded_per_tick(tmp_path)
     models = [_model(tmp_path, 'a', 0), _model(tmp_path, 'b', 1)]
     runs = []
     for _ in range(2):
-        forecaster = live.LiveForecaster(models, live.Settings(rls_expert=True,
-                                                               rls_stacked=True))
+        forecaster = live.LiveForecaster(models, Settings(rls_expert=True,
+                                                          rls_stacked=True))
         assert forecaster.adaptive and forecaster.names == []  # until the inputs are chosen
         out = []
-        live.drive(forecaster, _samples(),
+        feed.drive(forecaster, _samples(),
                    lambda fc: out.append((fc.tick, fc.roll, fc.interval())))
         assert forecaster.names == ['a', 'b', 'rls', 'rls_stacked']
         runs.append(out)
@@ -103,11 +104,11 @@ def test_the_adaptive_forecaster_is_deterministic_and_bounded_per_tick(tmp_path)
 def test_learning_after_the_forecast_gives_the_numbers_learning_inside_it_does(tmp_path):
     """The node calls learn() after publishing; forecast() learns first when nobody did."""
     models = [_model(tmp_path, 'a', 0), _model(tmp_path, 'b', 1)]
-    settings = live.Settings(rls_expert=True, rls_stacked=True)
+    settings = Settings(rls_expert=True, rls_stacked=True)
     eager = live.LiveForecaster(models, settings)
     made = []
-    live.drive(eager, _samples(20.0), lambda fc: made.append((fc.tick, fc.roll, fc.interval())))
-    lazy = live.LiveForecaster(models, live.Settings(rls_expert=True, rls_stacked=True))
+    feed.drive(eager, _samples(20.0), lambda fc: made.append((fc.tick, fc.roll, fc.interval())))
+    lazy = live.LiveForecaster(models, Settings(rls_expert=True, rls_stacked=True))
     events = sorted((float(t), order, channel, float(v))
                     for order, channel in enumerate(lazy.channels)
                     for t, v in zip(*_samples(20.0)[channel]))
@@ -127,13 +128,13 @@ def test_learning_after_the_forecast_gives_the_numbers_learning_inside_it_does(t
 
 def test_a_restart_of_the_grid_restarts_the_learning(tmp_path):
     models = [_model(tmp_path, 'a', 0), _model(tmp_path, 'b', 1)]
-    forecaster = live.LiveForecaster(models, live.Settings(rls_expert=True, rls_stacked=True))
-    live.drive(forecaster, _samples(20.0))
+    forecaster = live.LiveForecaster(models, Settings(rls_expert=True, rls_stacked=True))
+    feed.drive(forecaster, _samples(20.0))
     before = forecaster.rls.updates
     assert before > 100
     forecaster.push_roll(1.0, 0.0)  # back in time by far more than a grid step
     assert forecaster.assembler.restarts == 1
-    live.drive(forecaster, {c: (s[s > 1.0], v[s > 1.0]) for c, (s, v) in _samples(4.0).items()})
+    feed.drive(forecaster, {c: (s[s > 1.0], v[s > 1.0]) for c, (s, v) in _samples(4.0).items()})
     # 3 s of new data: at most 30 ticks, less d - 1 + p before the first truth has matured
     assert 0 < forecaster.rls.updates <= 30 - 9 - 5 < before
     assert forecaster.learners[1][1].updates == forecaster.rls.updates
@@ -157,8 +158,8 @@ def test_a_held_out_expert_joins_level_with_the_best():
 def test_the_timings_kept_between_two_takes_are_bounded(tmp_path, monkeypatch):
     monkeypatch.setattr(live, 'TIMINGS_KEPT', 7)
     forecaster = live.LiveForecaster([_model(tmp_path, 'a', 0), _model(tmp_path, 'b', 1)],
-                                     live.Settings(rls_expert=True))
-    live.drive(forecaster, _samples(10.0))  # about 80 forecasts, nobody taking the timings
+                                     Settings(rls_expert=True))
+    feed.drive(forecaster, _samples(10.0))  # about 80 forecasts, nobody taking the timings
     assert forecaster.forecasts > 50
     assert len(forecaster.take_latencies()) == 7 and forecaster.take_latencies() == []
     assert len(forecaster.take_learn_latencies()) == 7

@@ -1,9 +1,10 @@
 """
 Recordings a crash cut short: every reader opens them, ``replay --reindex`` makes them whole.
 
-ROS-free tests of ``data.bagfile`` (a writer killed mid-run, a file cut at every byte, missing,
-stale and empty metadata), then the installed ``replay --record`` killed with SIGKILL mid-run,
-its recording read by the project's readers, scored as ``evaluate live`` does, and reindexed.
+ROS-free tests of ``data.bagread`` and ``data.bagwrite`` (a writer killed mid-run, a file cut at
+every byte, missing, stale and empty metadata), then the installed ``replay --record`` killed
+with SIGKILL mid-run, its recording read by the project's readers, scored as ``evaluate live``
+does, and reindexed.
 Every wait is on a condition (metadata.yaml counts, subscriptions), never a fixed sleep.
 """
 import os
@@ -21,7 +22,7 @@ import pytest
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from roll_forecaster import CHANNELS
 from roll_forecaster.cli import UserError
-from roll_forecaster.data import bagfile, bagio
+from roll_forecaster.data import bagio, bagread, bagwrite
 from roll_forecaster.forecast import artifact, scoring
 from rosbags.rosbag2 import Reader
 from rosbags.typesys import get_typestore, Stores
@@ -38,11 +39,11 @@ probe = test_replay.probe  # the probe node fixture
 # and elevation i, until it is killed.
 WRITER = """
 import sys, time
-from roll_forecaster.data import bagfile, bagio
+from roll_forecaster.data import bagio, bagwrite
 from rosbags.typesys import get_typestore, Stores
 ts = get_typestore(Stores.ROS2_JAZZY)
 types = ts.types
-writer = bagfile.BagWriter(sys.argv[1], custom_data={'run': 'killed'}, flush_period=0.1)
+writer = bagwrite.BagWriter(sys.argv[1], custom_data={'run': 'killed'}, flush_period=0.1)
 writer.start_flushing()
 connection = writer.add_connection(bagio.GAUGE_TOPICS['bow'], bagio.POINT_TYPE, ts)
 i = 0
@@ -109,10 +110,10 @@ def test_a_writer_killed_mid_run_leaves_every_flushed_message_readable(tmp_path)
             child.kill()
             child.wait(timeout=TIMEOUT)
     assert child.returncode == -signal.SIGKILL
-    assert not bagfile.ends_complete(mcap_of(out))  # no summary: cut off
+    assert not bagread.ends_complete(mcap_of(out))  # no summary: cut off
 
     notes = []
-    with bagfile.open_bag(out, warn=notes.append) as bag:
+    with bagread.open_bag(out, warn=notes.append) as bag:
         assert bag.message_count >= known and bag.custom == {'run': 'killed'}
         count = bag.message_count
     assert any('ends without its summary' in note for note in notes)
@@ -120,9 +121,9 @@ def test_a_writer_killed_mid_run_leaves_every_flushed_message_readable(tmp_path)
     np.testing.assert_array_equal(z, np.arange(count))  # every message, in order, none torn
     np.testing.assert_allclose(t, 1000 + np.arange(count) / 100)
 
-    info = bagfile.reindex(out)['rosbag2_bagfile_information']
+    info = bagwrite.reindex(out)['rosbag2_bagfile_information']
     assert info['message_count'] == count and info['custom_data'] == {'run': 'killed'}
-    assert bagfile.ends_complete(mcap_of(out)) and (out / 'killed.mcap.cut').is_file()
+    assert bagread.ends_complete(mcap_of(out)) and (out / 'killed.mcap.cut').is_file()
     with Reader(out) as reader:  # stock rosbags, which reads metadata.yaml and the summary
         assert reader.message_count == count
         assert [c.msgcount for c in reader.connections] == [count]
@@ -130,7 +131,7 @@ def test_a_writer_killed_mid_run_leaves_every_flushed_message_readable(tmp_path)
 
 def test_a_file_cut_at_any_byte_gives_every_message_of_its_complete_chunks(tmp_path):
     typestore = get_typestore(Stores.ROS2_JAZZY)
-    writer = bagfile.BagWriter(tmp_path / 'whole', flush_period=3600)
+    writer = bagwrite.BagWriter(tmp_path / 'whole', flush_period=3600)
     connection = writer.add_connection('/wave_height/bow', bagio.POINT_TYPE, typestore)
     flushed = [(0, 0)]  # (file size, messages on disk) after each flush
     for i in range(60):
@@ -144,7 +145,7 @@ def test_a_file_cut_at_any_byte_gives_every_message_of_its_complete_chunks(tmp_p
     cut_file = tmp_path / 'cut.mcap'
     for cut in list(range(0, len(data), 53)) + [len(data) - 1]:
         cut_file.write_bytes(data[:cut])
-        with bagfile.open_bag(cut_file, warn=None) as bag:
+        with bagread.open_bag(cut_file, warn=None) as bag:
             got = [bytes(raw) for _, _, raw in bag.messages()]
         at_least = max(n for size, n in flushed if size <= cut)
         at_most = min((n for size, n in flushed if size > cut), default=60)
@@ -164,7 +165,7 @@ def test_missing_stale_or_misnamed_metadata_is_read_from_the_mcap(tmp_path):
         change(path)
         notes = []
         series = bagio.read_bag(path)
-        with bagfile.open_bag(path, warn=notes.append):
+        with bagread.open_bag(path, warn=notes.append):
             pass
         for channel, (stamps, values) in reference.channels.items():
             np.testing.assert_array_equal(series.channels[channel][0], stamps)
@@ -190,19 +191,19 @@ def test_an_empty_or_headless_mcap_reads_as_no_messages_and_reindexes(tmp_path):
     for size in (0, 5):
         path = tmp_path / f'size{size}'
         path.mkdir()
-        (path / f'size{size}.mcap').write_bytes(bagfile.MCAP_MAGIC[:size])
-        with bagfile.open_bag(path, warn=None) as bag:
+        (path / f'size{size}.mcap').write_bytes(bagread.MCAP_MAGIC[:size])
+        with bagread.open_bag(path, warn=None) as bag:
             assert bag.message_count == 0 and not bag.connections
         with pytest.raises(UserError, match='no /imu'):
             bagio.read_bag(path)
-        assert bagfile.reindex(path)['rosbag2_bagfile_information']['message_count'] == 0
+        assert bagwrite.reindex(path)['rosbag2_bagfile_information']['message_count'] == 0
         with Reader(path) as reader:
             assert reader.message_count == 0
 
 
 def test_the_flush_timer_puts_messages_on_disk_without_a_flush_call(tmp_path):
     typestore = get_typestore(Stores.ROS2_JAZZY)
-    writer = bagfile.BagWriter(tmp_path / 'timer', flush_period=0.05)
+    writer = bagwrite.BagWriter(tmp_path / 'timer', flush_period=0.05)
     writer.start_flushing()
     try:
         connection = writer.add_connection('/wave_height/bow', bagio.POINT_TYPE, typestore)
@@ -210,7 +211,7 @@ def test_the_flush_timer_puts_messages_on_disk_without_a_flush_call(tmp_path):
             data = typestore.serialize_cdr(point(i), bagio.POINT_TYPE)
             writer.write(connection, 10**9 + i, data)
         wait_for(lambda: metadata_counts(tmp_path / 'timer').get('/wave_height/bow') == 5)
-        with bagfile.open_bag(tmp_path / 'timer', warn=None) as bag:
+        with bagread.open_bag(tmp_path / 'timer', warn=None) as bag:
             assert bag.message_count == 5  # the MCAP on disk holds what metadata.yaml says
     finally:
         writer.close()
@@ -292,7 +293,7 @@ def test_replay_record_killed_with_sigkill_mid_run_is_read_scored_and_reindexed(
             process.kill()
             process.wait(timeout=TIMEOUT)
     assert process.returncode == -signal.SIGKILL
-    assert not bagfile.ends_complete(mcap_of(out))
+    assert not bagread.ends_complete(mcap_of(out))
 
     live, received, inputs = scoring.read_recording(out, DT)  # the project's readers
     assert len(live) >= known['/roll_forecast/trajectory'] and set(live) <= set(published)
@@ -321,7 +322,7 @@ def test_replay_record_killed_with_sigkill_mid_run_is_read_scored_and_reindexed(
     assert result.returncode == 0, result.stderr
     assert result.stdout.startswith(f'replay: reindexed {out}: ') and 'rewritten whole' in (
         result.stdout)
-    with bagfile.open_bag(out, warn=None) as bag:
+    with bagread.open_bag(out, warn=None) as bag:
         held = bag.topics
     assert sum(held.values()) >= sum(known.values())
     with Reader(out) as reader:  # stock rosbags reads it now: summary and metadata.yaml agree

@@ -2,7 +2,8 @@
 import numpy as np
 import pytest
 from roll_forecaster import CHANNELS
-from roll_forecaster.forecast import artifact, live, models, runtime
+from roll_forecaster.forecast import artifact, models, runtime
+from roll_forecaster.forecast.experts import ExpertSet, load_experts
 import torch
 
 MODEL = 'models/convlstmpnet_d20_p20.pt'
@@ -70,9 +71,9 @@ def test_one_session_runs_every_onnx_expert_as_its_own_session_does(tmp_path):
     paths = [_expert(tmp_path, 'all', CHANNELS, 12, 0), str(fft),
              _expert(tmp_path, 'short', ('roll', 'wave_port'), 8, 1),
              _expert(tmp_path, 'other', CHANNELS, 12, 2)]
-    experts, channels, d = live.load_experts(paths, 'auto')
+    experts, channels, d = load_experts(paths, 'auto')
     assert channels == CHANNELS and d == 12
-    experts_set = live.ExpertSet(experts, (1, d, len(channels)))
+    experts_set = ExpertSet(experts, (1, d, len(channels)))
     assert experts_set.fused_index == [0, 2, 3] and experts_set.alone == [1]
     assert '3 in one ONNX Runtime session' in experts_set.note
     rng = np.random.default_rng(5)

@@ -14,7 +14,7 @@ from roll_forecaster import simulate
 from roll_forecaster.cli import UserError
 from roll_forecaster.data import bagio
 from roll_forecaster.data.dataset import load_series
-from roll_forecaster.sim import scenarios, timing
+from roll_forecaster.sim import batch, scenarios, timing
 from test_bagio import mcap_messages
 
 COMMON = ('--heading', 120, '--seed', 5, '--quiet')
@@ -32,8 +32,8 @@ IMU_ONLY_HARDWARE = (*IMU_ONLY, '--imu-only', '--jitter', 0.1, '--jitter-dist', 
 def simulate_in_process(out, *argv):
     """Run ``simulate`` on one scenario in this process: (scenario, run, bag read back)."""
     args = simulate.parse_args([*map(str, (*COMMON, *argv)), '--out', str(out)])
-    scenario = simulate.single_scenario(args)
-    ((scenario, run),) = simulate.produce(out, [scenario], bags=True, truth=True, quiet=True)
+    scenario = scenarios.single_scenario(args)
+    ((scenario, run),) = batch.produce(out, [scenario], bags=True, truth=True, quiet=True)
     return scenario, run, bagio.read_bag(out / scenario['name'])
 
 
@@ -231,5 +231,5 @@ def test_bad_hardware_options_are_one_line_errors(args, needle, tmp_path):
 def test_without_the_options_there_is_no_hardware_entry(tmp_path):
     args = simulate.parse_args(['--out', str(tmp_path)])
     assert args.hardware is None
-    assert 'hardware' not in simulate.single_scenario(args)
+    assert 'hardware' not in scenarios.single_scenario(args)
     assert timing.from_args(simulate.parse_args(['--imu-only', '--out', str(tmp_path)]))

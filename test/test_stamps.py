@@ -11,7 +11,11 @@ import math
 from hypothesis import given, settings, strategies as st
 import numpy as np
 import pytest
-from roll_forecaster.data import grid, input_checks
+from roll_forecaster.data import input_checks, segments as segmentation
+from roll_forecaster.data.assembler import WindowAssembler
+from roll_forecaster.data.gaps import DEFAULT_MAX_GAP
+from roll_forecaster.data.segments import segments_from_channels
+from roll_forecaster.data.ticks import bracket_indices, tick_times, usable_stamp
 
 DT = 0.1
 D = 5
@@ -35,7 +39,7 @@ class Harness:
     """Feed samples as a node would; check every window and the work of every call."""
 
     def __init__(self):
-        self.assembler = grid.WindowAssembler(CHANNELS, D, DT)
+        self.assembler = WindowAssembler(CHANNELS, D, DT)
         self.out = np.empty((D, len(CHANNELS)))
         self.windows = []
         self.calls = 0
@@ -54,7 +58,7 @@ class Harness:
             self._forget()  # nothing from before a restart may enter a window
         if accepted:
             self.accepted[channel].append((float(stamp), value))
-        elif not grid.usable_stamp(stamp, DT) and self.accepted[channel]:
+        elif not usable_stamp(stamp, DT) and self.accepted[channel]:
             self.taints[channel].append(self.accepted[channel][-1][0])
         self.drain()
         return accepted
@@ -76,14 +80,14 @@ class Harness:
     def check(self, tick, window):
         assert self.last_tick is None or tick > self.last_tick  # each tick once per epoch
         self.last_tick = tick
-        times = grid.tick_times(tick - D + 1, tick, DT)
+        times = tick_times(tick - D + 1, tick, DT)
         assert np.isfinite(window).all()
         for column, channel in enumerate(CHANNELS):
             samples = np.array(self.accepted[channel])
             stamps, values = samples[:, 0], samples[:, 1]
             assert np.all(np.diff(stamps) > 0)
             assert stamps[0] <= times[0] and times[-1] <= stamps[-1]
-            left, right = grid.bracket_indices(stamps, times)
+            left, right = bracket_indices(stamps, times)
             assert np.all(stamps[right] - stamps[left] <= DT)  # no dropout, no jump bridged
             assert np.isfinite(values[left[0]:right[-1] + 1]).all()  # no rejected sample
             span = stamps[left[0]], stamps[right[-1]]
@@ -118,7 +122,7 @@ def events(draw, max_size=150):
                                      st.floats(allow_nan=True, allow_infinity=True)))
             stamp = {c: special for c in channels}
         for channel in channels:
-            if grid.usable_stamp(stamp[channel], DT):
+            if usable_stamp(stamp[channel], DT):
                 clock[channel] = stamp[channel]
             out.append((channel, stamp[channel], value))
     return out
@@ -159,7 +163,7 @@ def test_in_order_stamps_with_jumps_give_the_offline_windows_without_a_grid_acro
         samples[channel][1].append(value)
     events = sorted((s, c, v) for c, (ts, vs) in samples.items() for s, v in zip(ts, vs))
     live = {}
-    assembler = grid.WindowAssembler(CHANNELS, D, DT)
+    assembler = WindowAssembler(CHANNELS, D, DT)
     out = np.empty((D, len(CHANNELS)))
     for stamp, channel, value in events:
         assembler.push(channel, stamp, value)
@@ -169,19 +173,19 @@ def test_in_order_stamps_with_jumps_give_the_offline_windows_without_a_grid_acro
             tick = assembler.next_window(out)
     if any(not samples[c][0] for c in CHANNELS):
         return
-    made, tick_times = [], grid.tick_times
-    grid.tick_times = lambda *args: made.append(tick_times(*args)) or made[-1]
+    made, original = [], segmentation.tick_times
+    segmentation.tick_times = lambda *args: made.append(original(*args)) or made[-1]
     try:  # count the grid times the offline side builds
-        segments = grid.segments_from_channels(samples, DT, CHANNELS)
+        segments = segments_from_channels(samples, DT, CHANNELS)
     finally:
-        grid.tick_times = tick_times
+        segmentation.tick_times = original
     offline = {}
     for segment in segments:
         ticks = np.rint(segment.time / DT).astype(int)
         for end in range(D - 1, len(ticks)):
             offline[ticks[end]] = segment.values[end - D + 1:end + 1]
     # Each bridged spacing is at most the ceiling: a bounded number of grid times per sample.
-    per_sample = math.ceil(grid.DEFAULT_MAX_GAP / DT) + 1
+    per_sample = math.ceil(DEFAULT_MAX_GAP / DT) + 1
     assert sum(map(len, made)) <= min(len(samples[c][0]) for c in CHANNELS) * per_sample + 1
     assert sorted(live) == sorted(offline)
     for tick, window in offline.items():
@@ -191,7 +195,7 @@ def test_in_order_stamps_with_jumps_give_the_offline_windows_without_a_grid_acro
 @pytest.mark.parametrize('jump', [1e5, 1.8e9])
 def test_a_jump_of_every_clock_costs_a_bounded_number_of_assembly_attempts(jump):
     """The issue's repro: before, draining after J = 1e5 s took 20 s (one attempt per tick)."""
-    assembler = grid.WindowAssembler(CHANNELS, D, DT)
+    assembler = WindowAssembler(CHANNELS, D, DT)
     out = np.empty((D, len(CHANNELS)))
     for stamp in (0.0, jump):
         for channel in CHANNELS:
@@ -214,13 +218,13 @@ def test_a_jump_of_every_clock_costs_a_bounded_number_of_assembly_attempts(jump)
         assert assembler.assembly_attempts - before <= 1
     assert ticks == list(range(ticks[0], ticks[0] + len(ticks))) and len(ticks) >= 20
     stamps = [0.05 * i for i in range(5)] + [jump + 0.05 * i for i in range(8)]
-    first, *rest = grid.segments_from_channels({c: (stamps, [0.0] * 13) for c in CHANNELS},
-                                               DT, CHANNELS)  # two segments, no grid between
+    first, *rest = segments_from_channels({c: (stamps, [0.0] * 13) for c in CHANNELS},
+                                          DT, CHANNELS)  # two segments, no grid between
     assert len(first.time) == 3 and len(rest) == 1 and len(rest[0].time) >= 3
 
 
 def test_a_dropout_within_the_look_back_is_crossed_in_one_attempt():
-    assembler = grid.WindowAssembler(CHANNELS, D, DT)
+    assembler = WindowAssembler(CHANNELS, D, DT)
     out = np.empty((D, len(CHANNELS)))
     silence = assembler.jump_after - 0.05  # every input silent, but not a restart yet
     stamps = list(np.arange(0.0, 2.0, 0.01)) + list(2.0 + silence + np.arange(0.0, 2.0, 0.01))
@@ -278,15 +282,15 @@ def test_stamp_policy(stamp, now, reason):
 
 @given(st.floats(allow_nan=True, allow_infinity=True))
 def test_the_grid_takes_any_float_as_a_stamp_without_raising(stamp):
-    assembler = grid.WindowAssembler(CHANNELS, D, DT)
+    assembler = WindowAssembler(CHANNELS, D, DT)
     out = np.empty((D, len(CHANNELS)))
     assembler.push('roll', 1000.0, 0.0)
     accepted = assembler.push('wave_bow', stamp, 0.0)
-    assert accepted == (grid.usable_stamp(stamp, DT))
+    assert accepted == (usable_stamp(stamp, DT))
     assert assembler.next_window(out) is None
     assert assembler.assembly_attempts <= 1
     samples = {'roll': ([stamp, 1000.0], [0.0, 0.0]), 'wave_bow': ([1000.0, stamp], [0.0, 0.0])}
-    for segment in grid.segments_from_channels(samples, DT, CHANNELS):
+    for segment in segments_from_channels(samples, DT, CHANNELS):
         assert np.isfinite(segment.values).all() and len(segment.time) <= 2
 
 
@@ -295,9 +299,9 @@ def test_a_wide_pair_of_samples_around_no_grid_time_does_not_cut_the_offline_gri
     stamps = np.concatenate([[0.0, 0.02, 0.04, 0.06, 0.08, 0.1, 0.101, 0.199],
                              0.2 + np.arange(0.0, 1.0, 0.02)])
     samples = {c: (stamps, np.sin(stamps)) for c in CHANNELS}
-    (segment,) = grid.segments_from_channels(samples, DT, CHANNELS, max_gap=0.05)
+    (segment,) = segments_from_channels(samples, DT, CHANNELS, max_gap=0.05)
     np.testing.assert_allclose(segment.time, np.arange(12) * DT)
-    assembler = grid.WindowAssembler(CHANNELS, D, DT, max_gap=0.05)
+    assembler = WindowAssembler(CHANNELS, D, DT, max_gap=0.05)
     out, live = np.empty((D, len(CHANNELS))), []
     for stamp in stamps:
         for channel in CHANNELS:

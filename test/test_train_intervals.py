@@ -5,9 +5,10 @@ import math
 import numpy as np
 import pytest
 from roll_forecaster import CHANNELS, intervals
-from roll_forecaster.data import grid
 from roll_forecaster.data.dataset import load_series, save_series
-from roll_forecaster.forecast import artifact, conformal, fleet, live, training
+from roll_forecaster.data.segments import segments_from_bag
+from roll_forecaster.forecast import (artifact, conformal, distributed, engine, layout, live,
+                                      sources, training)
 from scipy import stats
 from synthetic import oscillator_series
 from test_fleet import run_train, TINY, write_ship_bag
@@ -61,7 +62,7 @@ def grid_model(tmp_path_factory):
         paths.append(folder / f'run_{heading}.npz')
         save_series(paths[-1], oscillator_series(500, seed=seed, heading=float(heading)))
     out = folder / 'model.pt'
-    result = run_train(['--data', *paths, '--engine', 'memory', '-d', D, '-p', P, '--quick',
+    result = run_train(['--data', *paths, '-d', D, '-p', P, '--quick',
                         '--hyperparameters', json.dumps(TINY), '--out', out])
     assert result.returncode == 0, result.stderr[-3000:]
     assert 'intervals: split conformal on train validation slice (' in result.stdout
@@ -71,7 +72,7 @@ def grid_model(tmp_path_factory):
 def test_train_on_grid_arrays_stores_its_validation_calibration(grid_model):
     out, paths = grid_model
     module, meta = artifact.load(out)
-    assert 'distributed' not in meta['training']  # the in-memory engine
+    assert meta['training']['distributed']['engine'] == 'stream'  # the one engine
     check_against_the_validation_slice(module, meta, [load_series(p) for p in paths])
     assert meta['intervals']['calibrated_by'] == 'train'
 
@@ -100,7 +101,7 @@ def test_train_on_bags_stores_its_validation_calibration(tmp_path):
     assert result.returncode == 0, result.stderr[-3000:]
     module, meta = artifact.load(out)
     assert meta['training']['distributed']['engine'] == 'stream'
-    series = [s for bag in bags for s in grid.segments_from_bag(bag, 0.1, list(CHANNELS))]
+    series = [s for bag in bags for s in segments_from_bag(bag, 0.1, list(CHANNELS))]
     check_against_the_validation_slice(module, meta, series)
     assert (meta['intervals']['n_calibration_windows']
             == meta['training']['data_seen']['windows']['validation'])
@@ -145,7 +146,7 @@ def test_the_shared_rule_normalises_growing_errors_and_needs_roll():
     assert constant['scale'] == 'none' and constant['spearman_abs_residual_vs_roll_rms'] is None
 
 
-class FakeRank(fleet.Context):
+class FakeRank(distributed.Context):
     """A rank of a two-process run, played in turn in this process (rank 1 first)."""
 
     sent = {}
@@ -158,14 +159,15 @@ class FakeRank(fleet.Context):
 
 def test_every_kth_window_of_every_rank_calibrates_a_long_slice(tmp_path, monkeypatch):
     bags = [write_ship_bag(tmp_path / f'ship_{k}', seed=40 + k, n=700) for k in range(2)]
-    layout = fleet.Layout(list(CHANNELS), list(CHANNELS), D, P)
-    sources = [fleet.Source(str(p), 'bag', i) for i, p in enumerate(bags)]
+    columns = layout.Layout(list(CHANNELS), list(CHANNELS), D, P)
+    found = [sources.Source(str(p), 'bag', i) for i, p in enumerate(bags)]
     protocol = training.Protocol(max_epochs=1, patience=1)
     (tmp_path / 'cache').mkdir()
-    plan = fleet.prepare(fleet.Context(), sources, layout, protocol, 0.1, str(tmp_path / 'cache'))
-    module, _ = fleet.fit(fleet.Context(), plan, 'convlstmpnet', TINY, 0, protocol,
-                          fleet.Options())
-    series = [s for bag in bags for s in grid.segments_from_bag(bag, 0.1, list(CHANNELS))]
+    plan = engine.prepare(distributed.Context(), found, columns, protocol, 0.1,
+                          str(tmp_path / 'cache'))
+    module, _ = engine.fit(distributed.Context(), plan, 'convlstmpnet', TINY, 0, protocol,
+                           engine.Options())
+    series = [s for bag in bags for s in segments_from_bag(bag, 0.1, list(CHANNELS))]
     splits = training.make_splits(series, CHANNELS, D, P, protocol)
     n = len(splits.validation.x)
     assert n == plan.counts['validation']
@@ -173,7 +175,7 @@ def test_every_kth_window_of_every_rank_calibrates_a_long_slice(tmp_path, monkey
     stride = training.calibration_stride(n)
     assert stride >= 3 and (n // 2) % stride  # rank 1's share starts between kept windows
     forecast = training.predict(module, splits.validation.x)
-    memory = training.splits_intervals(splits, forecast)  # the in-memory engine's rule
+    memory = training.splits_intervals(splits, forecast)  # the rule on windows in memory
     kept = len(range(0, n, stride))
     assert memory['n_calibration_windows'] == kept and memory['validation_windows'] == n
     assert memory['calibration_data'] == [
@@ -183,10 +185,10 @@ def test_every_kth_window_of_every_rank_calibrates_a_long_slice(tmp_path, monkey
     kind, floor, _ = conformal.choose_scale(residuals, rms)
     expected = direct_quantiles(residuals, conformal.scale_from_rms(rms, kind, floor),
                                 conformal.DEFAULT_LEVELS)
-    one = fleet.validation_intervals(fleet.Context(), plan, module)
+    one = engine.validation_intervals(distributed.Context(), plan, module)
     FakeRank.sent.clear()
-    assert fleet.validation_intervals(FakeRank(rank=1, world_size=2), plan, module) is None
-    two = fleet.validation_intervals(FakeRank(rank=0, world_size=2), plan, module)
+    assert engine.validation_intervals(FakeRank(rank=1, world_size=2), plan, module) is None
+    two = engine.validation_intervals(FakeRank(rank=0, world_size=2), plan, module)
     assert sum(len(r) for r, _ in FakeRank.sent.values()) == kept
     for calibration in (memory, one, two):
         assert calibration['scale'] == kind and calibration['n_calibration_windows'] == kept

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from roll_forecaster import CHANNELS
 from roll_forecaster.data.dataset import save_series
-from roll_forecaster.forecast import artifact, training
+from roll_forecaster.forecast import artifact, engine, training
 from synthetic import oscillator_series
 import torch
 
@@ -46,8 +46,10 @@ def test_channel_subset_and_several_series():
 
 def test_balanced_weights_equalise_the_series():
     small, large = oscillator_series(600, amplitude=0.02), oscillator_series(600, amplitude=0.3)
-    splits = training.make_splits([small, large], CHANNELS, 20, 20)
-    weights = training.series_weights(splits, splits.fit.group)
+    splits = training.make_splits([small, large], CHANNELS, 20, 20,
+                                  training.Protocol(balance=True))
+    plan = engine.plan_of(splits)  # the engine's weights, per series (segment)
+    weights = np.array([s.fit_weight for s in plan.segments])[splits.fit.group]
     assert np.isclose(weights.mean(), 1.0)
     normalised = splits.scaler.roll(splits.fit.y)
     contribution = [np.sum(weights[splits.fit.group == g][:, None]
@@ -59,9 +61,9 @@ def test_balanced_weights_equalise_the_series():
 
 def test_training_is_deterministic_by_seed_and_restores_the_best_epoch():
     splits = training.make_splits([oscillator_series(500)], CHANNELS, 10, 10)
-    first, history = training.train('cnn', splits, seed=3, protocol=QUICK)
-    again, _ = training.train('cnn', splits, seed=3, protocol=QUICK)
-    other, _ = training.train('cnn', splits, seed=4, protocol=QUICK)
+    first, history = engine.train('cnn', splits, seed=3, protocol=QUICK)
+    again, _ = engine.train('cnn', splits, seed=3, protocol=QUICK)
+    other, _ = engine.train('cnn', splits, seed=4, protocol=QUICK)
     x = torch.as_tensor(splits.test.x, dtype=torch.float32)
     with torch.no_grad():
         assert torch.equal(first(x), again(x))
@@ -76,8 +78,8 @@ def test_training_is_deterministic_by_seed_and_restores_the_best_epoch():
 
 def test_early_stopping_stops_after_patience():
     splits = training.make_splits([oscillator_series(400)], ['roll'], 10, 10)
-    _, history = training.train('lstm', splits, 0, training.Protocol(max_epochs=50, patience=1,
-                                                                     learning_rate=0.5))
+    _, history = engine.train('lstm', splits, 0, training.Protocol(max_epochs=50, patience=1,
+                                                                   learning_rate=0.5))
     assert history['epochs_run'] < 50
 
 

@@ -22,7 +22,7 @@ import numpy as np
 
 from roll_forecaster import GAUGES
 from roll_forecaster.cli import UserError
-from roll_forecaster.data import bagfile
+from roll_forecaster.data import bagread
 
 STAMP_ORIGIN = 1_700_000_000  # s since the epoch, the default origin of simulated stamps
 FRAME_ID = 'base_link'
@@ -219,14 +219,14 @@ def read_bag(path):
     only, in the order roll, wave_bow, wave_port, wave_starboard, roll_rate. ``roll_rate`` (rad/s)
     is ``angular_velocity.x`` (body x axis) of the IMU messages that provide it (REP-145:
     ``angular_velocity_covariance[0]`` is not -1). The MCAP is read itself
-    (``bagfile.open_bag``): a missing or stale metadata.yaml, or a recording cut off by a crash,
+    (``bagread.open_bag``): a missing or stale metadata.yaml, or a recording cut off by a crash,
     still gives every complete message. A missing, corrupt or empty bag raises UserError with
     one line.
     """
     path = pathlib.Path(path)
     ts = _typestore()
     stamps, values = {}, {}
-    with bagfile.open_bag(path) as bag:
+    with bagread.open_bag(path) as bag:
         custom = bag.custom
         try:
             wanted = []

@@ -2,7 +2,8 @@
 Which input samples the node must not forecast from (ROS-free, a few scalar operations each).
 
 A rejected sample is not dropped but kept as NaN in the grid buffers, so no window over it is
-ever built (``roll_forecaster.grid``) and forecasting resumes once valid data covers a window.
+ever built (``roll_forecaster.data.assembler``) and forecasting resumes once valid data covers a
+window.
 """
 
 import math

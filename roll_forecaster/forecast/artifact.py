@@ -4,44 +4,67 @@ The model artifact: one TorchScript file with its metadata (``meta.json``) insid
 The scripted module takes raw SI inputs ``[batch, d, channels]`` (float32) and returns roll
 ``[batch, p]`` in radians; normalisation lives inside it. Files are loaded with ``torch.jit.load``
 only: a user-supplied file is never unpickled.
+
+``save`` also writes the module's ONNX export (``model.onnx``) and probe windows with their
+TorchScript outputs (``probes.json``) into the archive, so that a process without torch can run
+the model in ONNX Runtime and check that it is the same model (``model_file``, ``runtime``).
 """
 
+import io
 import json
+import warnings
 import zipfile
 
-from roll_forecaster import __version__, CHANNELS
+import numpy as np
+from roll_forecaster import __version__
 from roll_forecaster.cli import UserError
+from roll_forecaster.forecast.model_file import (  # noqa: F401 (the artifact's public names)
+    ArtifactError, check_meta, FORMAT, META_NAME, ONNX_NAME, parse_meta, PROBES_NAME)
 from roll_forecaster.forecast.models import make_model, ScaledForecaster
 import torch
 
-META_NAME = 'meta.json'
-FORMAT = 'roll_forecaster/1'
-REQUIRED_KEYS = ('format', 'arch', 'd', 'p', 'dt', 'channels')
+PROBE_WINDOWS = 8  # windows stored with their TorchScript outputs (ONNX parity at load time)
 
 
-class ArtifactError(UserError):
-    """The file is not a usable roll_forecaster model."""
+def export_onnx(module, meta):
+    """Return the ONNX graph (bytes) of a scripted or eager forecaster, batch axis dynamic."""
+    probe = torch.zeros(1, meta['d'], len(meta['channels']))
+    graph = io.BytesIO()
+    with warnings.catch_warnings():
+        warnings.simplefilter('ignore')  # the exporter's notes on LSTM batch sizes
+        torch.onnx.export(module, (probe,), graph, dynamo=False, input_names=['window'],
+                          output_names=['roll'],
+                          dynamic_axes={'window': {0: 'batch'}, 'roll': {0: 'batch'}})
+    return graph.getvalue()
 
 
-def check_meta(meta):
-    """Raise ArtifactError unless ``meta`` describes a model this package can run."""
-    missing = [key for key in REQUIRED_KEYS if key not in meta]
-    if missing:
-        raise ArtifactError(f'model metadata lacks {missing}')
-    if meta['format'] != FORMAT:
-        raise ArtifactError(f"model format {meta['format']!r} is not {FORMAT!r}")
-    for key in ('d', 'p'):
-        if not isinstance(meta[key], int) or meta[key] < 1:
-            raise ArtifactError(f'model metadata {key}={meta[key]!r} is not a positive integer')
-    if not isinstance(meta['dt'], (int, float)) or not meta['dt'] > 0:
-        raise ArtifactError(f"model metadata dt={meta['dt']!r} is not a positive number")
-    channels = meta['channels']
-    if (not isinstance(channels, list) or not channels or len(set(channels)) != len(channels)
-            or any(c not in CHANNELS for c in channels)):
-        raise ArtifactError(f'model channels {channels!r} are not a subset of {list(CHANNELS)}')
-    if channels != [c for c in CHANNELS if c in channels]:
-        raise ArtifactError(
-            f'model channels {channels!r} are not in the order {list(CHANNELS)}')
+def probe_windows(meta, count=PROBE_WINDOWS, seed=0):
+    """Return ``count`` float32 windows [count, d, C] spread over the training range."""
+    rng = np.random.default_rng(seed)
+    norm = meta.get('normalisation', {})
+    low = np.array([norm.get('input_min', {}).get(c, -0.5) for c in meta['channels']])
+    span = np.array([norm.get('input_range', {}).get(c, 1.0) for c in meta['channels']])
+    return (low + span * rng.random((count, meta['d'], len(meta['channels'])))).astype(
+        np.float32)
+
+
+def _extra_files(scripted, meta):
+    """
+    Return the archive's extra files: metadata, ONNX export, probes with TorchScript outputs.
+
+    A module ONNX cannot express gets no ``model.onnx`` (its users run it through torch).
+    """
+    extra = {META_NAME: json.dumps(meta, indent=1)}
+    try:
+        graph = export_onnx(scripted, meta)
+    except Exception:  # an operator ONNX cannot express: the TorchScript module only
+        return extra
+    windows = probe_windows(meta)
+    with torch.no_grad():
+        outputs = scripted(torch.from_numpy(windows)).numpy()
+    probes = {'windows': windows.tolist(), 'outputs': outputs.tolist(),
+              'source': 'TorchScript outputs of this archive on windows in the training range'}
+    return dict(extra, **{ONNX_NAME: graph, PROBES_NAME: json.dumps(probes)})
 
 
 def save(module, meta, path):
@@ -49,7 +72,7 @@ def save(module, meta, path):
     meta = dict(meta, format=FORMAT, package_version=__version__)
     check_meta(meta)
     scripted = torch.jit.script(module.eval())
-    scripted.save(str(path), _extra_files={META_NAME: json.dumps(meta, indent=1)})
+    scripted.save(str(path), _extra_files=_extra_files(scripted, meta))
     load(path)  # a file that does not load back is never left behind silently
     return meta
 
@@ -57,7 +80,7 @@ def save(module, meta, path):
 def resave(scripted, meta, path):
     """Write an already scripted ``module`` with new ``meta`` (e.g. an added calibration)."""
     check_meta(meta)
-    scripted.save(str(path), _extra_files={META_NAME: json.dumps(meta, indent=1)})
+    scripted.save(str(path), _extra_files=_extra_files(scripted, meta))
     load(path)
     return meta
 
@@ -82,16 +105,7 @@ def load(path):
     if not extra[META_NAME]:
         raise ArtifactError(
             f'{path}: TorchScript file has no {META_NAME} (not a roll_forecaster model)')
-    try:
-        meta = json.loads(extra[META_NAME])
-    except ValueError as error:
-        raise ArtifactError(f'{path}: {META_NAME} is not valid JSON ({error})') from None
-    if not isinstance(meta, dict):
-        raise ArtifactError(f'{path}: {META_NAME} is not a JSON object')
-    try:
-        check_meta(meta)
-    except ArtifactError as error:
-        raise ArtifactError(f'{path}: {error}') from None
+    meta = parse_meta(path, extra[META_NAME])
     module.eval()
     probe = torch.zeros(1, meta['d'], len(meta['channels']))
     try:

@@ -13,7 +13,7 @@ import pathlib
 import numpy as np
 from roll_forecaster import ALL_CHANNELS
 from roll_forecaster.cli import UserError
-from roll_forecaster.forecast import artifact, conformal, runtime
+from roll_forecaster.forecast import conformal, model_file, runtime
 
 
 def check_intervals(intervals, p):
@@ -35,15 +35,15 @@ class Expert:
 
     def __init__(self, path, runtime_name):
         self.path = str(path)
-        self.module, self.meta = artifact.load(self.path)
+        try:
+            model = runtime.load(self.path, runtime_name)
+        except RuntimeError as error:
+            raise UserError(f'{self.path}: {error}') from None
+        self.meta, self.runner, self.runtime_note = model.meta, model.runner, model.note
+        self.load_warning = model.warning  # one line to log: run through torch, and why
         self.name = pathlib.Path(self.path).stem
         self.channels = tuple(self.meta['channels'])
         self.d, self.p, self.dt = self.meta['d'], self.meta['p'], float(self.meta['dt'])
-        try:
-            self.runner, self.runtime_note = runtime.make_runner(
-                self.module, self.meta, runtime_name)
-        except RuntimeError as error:
-            raise UserError(f'{self.path}: {error}') from None
         self.input = np.zeros((1, self.d, len(self.channels)), dtype=np.float32)
         self.bind(self.channels, self.d)
 
@@ -117,7 +117,7 @@ def load_experts(paths, runtime_name):
 
     A different dt or p than the first's is a UserError.
     """
-    metas = [(path, artifact.load(path)[1]) for path in paths]
+    metas = [(path, model_file.read(path)[0]) for path in paths]
     if not metas:
         raise UserError('no expert models given')
     first_path, first = metas[0]

@@ -1,60 +1,69 @@
 """
-Batch-1 inference of a model artifact on the node's hot path.
+Batch-1 inference of a model file on the node's hot path, without torch.
 
-The model file stays the TorchScript artifact of the contract. At start-up it is also exported,
-in memory, to ONNX and run by ONNX Runtime on one thread: the same graph and weights, about three
-times faster than the TorchScript interpreter at batch 1 (the LSTM's twenty steps dominate; see
-docs/benchmarks.md). The ONNX session is used only if it reproduces the TorchScript output on
-probe windows within ``PARITY_RAD``; otherwise, or with ``runtime='torchscript'``, the
-TorchScript module runs.
+A model file (``artifact.save``) holds, beside the TorchScript module, the module's ONNX graph
+and probe windows with the TorchScript outputs on them (``model_file``). ``load`` runs that graph
+in an ONNX Runtime session on one thread and accepts it only if it reproduces the stored outputs
+within ``PARITY_RAD``: the same model, checked at every load, and no torch in the process (torch
+alone is 2.9 s and 224 MB to import here; ONNX Runtime about 3 times faster than the TorchScript
+interpreter at batch 1, docs/benchmarks.md).
+
+The one way to torch is ``torch_fallback``, imported inside ``_through_torch`` only when a file
+has no ONNX graph (written before the graph was stored, or a module ONNX cannot express), when
+ONNX Runtime does not reproduce its probes, or with ``runtime='torchscript'``; the ``Model``'s
+``warning`` is then the one line to log. That import is the one ``ignore_imports`` entry of the
+``torch-free-node`` contract in setup.cfg (declared there rather than hidden behind importlib, so
+the import graph and the other contracts still see the edge); test_runtime.py checks in a fresh
+interpreter that importing this module, and the node, leaves torch out of ``sys.modules``.
+
+``FusedOnnxRunner`` composes several graphs into one session with the ONNX protobuf classes
+alone (``onnx_proto``): the ``onnx`` package's own import takes 2.5 s here (ml_dtypes), longer
+than everything else the node loads.
 """
 
-import io
-import warnings
+import dataclasses
+import importlib.util
+import pathlib
+import sys
 
 import numpy as np
-import torch
+from roll_forecaster.forecast import model_file
 
 PARITY_RAD = 1e-5  # largest |ONNX Runtime - TorchScript| accepted on the probe windows
 RUNTIMES = ('auto', 'onnxruntime', 'torchscript')
 
 
-class TorchScriptRunner:
-    """Run the scripted module without autograd."""
+@dataclasses.dataclass
+class Model:
+    """A model file ready to run: ``runner(window [1, d, C]) -> [p]``, ``runner.batch``."""
 
-    name = 'torchscript'
-
-    def __init__(self, module):
-        self.module = module
-
-    def __call__(self, window):
-        """Forecast ``[p]`` rad from one window ``[1, d, C]`` (float32 numpy array)."""
-        with torch.no_grad():  # not inference_mode: safe after an ONNX export of the module
-            return self.module(torch.from_numpy(window))[0].numpy()
+    path: str
+    meta: dict
+    runner: object
+    note: str  # what runs and how it was checked (the node's ready line, /diagnostics)
+    warning: str = None  # one line to log when the file was run through torch, and why
 
 
 class OnnxRuntimeRunner:
-    """Run the module's ONNX export in an ONNX Runtime session on one thread."""
+    """Run an ONNX graph (bytes; input ``window``, output ``roll``) on one thread."""
 
     name = 'onnxruntime'
 
-    def __init__(self, module, meta):
-        probe = torch.zeros(1, meta['d'], len(meta['channels']))
-        graph = io.BytesIO()
-        with warnings.catch_warnings():
-            warnings.simplefilter('ignore')  # the exporter's notes on LSTM batch sizes
-            torch.onnx.export(module, (probe,), graph, dynamo=False, input_names=['window'],
-                              output_names=['roll'],
-                              dynamic_axes={'window': {0: 'batch'}, 'roll': {0: 'batch'}})
-        self.graph = graph.getvalue()  # kept for ``FusedOnnxRunner``
-        self.session = _session(self.graph)
+    def __init__(self, graph):
+        self.graph = graph  # kept for ``FusedOnnxRunner``
+        self.session = session(graph)
 
     def __call__(self, window):
         """Forecast ``[p]`` rad from one window ``[1, d, C]`` (float32 numpy array)."""
         return self.session.run(None, {'window': window})[0][0]
 
+    def batch(self, windows):
+        """Forecast ``[n, p]`` rad from windows ``[n, d, C]``."""
+        return self.session.run(None, {'window': np.asarray(windows, dtype=np.float32)})[0]
 
-def _session(graph_bytes):
+
+def session(graph_bytes):
+    """An ONNX Runtime CPU session of ``graph_bytes`` on one thread, warnings off."""
     import onnxruntime
     options = onnxruntime.SessionOptions()
     options.intra_op_num_threads = 1
@@ -63,91 +72,169 @@ def _session(graph_bytes):
     return onnxruntime.InferenceSession(graph_bytes, options, providers=['CPUExecutionProvider'])
 
 
+def probe_error(runner, probes):
+    """Largest |runner - stored TorchScript output| [rad] over the probe windows."""
+    expected = np.asarray(probes['outputs'], dtype=np.float64)
+    got = np.asarray(runner.batch(np.asarray(probes['windows'], dtype=np.float32)))
+    if got.shape != expected.shape:
+        raise ValueError(f'output {got.shape} is not the probes\' {expected.shape}')
+    return float(np.max(np.abs(got - expected)))
+
+
+def load(path, runtime='auto'):
+    """
+    Load a model file into the fastest runtime that reproduces its TorchScript outputs.
+
+    ``auto``: ONNX Runtime on the file's graph, checked on its probes; else through torch
+    (``warning`` says why). ``onnxruntime``: RuntimeError instead of a fallback;
+    ``torchscript``: the TorchScript module. ArtifactError (a UserError) if the file is unusable.
+    """
+    if runtime not in RUNTIMES:
+        raise ValueError(f'runtime {runtime!r} is not one of {RUNTIMES}')
+    path = str(path)
+    meta, graph, probes = model_file.read(path)
+    if runtime == 'torchscript':
+        return _through_torch(path, runtime)
+    if graph is None:
+        return _through_torch(path, runtime, f'{path}: no ONNX graph in the file (written '
+                              'before model files held one): loaded through torch')
+    try:
+        runner = OnnxRuntimeRunner(graph)
+        error = probe_error(runner, probes)
+    except Exception as exc:  # an ONNX graph this ONNX Runtime cannot run
+        failure = f'ONNX Runtime cannot run its ONNX graph ({_first_line(exc)})'
+    else:
+        if error <= PARITY_RAD:
+            return Model(path, meta, runner, f'ONNX Runtime (the stored TorchScript outputs '
+                         f'within {error:.1e} rad)')
+        failure = f'ONNX Runtime differs from its stored TorchScript outputs by {error:.2e} rad'
+    if runtime == 'onnxruntime':
+        raise RuntimeError(failure)
+    return _through_torch(path, 'torchscript', f'{path}: {failure}: run through torch')
+
+
+def _through_torch(path, runtime, warning=None):
+    """
+    Load ``path`` with torch: TorchScript, or ONNX Runtime on an in-memory export that matches.
+
+    The only import of torch on the node's path (see the module docstring).
+    """
+    from roll_forecaster.forecast import torch_fallback
+    module, meta = torch_fallback.load(path)
+    torchscript = torch_fallback.TorchScriptRunner(module)
+    if runtime == 'torchscript':
+        return Model(path, meta, torchscript,
+                     'TorchScript' if warning else 'TorchScript (as requested)', warning)
+    try:
+        runner = OnnxRuntimeRunner(torch_fallback.export_onnx(module, meta))
+        error = probe_error(runner, torch_fallback.probes(torchscript, meta))
+    except Exception as exc:  # an operator ONNX cannot express, or no onnxruntime
+        if runtime == 'onnxruntime':
+            raise RuntimeError(f'ONNX Runtime unavailable for this model: {exc}') from None
+        return Model(path, meta, torchscript,
+                     f'TorchScript (ONNX export failed: {_first_line(exc)})', warning)
+    if error > PARITY_RAD:
+        if runtime == 'onnxruntime':
+            raise RuntimeError(f'ONNX Runtime differs from TorchScript by {error:.2e} rad')
+        return Model(path, meta, torchscript,
+                     f'TorchScript (ONNX Runtime off by {error:.1e} rad)', warning)
+    return Model(path, meta, runner,
+                 f'ONNX Runtime (in-memory export, parity with TorchScript {error:.1e} rad)',
+                 warning)
+
+
+def _first_line(exc):
+    return (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+
+
+def onnx_proto():
+    """
+    Return ``onnx.onnx_ml_pb2`` (the protobuf classes of ONNX) without importing ``onnx``.
+
+    The module is loaded from the installed onnx package under its own name, so a later
+    ``import onnx`` in the same process uses this very module.
+    """
+    name = 'onnx.onnx_ml_pb2'
+    if name not in sys.modules:
+        package = importlib.util.find_spec('onnx')  # finds, does not import, the package
+        source = pathlib.Path(package.submodule_search_locations[0]) / 'onnx_ml_pb2.py'
+        spec = importlib.util.spec_from_file_location(name, source)
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[name] = module
+        spec.loader.exec_module(module)
+    return sys.modules[name]
+
+
+def _prefixed(model, prefix):
+    """Rename every tensor and node of ``model``'s graph (in place) to start with ``prefix``."""
+    graph = model.graph
+    for node in graph.node:
+        if any(a.HasField('g') or a.graphs for a in node.attribute):
+            raise ValueError(f'node {node.name} holds a subgraph (not composed here)')
+        node.name = prefix + node.name
+        for names in (node.input, node.output):
+            names[:] = [prefix + n if n else n for n in names]
+    for items in (graph.initializer, graph.input, graph.output, graph.value_info):
+        for item in items:
+            item.name = prefix + item.name
+    return graph
+
+
 class FusedOnnxRunner:
     """
-    Several models' ONNX exports as one graph in one ONNX Runtime session, on one window.
+    Several models' ONNX graphs as one graph in one ONNX Runtime session, on one window.
 
     The adaptive forecaster runs every expert at every tick: one ``run`` instead of one per
     model saves the per-call overhead (about 60 of 380 µs for the four shipped experts here).
     ``parts`` are (OnnxRuntimeRunner, rows, columns): each model's input is the rows (a slice
     of the look-back) and columns (channel indices) of the shared window [1, d, C], cut inside
     the graph (rows None: the whole window). The outputs equal the models' own sessions'
-    (test_runtime.py).
+    (test_runtime.py); ONNX Runtime checks the composed graph when it builds the session.
     """
 
     name = 'onnxruntime (one session)'
 
     def __init__(self, parts):
-        import onnx
-        from onnx import compose, helper, numpy_helper, TensorProto
+        pb = onnx_proto()
+        models = [pb.ModelProto.FromString(runner.graph) for runner, _, _ in parts]
+        opsets = {tuple((o.domain, o.version) for o in m.opset_import) for m in models}
+        if len(opsets) != 1:
+            raise ValueError(f'the graphs use different opsets {sorted(opsets)}')
         nodes, initializers, outputs = [], [], []
-        for i, (runner, rows, columns) in enumerate(parts):
-            model = compose.add_prefix(onnx.load_from_string(runner.graph), prefix=f'e{i}_')
-            source = model.graph.input[0].name  # now a tensor the cut below computes
+
+        def ints(name, values):
+            return pb.TensorProto(name=name, data_type=pb.TensorProto.INT64, dims=[len(values)],
+                                  int64_data=[int(v) for v in values])
+        for i, ((_, rows, columns), model) in enumerate(zip(parts, models)):
+            graph = _prefixed(model, f'e{i}_')
+            source = graph.input[0].name  # now a tensor the cut below computes
             if rows is None:
-                nodes.append(helper.make_node('Identity', ['window'], [source]))
+                nodes.append(pb.NodeProto(op_type='Identity', input=['window'], output=[source],
+                                          name=f'e{i}_window'))
             else:
-                initializers += [
-                    numpy_helper.from_array(np.array([rows.start]), f'e{i}_cut_start'),
-                    numpy_helper.from_array(np.array([rows.stop]), f'e{i}_cut_stop'),
-                    numpy_helper.from_array(np.array([1]), f'e{i}_cut_axis'),
-                    numpy_helper.from_array(np.array(columns, dtype=np.int64), f'e{i}_columns')]
-                nodes += [helper.make_node('Slice', ['window', f'e{i}_cut_start', f'e{i}_cut_stop',
-                                                     f'e{i}_cut_axis'], [f'e{i}_rows']),
-                          helper.make_node('Gather', [f'e{i}_rows', f'e{i}_columns'], [source],
-                                           axis=2)]
-            nodes += list(model.graph.node)
-            initializers += list(model.graph.initializer)
-            outputs += list(model.graph.output)
-        window = helper.make_tensor_value_info('window', TensorProto.FLOAT, ['batch', None, None])
-        first = onnx.load_from_string(parts[0][0].graph)
-        graph = helper.make_graph(nodes, 'experts', [window], outputs, initializers)
-        fused = helper.make_model(graph, opset_imports=first.opset_import,
-                                  ir_version=first.ir_version)
-        onnx.checker.check_model(fused)
-        self.session = _session(fused.SerializeToString())
+                initializers += [ints(f'e{i}_cut_start', [rows.start]),
+                                 ints(f'e{i}_cut_stop', [rows.stop]),
+                                 ints(f'e{i}_cut_axis', [1]), ints(f'e{i}_columns', columns)]
+                axis = pb.AttributeProto(name='axis', type=pb.AttributeProto.INT, i=2)
+                nodes += [pb.NodeProto(op_type='Slice', name=f'e{i}_cut', output=[f'e{i}_rows'],
+                                       input=['window', f'e{i}_cut_start', f'e{i}_cut_stop',
+                                              f'e{i}_cut_axis']),
+                          pb.NodeProto(op_type='Gather', name=f'e{i}_gather', output=[source],
+                                       input=[f'e{i}_rows', f'e{i}_columns'], attribute=[axis])]
+            nodes += graph.node
+            initializers += graph.initializer
+            outputs += graph.output
+        window = pb.ValueInfoProto(name='window')
+        window.type.tensor_type.elem_type = pb.TensorProto.FLOAT
+        window.type.tensor_type.shape.dim.add().dim_param = 'batch'
+        window.type.tensor_type.shape.dim.add()
+        window.type.tensor_type.shape.dim.add()
+        fused = pb.ModelProto(ir_version=models[0].ir_version, opset_import=models[0].opset_import,
+                              producer_name='roll_forecaster', graph=pb.GraphProto(
+                                  name='experts', node=nodes, initializer=initializers,
+                                  input=[window], output=outputs))
+        self.session = session(fused.SerializeToString())
 
     def __call__(self, window):
         """Return each model's forecast [p] rad of one window [1, d, C] (a list)."""
         return [out[0] for out in self.session.run(None, {'window': window})]
-
-
-def parity_error(runner, module, meta, seed=0):
-    """Largest |runner - TorchScript| [rad] over random windows spanning the training range."""
-    rng = np.random.default_rng(seed)
-    norm = meta.get('normalisation', {})
-    low = np.array([norm.get('input_min', {}).get(c, -0.5) for c in meta['channels']])
-    span = np.array([norm.get('input_range', {}).get(c, 1.0) for c in meta['channels']])
-    reference = TorchScriptRunner(module)
-    error = 0.0
-    for _ in range(8):
-        window = (low + span * rng.random((1, meta['d'], len(meta['channels'])))).astype(
-            np.float32)
-        error = max(error, float(np.max(np.abs(runner(window) - reference(window)))))
-    return error
-
-
-def make_runner(module, meta, runtime='auto'):
-    """
-    Return ``(runner, note)``: the fastest runtime that reproduces the TorchScript output.
-
-    ``auto`` tries ONNX Runtime and falls back to TorchScript (the note says why);
-    ``onnxruntime`` raises RuntimeError instead of falling back.
-    """
-    if runtime not in RUNTIMES:
-        raise ValueError(f'runtime {runtime!r} is not one of {RUNTIMES}')
-    if runtime == 'torchscript':
-        return TorchScriptRunner(module), 'TorchScript (as requested)'
-    try:
-        runner = OnnxRuntimeRunner(module, meta)
-        error = parity_error(runner, module, meta)
-    except Exception as exc:  # an operator ONNX cannot express, or no onnxruntime
-        if runtime == 'onnxruntime':
-            raise RuntimeError(f'ONNX Runtime unavailable for this model: {exc}') from None
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        return TorchScriptRunner(module), f'TorchScript (ONNX export failed: {first})'
-    if error > PARITY_RAD:
-        if runtime == 'onnxruntime':
-            raise RuntimeError(f'ONNX Runtime differs from TorchScript by {error:.2e} rad')
-        return TorchScriptRunner(module), f'TorchScript (ONNX Runtime off by {error:.1e} rad)'
-    return runner, f'ONNX Runtime (parity with TorchScript {error:.1e} rad)'

@@ -1,16 +1,20 @@
 """
 Score a model on a bag, offline or from the forecasts a live node published (ROS-free).
 
-Both scores use the same truth (the bag's roll on the model grid, ``roll_forecaster.grid``) and
-the same per-step RMSE, so a node that forecasts every window exactly as the offline model does
-scores the offline RMSE. A forecast made at tick k is scored against the roll at ticks
-k+1..k+p; forecasts whose horizon runs past the data are not scored.
+Both scores use the same truth (the bag's roll on the model grid,
+``roll_forecaster.data.segments``) and the same per-step RMSE, so a node that forecasts every
+window exactly as the offline model does scores the offline RMSE. A forecast made at tick k is
+scored against the roll at ticks k+1..k+p; forecasts whose horizon runs past the data are not
+scored.
+
+``score_lines``, ``adaptive_table`` and ``live_summary`` render the scores as ``evaluate bag``
+and ``evaluate live`` print them.
 """
 
 import numpy as np
 
 from roll_forecaster.cli import UserError
-from roll_forecaster.data import bagfile, bagio, grid
+from roll_forecaster.data import bagio, bagread, segments
 from roll_forecaster.forecast import artifact
 from rosbags.typesys import get_typestore, Stores
 import torch
@@ -36,7 +40,7 @@ def offline_forecasts(module, meta, bag_path):
     """Run the model over every window of the bag: {tick: forecast [p] rad}."""
     d, dt = meta['d'], float(meta['dt'])
     forecasts = {}
-    for segment in grid.segments_from_bag(bag_path, dt, meta['channels']):
+    for segment in segments.segments_from_bag(bag_path, dt, meta['channels']):
         if len(segment.time) < d:
             continue
         windows = np.lib.stride_tricks.sliding_window_view(segment.values, d, axis=0)
@@ -51,7 +55,7 @@ def offline_forecasts(module, meta, bag_path):
 def roll_on_grid(bag_path, dt, **gap_rule):
     """Return the bag's roll on the grid: {tick: roll rad} (``gap_rule``: max_gap, gap_factor)."""
     truth = {}
-    for segment in grid.segments_from_bag(bag_path, dt, ['roll'], **gap_rule):
+    for segment in segments.segments_from_bag(bag_path, dt, ['roll'], **gap_rule):
         truth.update(zip(_ticks(segment.time, dt).tolist(), segment.values[:, 0]))
     return truth
 
@@ -91,7 +95,7 @@ def read_recording(recorded_bag, dt):
     """
     typestore = get_typestore(Stores.ROS2_JAZZY)
     forecasts, received, inputs = {}, {}, {}
-    with bagfile.open_bag(recorded_bag) as reader:
+    with bagread.open_bag(recorded_bag) as reader:
         try:
             for connection, log_time, data in reader.messages():
                 topic, msgtype = connection.topic, connection.msgtype
@@ -174,7 +178,7 @@ def score_live(recorded_bag, input_bag, model_path):
 def grid_windows(bag_path, dt, channels, d, **gap_rule):
     """Return {tick: window [d, C]} of every window of the bag on the grid (float64)."""
     windows = {}
-    for segment in grid.segments_from_bag(bag_path, dt, channels, **gap_rule):
+    for segment in segments.segments_from_bag(bag_path, dt, channels, **gap_rule):
         if len(segment.time) < d:
             continue
         view = np.lib.stride_tricks.sliding_window_view(segment.values, d, axis=0)
@@ -199,7 +203,7 @@ def score_adaptive(bag_path, model_paths, settings=None):
 def run_live_forecaster(bag_path, model_paths, settings=None):
     """Drive a ``LiveForecaster`` over a bag: (forecaster, {tick: (roll, experts, bounds)})."""
     from roll_forecaster.data import bagio
-    from roll_forecaster.forecast import live
+    from roll_forecaster.forecast import feed, live
 
     forecaster = live.LiveForecaster(model_paths, settings)
     made = {}
@@ -208,7 +212,7 @@ def run_live_forecaster(bag_path, model_paths, settings=None):
         bounds = fc.interval()
         experts = fc.predictions.copy() if fc.adaptive else np.array([fc.roll])
         made[fc.tick] = (np.array(fc.roll), experts, bounds)
-    live.drive(forecaster, bagio.read_bag(bag_path).channels, keep)
+    feed.drive(forecaster, bagio.read_bag(bag_path).channels, keep)
     if not made:
         raise UserError(f'{bag_path}: the forecaster made no forecast')
     return forecaster, made
@@ -290,7 +294,7 @@ def read_live_intervals(recorded_bag, forecasts, received):
     """
     typestore = get_typestore(Stores.ROS2_JAZZY)
     bounds = []
-    with bagfile.open_bag(recorded_bag) as reader:
+    with bagread.open_bag(recorded_bag) as reader:
         for connection, _, data in reader.messages():
             if connection.topic.endswith('roll_forecast/interval'):
                 values = np.array(typestore.deserialize_cdr(data, connection.msgtype).data)
@@ -348,3 +352,25 @@ def adaptive_table(result):
         lines += ['', 'final weights (mean over steps): ' + ', '.join(
             f'{k} {v:.3f}' for k, v in result['final_weights_mean_over_steps'].items())]
     return '\n'.join(lines)
+
+
+def score_lines(result, prefix=''):
+    """Return a line for every per-step RMSE (deg) found in a scoring dict, nested keys first."""
+    lines = []
+    if 'rmse_deg_per_step' in result:
+        steps = ' '.join(f'{v:.4f}' for v in result['rmse_deg_per_step'])
+        mean = np.mean(result['rmse_deg_per_step'])
+        lines.append(f'{prefix}RMSE deg per step: {steps} (mean {mean:.4f})')
+    for key, value in result.items():
+        if isinstance(value, dict):
+            lines += score_lines(value, f'{prefix}{key}: ')
+    return lines
+
+
+def live_summary(result):
+    """One line of ``score_live_adaptive``: forecasts made, live - offline, latency, intervals."""
+    return (f"live forecasts {result['live_forecasts']} of {result['eligible_ticks']} eligible "
+            f"ticks ({100 * result['fraction_forecast']:.1f} %); largest |live - offline| "
+            f"{result['max_abs_diff_rad']:.3g} rad; median publish-to-forecast latency "
+            f"{result['latency_ms_median']:.2f} ms; intervals recorded: "
+            f"{result['intervals_recorded']}")

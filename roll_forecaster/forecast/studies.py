@@ -15,7 +15,7 @@ from multiprocessing import get_context
 import numpy as np
 from roll_forecaster import CHANNELS
 from roll_forecaster.data.dataset import sliding_windows
-from roll_forecaster.forecast import training
+from roll_forecaster.forecast import engine, training
 from roll_forecaster.forecast.baselines import ARX, persistence_forecast
 from roll_forecaster.forecast.models import hyperparameters_of, make_config
 import torch
@@ -86,7 +86,7 @@ def _start_worker():
 
 def _train_task(task):
     arch, splits, seed, protocol, hyperparameters = task
-    return training.train(arch, splits, seed, protocol, hyperparameters)
+    return engine.train(arch, splits, seed, protocol, hyperparameters)
 
 
 class Trainer:

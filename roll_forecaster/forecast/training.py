@@ -11,21 +11,22 @@ sample, so keeping every k-th origin loses little.
 Several series (headings, bag segments) can be trained together; ``balance`` then weights each
 series' windows by the inverse variance of its normalised roll, so a heading with small motions
 counts as much in the loss as the beam-sea run with large ones.
-A highway net starts at the ARX whose ridge validates best (plain least squares included) and
-early stopping keeps epoch 0 unless a later epoch is strictly better on validation.
-The artifact carries a split-conformal interval calibration on the same validation slice
-(``validation_intervals``, the rule of ``conformal.fit``).
+A highway net starts at the ARX whose ridge validates best (``HIGHWAY_RIDGES``, plain least
+squares included; ``choose_ridge``) and early stopping keeps epoch 0 unless a later epoch is
+strictly better on validation. The artifact carries a split-conformal interval calibration on
+the same validation slice (``validation_intervals``, the rule of ``conformal.fit``).
+
+This module is the protocol's rules and the windows of series in memory (``make_splits``, for
+scoring); the one training loop that applies them is ``engine.fit`` (``engine.train`` for
+splits in memory).
 """
 
-import copy
-from dataclasses import asdict, dataclass, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 from roll_forecaster.cli import UserError
 from roll_forecaster.data.dataset import sliding_windows
 from roll_forecaster.forecast import conformal
-from roll_forecaster.forecast.baselines import ARX
-from roll_forecaster.forecast.models import Highway, make_model, ScaledForecaster
 import torch
 
 
@@ -89,6 +90,8 @@ class Splits:
     channels: tuple
     d: int
     p: int
+    series: tuple = ()  # the series they were made from (``engine.train`` trains on them)
+    protocol: Protocol = None  # the split settings they were made with
 
 
 def _range(values):
@@ -136,7 +139,8 @@ def make_splits(series_list, channels, d, p, protocol=Protocol()):
                 x, y = x[::stride], y[::stride]
             parts[name].append((x, y, g))
     splits = Splits(**{name: _part(pieces) for name, pieces in parts.items()}, scaler=scaler,
-                    channels=tuple(channels), d=d, p=p)
+                    channels=tuple(channels), d=d, p=p, series=tuple(series_list),
+                    protocol=protocol)
     for name in parts:
         if not len(getattr(splits, name).x):
             raise UserError(
@@ -144,50 +148,11 @@ def make_splits(series_list, channels, d, p, protocol=Protocol()):
     return splits
 
 
-def series_weights(splits, groups):
-    """Per-window loss weights: 1 or, balanced, 1/var of each series' normalised roll."""
-    weights = np.ones(len(groups))
-    variance = {}
-    for g in np.unique(splits.fit.group):
-        variance[g] = np.var(splits.scaler.roll(splits.fit.y[splits.fit.group == g]))
-    for g, var in variance.items():
-        weights[groups == g] = 1.0 / max(var, 1e-12)
-    return weights / np.mean(weights[np.isin(groups, list(variance))])
-
-
 def _tensor(array):
     return torch.as_tensor(np.asarray(array, dtype=np.float32))
 
 
 HIGHWAY_RIDGES = (0.0, 1e-8, 1e-6, 1e-4, 1e-2, 1.0)  # per-window ridge grid, 0 = plain LS
-
-
-def select_arx(splits, fit_weights=None, validation_weights=None, ridges=HIGHWAY_RIDGES):
-    """
-    Fit the ARX (normalised units) whose ridge scores best on validation; return it, a report.
-
-    Each candidate is solved by ``lstsq`` on the (ridge-augmented) design in float64, never by
-    normal equations: on a smooth, collinear series plain least squares has large coefficients
-    that still forecast best, and a fixed ridge would bias them. The score is the early-stopping
-    loss (weighted mean squared error of the normalised roll), so epoch 0 of a highway net is the
-    best validated ARX. Ties go to the smaller ridge.
-    """
-    scaler = splits.scaler
-    x_fit, y_fit, x_val, y_val = (
-        np.asarray(transform(values), dtype=np.float64) for transform, values in (
-            (scaler.inputs, splits.fit.x), (scaler.roll, splits.fit.y),
-            (scaler.inputs, splits.validation.x), (scaler.roll, splits.validation.y)))
-    val_weights = (np.ones(len(x_val)) if validation_weights is None
-                   else np.asarray(validation_weights, dtype=np.float64))
-
-    def candidates():
-        for ridge in ridges:
-            arx = ARX(ridge=ridge).fit(x_fit, y_fit, fit_weights)
-            error = arx.predict(x_val) - y_val
-            loss = float(np.mean(np.mean(error ** 2, axis=1) * val_weights))
-            rmse = rmse_deg_per_step(error * scaler.roll_range, 0.0)
-            yield ridge, arx, loss, float(np.mean(rmse))
-    return choose_ridge(candidates())
 
 
 def choose_ridge(candidates, **extra):
@@ -210,96 +175,6 @@ def choose_ridge(candidates, **extra):
               'max_abs_coef': float(np.max(np.abs(arx.coef))),
               'grid': [dict(ridge=r, **score) for r, score in scores.items()], **extra}
     return arx, report
-
-
-def _init_highway(net, splits, weights, validation_weights=None):
-    """
-    Start the highway at the best validated ARX and the network at zero output; return a report.
-
-    The ridge is chosen on the validation slice from ``HIGHWAY_RIDGES`` (0 included), see
-    ``select_arx``; the float64 solution is copied into the float32 linear layer.
-    """
-    arx, report = select_arx(splits, weights, validation_weights)
-    with torch.no_grad():
-        net.linear.weight.copy_(_tensor(arx.coef.T))
-        net.linear.bias.copy_(_tensor(arx.intercept))
-        last = net.net.head[-1]
-        last.weight.zero_()
-        last.bias.zero_()
-    return report
-
-
-def _parameter_groups(net, protocol):
-    """Adam groups: a highway's linear (ARX) part is fine-tuned at a smaller learning rate."""
-    if not isinstance(net, Highway):
-        return [{'params': list(net.parameters())}]
-    return [{'params': list(net.net.parameters())},
-            {'params': list(net.linear.parameters()),
-             'lr': protocol.learning_rate * protocol.highway_lr_factor}]
-
-
-def train(arch, splits, seed=0, protocol=Protocol(), hyperparameters=None, progress=None):
-    """
-    Train ``arch`` on ``splits``; return (ScaledForecaster, history).
-
-    Early stopping keeps the weights of the epoch with the lowest validation loss, epoch 0 (the
-    initial weights) included, and stops after ``patience`` epochs without improvement; a
-    highway net starts at the best validated ARX (reported under ``history['highway_arx']``).
-    ``progress`` is called once per epoch (for tqdm).
-    """
-    torch.manual_seed(seed)
-    scaler = splits.scaler
-    net = make_model(arch, len(splits.channels), splits.d, splits.p, **(hyperparameters or {}))
-    fit_weights = (series_weights(splits, splits.fit.group) if protocol.balance
-                   else np.ones(len(splits.fit.x)))
-    val_weights = (series_weights(splits, splits.validation.group) if protocol.balance
-                   else np.ones(len(splits.validation.x)))
-    highway_arx = None
-    if isinstance(net, Highway):
-        highway_arx = _init_highway(net, splits, fit_weights, val_weights)
-    x_fit, y_fit = _tensor(scaler.inputs(splits.fit.x)), _tensor(scaler.roll(splits.fit.y))
-    w_fit = _tensor(fit_weights)
-    x_val, y_val = (_tensor(scaler.inputs(splits.validation.x)),
-                    _tensor(scaler.roll(splits.validation.y)))
-    w_val = _tensor(val_weights)
-    optimiser = torch.optim.Adam(_parameter_groups(net, protocol), lr=protocol.learning_rate)
-    generator = torch.Generator().manual_seed(seed)
-
-    def validation_loss():
-        net.eval()
-        with torch.no_grad():
-            return float(torch.mean(((net(x_val) - y_val) ** 2).mean(dim=1) * w_val))
-
-    # Epoch 0 is the initial state and a later epoch replaces it only if strictly better on
-    # validation: a highway net that cannot improve on its validated ARX stays that ARX.
-    best_loss, best_state, best_epoch = validation_loss(), copy.deepcopy(net.state_dict()), 0
-    history = [best_loss]
-    for epoch in range(1, protocol.max_epochs + 1):
-        net.train()
-        order = torch.randperm(len(x_fit), generator=generator)
-        for start in range(0, len(order), protocol.batch_size):
-            batch = order[start:start + protocol.batch_size]
-            error = (net(x_fit[batch]) - y_fit[batch]) ** 2
-            loss = torch.mean(error.mean(dim=1) * w_fit[batch])
-            optimiser.zero_grad()
-            loss.backward()
-            optimiser.step()
-        val_loss = validation_loss()
-        history.append(val_loss)
-        if val_loss < best_loss:
-            best_loss, best_state, best_epoch = val_loss, copy.deepcopy(net.state_dict()), epoch
-        if progress is not None:
-            progress(epoch, val_loss)
-        if epoch - best_epoch >= protocol.patience:
-            break
-    net.load_state_dict(best_state)
-    module = ScaledForecaster(net.eval(), scaler.input_min, scaler.input_range,
-                              scaler.roll_min, scaler.roll_range).eval()
-    info = {'epochs_run': len(history) - 1, 'best_epoch': best_epoch,
-            'validation_loss': history, 'protocol': asdict(protocol)}
-    if highway_arx is not None:
-        info['highway_arx'] = highway_arx
-    return module, info
 
 
 def predict(module, x, batch_size=4096):

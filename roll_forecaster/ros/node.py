@@ -10,43 +10,43 @@ intervals. d, p, dt and the channel order come from the model's metadata only. I
 one thread, without autograd, into a preallocated input tensor, at most one model call per
 message callback. Invalid samples (``roll_forecaster.input_checks``) are kept as NaN, so no
 forecast is ever made from a window that holds one; ``/diagnostics`` says what was rejected.
+
+The node is an adapter, and reads top to bottom: it declares its parameters
+(``roll_forecaster.ros.parameters``), builds the ROS-free forecaster
+(``roll_forecaster.forecast.live``) from them, subscribes to the inputs, creates the outputs
+(``roll_forecaster.ros.publishing``) and the ``/diagnostics`` timer
+(``roll_forecaster.ros.diagnostics``). Each message callback decodes its message, pushes the
+sample and publishes the forecasts it allows; a parameter set at run time reaches the piece it
+sets. ``main`` spins it between the process helpers (``roll_forecaster.ros.process``).
 """
 
-import ctypes
-import ctypes.util
-import faulthandler
-import math
-import pathlib
 import sys
 import time
 
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PointStamped
-from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, SetParametersResult
+from rcl_interfaces.msg import SetParametersResult
 import rclpy
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
-from rclpy.exceptions import (InvalidParameterTypeException, InvalidParameterValueException,
-                              ParameterUninitializedException)
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
-import rclpy.logging
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.qos_overriding_options import QoSOverridingOptions
 from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
-from rclpy.validate_topic_name import validate_topic_name
-from roll_forecaster import ALL_CHANNELS, CHANNELS, cli, GAUGES
-from roll_forecaster.data import bagio, grid, input_checks
+from roll_forecaster import cli
+from roll_forecaster.data import bagio
 from roll_forecaster.forecast import live
-from roll_forecaster.ros import install, outputs
+from roll_forecaster.forecast.feed import TICKS_PER_SAMPLE
+from roll_forecaster.ros import outputs, process
+from roll_forecaster.ros.diagnostics import Diagnostics
 from roll_forecaster.ros.executor import LeanExecutor
+from roll_forecaster.ros.parameters import (check_parameter, declare_parameters,
+                                            forecaster_arguments)
+from roll_forecaster.ros.publishing import ForecastOutputs
 from roll_forecaster.ros.signals import SignalStop
 from sensor_msgs.msg import Imu
-from std_msgs.msg import Float64MultiArray
-import torch
-from trajectory_msgs.msg import JointTrajectory
 
-DEFAULT_MODEL = 'convlstmpnet_d20_p20.pt'
 TYPESTORE = outputs.TYPESTORE  # rosbags' Jazzy types: the inputs' decoder, the outputs' encoder
 OUTPUT_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
 # Sensor-data QoS (best effort, volatile, keep last), with a history of 50 instead of 5: a stall
@@ -56,7 +56,6 @@ INPUT_QOS = QoSProfile(depth=50, history=HistoryPolicy.KEEP_LAST,
                        reliability=ReliabilityPolicy.BEST_EFFORT,
                        durability=DurabilityPolicy.VOLATILE)
 WARN_THROTTLE = 5.0  # s between repeated log lines about the same kind of bad input
-SHUTDOWN_DEADLINE = 10.0  # s from the end of the spin to the end of the process, at most
 # The longest the spin waits without returning to Python: a node with a stopped clock (sim time
 # after a replay) and silent inputs has nothing else to wake it, should a signal's wake be missed.
 WAKE_PERIOD = 0.5  # s
@@ -66,142 +65,7 @@ WAKE_PERIOD = 0.5  # s
 # publishers of an input that delivers nothing.
 PUBLISHER_EVENTS = PublisherEventCallbacks(use_default_callbacks=False)
 SUBSCRIPTION_EVENTS = SubscriptionEventCallbacks(use_default_callbacks=False)
-
-
 EXECUTORS = {'lean': LeanExecutor, 'rclpy': SingleThreadedExecutor}
-# Parameters that are settings of the ROS-free forecaster (roll_forecaster.forecast.live).
-SETTINGS = ('runtime', 'gauge_names', 'channels', 'dt', 'lookback', 'horizon', 'input_settle',
-            'max_input_staleness', 'gap_factor', 'max_roll', 'max_wave_elevation',
-            'gauge_frozen_after', 'interval_level', 'max_future_stamp', 'rls_expert',
-            'rls_long', 'rls_stacked', 'rls_forgetting', 'rls_ridge', 'rls_warmup',
-            'mixture_discount', 'mixture_eta_scale', 'mixture_scale_free', 'mixture_warmup',
-            'interval_adapt_rate', 'interval_warmup')
-DEFAULT_EXPERTS = list(live.SHIPPED_EXPERTS)
-DEFAULTS = live.Settings()
-
-
-def default_model_path():
-    """Return the shipped all-heading model: package share first, then the source tree."""
-    return install.shipped_model(DEFAULT_MODEL)
-
-
-def _descriptor(description, read_only=True, low=None, high=None):
-    descriptor = ParameterDescriptor(description=description, read_only=read_only)
-    if low is not None:
-        descriptor.floating_point_range = [FloatingPointRange(from_value=low, to_value=high)]
-    return descriptor
-
-
-PARAMETERS = {
-    'model_path': ('', _descriptor(
-        'one TorchScript model artifact, run alone (static); empty: the adaptive mixture of '
-        'expert_models')),
-    'expert_models': (DEFAULT_EXPERTS, _descriptor(
-        'model artifacts of the adaptive mixture (paths, or names under the share models/); '
-        'the first is the start; all with one dt and p; [] for the in-situ RLS experts alone '
-        '(a ship without a trained model)')),
-    'channels': (list(CHANNELS), _descriptor(
-        f'inputs this vessel may have, from {list(ALL_CHANNELS)} (roll_rate: the IMU '
-        'angular_velocity.x); adaptive: the node uses those that deliver in the first '
-        'input_settle s, leaves out each expert that needs another, and the RLS experts use '
-        'them all')),
-    'dt': (DEFAULTS.dt, _descriptor(
-        's: grid step when no model artifact fixes it (expert_models:=[])', low=1e-3, high=10.0)),
-    'lookback': (DEFAULTS.lookback, _descriptor(
-        'look-back steps d of the RLS experts when no model artifact fixes it')),
-    'horizon': (DEFAULTS.horizon, _descriptor(
-        'forecast steps p when no model artifact fixes it')),
-    'input_settle': (DEFAULTS.input_settle, _descriptor(
-        's of IMU stamps watched before the adaptive node chooses the inputs present',
-        low=0.0, high=600.0)),
-    'gap_factor': (DEFAULTS.gap_factor, _descriptor(
-        "a spacing above this many of an input's nominal sample intervals (its running median) "
-        'is a dropout, never interpolated over', low=1.0, high=100.0)),
-    'interval_warmup': (DEFAULTS.interval_warmup, _descriptor(
-        'adaptive intervals without a calibration: matured errors per step that start them')),
-    'rls_expert': (True, _descriptor(
-        'adaptive: add the in-situ recursive-least-squares ARX expert')),
-    'rls_long': (True, _descriptor(
-        'adaptive: add the in-situ RLS ARX on two look-back windows back to back (2d steps; '
-        'it nests the ARX; needs rls_expert and d = p)')),
-    'rls_stacked': (True, _descriptor(
-        "adaptive: add the in-situ RLS expert on the window and the model experts' forecasts "
-        '(linear stacking)')),
-    'rls_forgetting': (DEFAULTS.rls_forgetting, _descriptor(
-        'forgetting factor of the RLS expert, (0, 1]', low=0.9, high=1.0)),
-    'rls_ridge': (DEFAULTS.rls_ridge, _descriptor(
-        'ridge of the RLS prior (P = I / ridge)', low=1e-6, high=1e6)),
-    'mixture_discount': (DEFAULTS.mixture_discount, _descriptor(
-        "per-tick discount of the experts' squared errors, (0, 1]", low=0.9, high=1.0)),
-    'rls_warmup': (DEFAULTS.rls_warmup, _descriptor(
-        'RLS updates before the RLS expert joins the mixture (level with the best expert)')),
-    'mixture_eta_scale': (DEFAULTS.mixture_eta_scale, _descriptor(
-        'learning rate of the exponential weights, in units of 1 / (8 s) with s the best '
-        "expert's discounted mean squared error (mixture_scale_free) or R^2 (largest roll "
-        'seen, squared)', low=1e-3, high=1e4)),
-    'mixture_scale_free': (DEFAULTS.mixture_scale_free, _descriptor(
-        "learning rate per step from the best expert's error (true) or from the roll range "
-        '(false: the exp-concave rate with its regret bound at mixture_eta_scale 1)')),
-    'mixture_warmup': (DEFAULTS.mixture_warmup, _descriptor(
-        'matured truths per step before the weights leave the first expert')),
-    'interval_adapt_rate': (DEFAULTS.interval_adapt_rate, _descriptor(
-        'adaptive intervals: quantile-tracking step as a fraction of the start quantile',
-        low=1e-4, high=1.0)),
-    'runtime': ('auto', _descriptor(
-        'inference runtime: auto (ONNX Runtime when it reproduces the TorchScript output, '
-        'else TorchScript), onnxruntime or torchscript')),
-    'imu_topic': ('imu', _descriptor(
-        'sensor_msgs/Imu input; roll from the orientation', read_only=False)),
-    'wave_height_topic': ('wave_height', _descriptor(
-        'prefix of the PointStamped gauge inputs <prefix>/<gauge>, elevation in point.z',
-        read_only=False)),
-    'gauge_names': (list(GAUGES), _descriptor('wave gauges to subscribe to')),
-    'forecast_topic': ('roll_forecast', _descriptor(
-        'Float64MultiArray output; the JointTrajectory goes to <forecast_topic>/trajectory')),
-    'max_input_staleness': (grid.DEFAULT_MAX_GAP, _descriptor(
-        's: the longest spacing of samples ever interpolated over (the ceiling of the gap '
-        'rule), and the age at which /diagnostics calls an input dropped out', read_only=False,
-        low=0.01, high=10.0)),
-    'max_roll': (input_checks.DEFAULT_MAX_ROLL, _descriptor(
-        'rad: an IMU roll beyond this is rejected as physically impossible', read_only=False,
-        low=0.1, high=math.pi)),
-    'max_wave_elevation': (input_checks.DEFAULT_MAX_ELEVATION, _descriptor(
-        'm: a gauge elevation beyond this is rejected as physically impossible',
-        read_only=False, low=0.01, high=1000.0)),
-    'gauge_frozen_after': (input_checks.DEFAULT_FROZEN_AFTER, _descriptor(
-        's: a gauge repeating one value this long is frozen; its samples are rejected',
-        read_only=False, low=0.05, high=60.0)),
-    'interval_level': (0.9, _descriptor(
-        'coverage of the interval published on <forecast_topic>/interval; static: a level '
-        'the model was calibrated for; adaptive: any level', read_only=False, low=0.01,
-        high=0.99)),
-    'max_future_stamp': (DEFAULTS.max_future_stamp, _descriptor(
-        's: a header stamp further ahead of the node clock (sim time with use_sim_time) is '
-        'rejected; a stamp that is not positive or not finite always is', read_only=False,
-        low=0.0, high=1e9)),
-    'tick_budget': (0.02, _descriptor(
-        's: a message callback (decode, checks, at most one forecast and its publication) '
-        'taking longer is counted and reported as WARN in /diagnostics', read_only=False,
-        low=1e-4, high=10.0)),
-    'publish_trajectory': (True, _descriptor(
-        'also publish the stamped JointTrajectory', read_only=False)),
-    'diagnostics_period': (1.0, _descriptor(
-        's between /diagnostics messages', read_only=False, low=0.1, high=60.0)),
-}
-
-
-def check_parameter(name, value, meta=None):
-    """Return why ``value`` is not acceptable for parameter ``name``, or None."""
-    if value is None and isinstance(PARAMETERS.get(name, (None,))[0], list):
-        value = []  # -p name:=[] is an untyped empty list (rclpy: not set)
-    if name in ('imu_topic', 'wave_height_topic', 'forecast_topic'):
-        try:
-            validate_topic_name(value)
-        except Exception as error:  # rclpy raises InvalidTopicNameException with the reason
-            return f'{name}: {error}'.splitlines()[0]
-    if name == 'model_path' and value and not pathlib.Path(value).is_file():
-        return f'model_path {value!r} is not a file'
-    return live.check_setting(name, value, meta)
 
 
 class RollForecaster(Node):
@@ -211,57 +75,21 @@ class RollForecaster(Node):
         super().__init__('roll_forecaster')
         self.forecaster = None  # until the parameters are declared and the model is loaded
         self.add_on_set_parameters_callback(self._on_set_parameters)
-        value = {}
-        for name, (default, descriptor) in PARAMETERS.items():
-            try:
-                self.declare_parameter(name, default, descriptor)
-                value[name] = self.get_parameter(name).value
-            except ParameterUninitializedException:  # -p name:=[] (an untyped empty list)
-                if not isinstance(default, list):
-                    raise cli.UserError(f'parameter {name} has no value') from None
-                value[name] = []
-            except (InvalidParameterTypeException, InvalidParameterValueException) as error:
-                raise cli.UserError(str(error).splitlines()[0]) from None
-        for name in ('channels', 'lookback', 'horizon', 'interval_warmup', 'rls_warmup'):
-            reason = check_parameter(name, value[name])
-            if reason:
-                raise cli.UserError(reason)
-        settings = live.Settings(**{name: value[name] for name in SETTINGS})
-        settings.gauge_names, settings.channels = tuple(settings.gauge_names), tuple(
-            settings.channels)
-        if value['model_path']:
-            settings.rls_expert = settings.rls_stacked = settings.rls_long = False
-            models = [value['model_path']]
-        else:
-            models = [install.shipped_model(name) for name in value['expert_models']]
-        self.forecaster = live.LiveForecaster(models, settings)
+        value = declare_parameters(self)
+        self.forecaster = live.LiveForecaster(*forecaster_arguments(value))
         fc = self.forecaster
+        for expert in fc.candidates:  # a file run through torch says so, once
+            if expert.load_warning:
+                self.get_logger().warning(expert.load_warning)
         clock = self.get_clock()
         fc.clock = lambda: clock.now().nanoseconds * 1e-9
         self.meta, self.p, self.dt = fc.meta, fc.p, fc.dt
-        self.dt_ns = round(self.dt * 1e9)
-        self.publish_trajectory = value['publish_trajectory']
-        self.tick_budget = value['tick_budget']
-        self.over_budget = 0  # message callbacks (each at most one tick) over tick_budget
-        self.over_budget_total = 0
-        self.over_budget_longest = 0.0
-        self.jumps_reported = 0
-        self.rate_since = time.monotonic()
+        self.diagnostics = Diagnostics(self.get_fully_qualified_name(), value['tick_budget'])
         self.topics = {}
         self.subscriptions_by_channel = {}
         self._subscribe(value['imu_topic'], value['wave_height_topic'])
-        self.forecast_pub = self._publisher(Float64MultiArray, value['forecast_topic'])
-        self.trajectory_pub = self._publisher(
-            JointTrajectory, value['forecast_topic'] + '/trajectory')
-        self.interval_pub = None
-        if fc.intervals is not None or fc.adaptive:
-            self.interval_pub = self._publisher(
-                Float64MultiArray, value['forecast_topic'] + '/interval')
-        self.weights_pub = None
-        if fc.adaptive:
-            self.weights_pub = self._publisher(
-                Float64MultiArray, value['forecast_topic'] + '/expert_weights')
-        self._make_output_messages()
+        self.outputs = ForecastOutputs(self._publisher, value['forecast_topic'], fc,
+                                       value['publish_trajectory'])
         self.diagnostics_pub = self._publisher(DiagnosticArray, '/diagnostics')
         self.diagnostics_timer = self.create_timer(value['diagnostics_period'], self._diagnose)
         self.inputs_logged = False
@@ -277,43 +105,9 @@ class RollForecaster(Node):
         self.left_out_logged = set()
         self._log_left_out()
 
-    def _log_left_out(self):
-        for name, why in self.forecaster.left_out.items():
-            if name not in self.left_out_logged:
-                self.left_out_logged.add(name)
-                self.get_logger().warning(f'expert {name} left out: {why}')
-
-    def _log_ready(self):
-        """Say what forecasts, from which inputs (once they are chosen)."""
-        fc = self.forecaster
-        self.inputs_logged = True
-        self._log_left_out()
-        if fc.adaptive:
-            self.get_logger().info(
-                f'inputs present: {list(fc.inputs_present)} of {list(fc.inputs)}')
-        if fc.stalled:
-            self.get_logger().error(fc.stalled)
-            return
-        inputs = {c: self.topics[c] for c in fc.channels}
-        self.get_logger().info(
-            f"model {fc.meta['arch']} "
-            f'd={fc.d} p={self.p} dt={self.dt} channels={list(fc.channels)} from '
-            f'{fc.model_path}; experts {fc.names}; runtime {fc.runtime_note}; inputs {inputs}; '
-            f'intervals: {fc.interval_source()}')
-
     def _publisher(self, message_type, topic):
         return self.create_publisher(
             message_type, topic, OUTPUT_QOS, event_callbacks=PUBLISHER_EVENTS)
-
-    def _make_output_messages(self):
-        """Serialize the output messages once; each tick only writes its numbers into them."""
-        p, experts = self.p, max(len(self.forecaster.names), 1)
-        self.forecast_out = outputs.float64_array([('horizon', p, p)], p)
-        self.interval_out = outputs.float64_array(
-            [('bound', 2, 2 * p), ('horizon', p, p)], 2 * p)
-        self.weights_out = outputs.float64_array(
-            [('expert', experts, experts * p), ('horizon', p, p)], experts * p)
-        self.trajectory_out = outputs.trajectory('roll', 'base_link', self.dt_ns, p)
 
     def _subscribe(self, imu_topic, wave_height_topic):
         """(Re-)subscribe to the inputs; a new source never shares a window with the old one."""
@@ -348,6 +142,7 @@ class RollForecaster(Node):
         """
         decode = TYPESTORE.deserialize_cdr
         clock = time.perf_counter
+        diagnostics = self.diagnostics
 
         def on_message(data):
             start = clock()
@@ -359,46 +154,9 @@ class RollForecaster(Node):
             else:
                 callback(message)
             elapsed = clock() - start
-            if elapsed > self.tick_budget:  # the watchdog: counted, reported as WARN
-                self.over_budget += 1
-                self.over_budget_longest = max(self.over_budget_longest, elapsed)
+            if elapsed > diagnostics.tick_budget:  # the watchdog: counted, reported as WARN
+                diagnostics.count_over_budget(elapsed)
         return on_message
-
-    def _on_set_parameters(self, parameters):
-        fc = self.forecaster
-        for parameter in parameters:
-            reason = check_parameter(parameter.name, parameter.value,
-                                     None if fc is None else fc.meta)
-            if reason:
-                return SetParametersResult(successful=False, reason=reason)
-        for parameter in parameters:
-            if fc is None:
-                break  # still declaring: __init__ reads the values itself
-            if parameter.name == 'max_input_staleness':
-                fc.set_max_input_staleness(parameter.value)
-            elif parameter.name == 'tick_budget':
-                self.tick_budget = parameter.value
-            elif parameter.name == 'publish_trajectory':
-                self.publish_trajectory = parameter.value
-            elif parameter.name == 'diagnostics_period':
-                self.diagnostics_timer.cancel()
-                self.destroy_timer(self.diagnostics_timer)
-                self.diagnostics_timer = self.create_timer(parameter.value, self._diagnose)
-            elif parameter.name == 'max_future_stamp':
-                fc.settings.max_future_stamp = parameter.value
-            elif parameter.name == 'max_wave_elevation':
-                fc.settings.max_wave_elevation = parameter.value
-            elif parameter.name == 'max_roll':
-                fc.settings.max_roll = parameter.value
-            elif parameter.name == 'gauge_frozen_after':
-                fc.set_gauge_frozen_after(parameter.value)
-            elif parameter.name == 'interval_level':
-                fc.set_interval_level(parameter.value)
-            elif parameter.name == 'imu_topic':
-                self._subscribe(parameter.value, self.get_parameter('wave_height_topic').value)
-            elif parameter.name == 'wave_height_topic':
-                self._subscribe(self.get_parameter('imu_topic').value, parameter.value)
-        return SetParametersResult(successful=True)
 
     @staticmethod
     def _stamp(header):
@@ -438,151 +196,84 @@ class RollForecaster(Node):
                 throttle_duration_sec=WARN_THROTTLE)
         if fc.chosen and not self.inputs_logged:
             self._log_ready()
-            self._make_output_messages()  # the experts' count is known now
+            self.outputs.make_messages()  # the experts' count is known now
         not_finite = fc.not_finite
-        for _ in range(live.TICKS_PER_SAMPLE):  # a sensor slower than the grid: several ticks
+        for _ in range(TICKS_PER_SAMPLE):  # a sensor slower than the grid: several ticks
             tick = fc.forecast()
             if tick is None:
                 break
-            self._publish(tick, fc.roll)
+            self.outputs.publish(tick, fc.roll)
             fc.learn()  # the truths that matured at this tick: after the forecast is out
         if fc.not_finite != not_finite:
             self.get_logger().error('the model returned a non-finite forecast; not published',
                                     throttle_duration_sec=WARN_THROTTLE)
 
-    def _publish(self, tick, roll):
-        # An output nobody subscribes to is not built (a consumer typically takes one form).
-        if self.forecast_pub.get_subscription_count():
-            self.forecast_out.values[:] = roll
-            self.forecast_pub.publish(self.forecast_out.serialized())
-        if self.interval_pub is not None and self.interval_pub.get_subscription_count():
-            bounds = self.forecaster.interval()  # None until adaptive intervals have started
-            if bounds is not None:
-                self.interval_out.values[:self.p], self.interval_out.values[self.p:] = bounds
-                self.interval_pub.publish(self.interval_out.serialized())
-        if self.publish_trajectory and self.trajectory_pub.get_subscription_count():
-            self.trajectory_out.set_stamp(*divmod(tick * self.dt_ns, 10**9))
-            self.trajectory_out.values[:] = roll
-            self.trajectory_pub.publish(self.trajectory_out.serialized())
-        if self.weights_pub is not None and self.weights_pub.get_subscription_count():
-            self.weights_out.values[:] = self.forecaster.expert_weights().ravel()
-            self.weights_pub.publish(self.weights_out.serialized())
+    def _log_left_out(self):
+        for name, why in self.forecaster.left_out.items():
+            if name not in self.left_out_logged:
+                self.left_out_logged.add(name)
+                self.get_logger().warning(f'expert {name} left out: {why}')
 
-    def _interval_summary(self):
-        return self.forecaster.interval_source()
-
-    def _input_status(self, channel, stale, staleness_limit, rejected):
-        """Return (level, message) for one input over the last diagnostics period."""
+    def _log_ready(self):
+        """Say what forecasts, from which inputs (once they are chosen)."""
         fc = self.forecaster
-        source = 'IMU' if channel == 'roll' else f"gauge {channel[len('wave_'):]}"
-        if stale > staleness_limit:
-            age = 'no message yet' if math.isinf(stale) else f'no message for {stale:.3g} s'
-            topic = self.topics[channel]
-            publishers = self.count_publishers(topic)
-            cause = (f'{publishers} publisher(s) on {topic}: check their message type, QoS '
-                     'and stamps against this node (ros2 topic info -v)' if publishers
-                     else f'nothing publishes {topic}')
-            return DiagnosticStatus.ERROR, f'{source} dropped out ({age}): no forecasts; {cause}'
-        if channel != 'roll' and fc.frozen_since[channel] is not None:
-            return DiagnosticStatus.ERROR, f'{source} frozen: {fc.rejected_reason[channel]}'
-        if rejected:
-            level = DiagnosticStatus.WARN if channel == 'roll' else DiagnosticStatus.ERROR
-            return level, (f'{source}: {rejected} samples rejected '
-                           f'({fc.rejected_reason[channel]}); no forecast over them')
-        return DiagnosticStatus.OK, 'ok'
+        self.inputs_logged = True
+        self._log_left_out()
+        if fc.adaptive:
+            self.get_logger().info(
+                f'inputs present: {list(fc.inputs_present)} of {list(fc.inputs)}')
+        if fc.stalled:
+            self.get_logger().error(fc.stalled)
+            return
+        inputs = {c: self.topics[c] for c in fc.channels}
+        self.get_logger().info(
+            f"model {fc.meta['arch']} "
+            f'd={fc.d} p={self.p} dt={self.dt} channels={list(fc.channels)} from '
+            f'{fc.model_path}; experts {fc.names}; runtime {fc.runtime_note}; inputs {inputs}; '
+            f'intervals: {fc.interval_source()}')
+
+    def _on_set_parameters(self, parameters):
+        fc = self.forecaster
+        for parameter in parameters:
+            reason = check_parameter(parameter.name, parameter.value,
+                                     None if fc is None else fc.meta)
+            if reason:
+                return SetParametersResult(successful=False, reason=reason)
+        for parameter in parameters:
+            if fc is None:
+                break  # still declaring: __init__ reads the values itself
+            if parameter.name == 'max_input_staleness':
+                fc.set_max_input_staleness(parameter.value)
+            elif parameter.name == 'tick_budget':
+                self.diagnostics.tick_budget = parameter.value
+            elif parameter.name == 'publish_trajectory':
+                self.outputs.publish_trajectory = parameter.value
+            elif parameter.name == 'diagnostics_period':
+                self.diagnostics_timer.cancel()
+                self.destroy_timer(self.diagnostics_timer)
+                self.diagnostics_timer = self.create_timer(parameter.value, self._diagnose)
+            elif parameter.name == 'max_future_stamp':
+                fc.settings.max_future_stamp = parameter.value
+            elif parameter.name == 'max_wave_elevation':
+                fc.settings.max_wave_elevation = parameter.value
+            elif parameter.name == 'max_roll':
+                fc.settings.max_roll = parameter.value
+            elif parameter.name == 'gauge_frozen_after':
+                fc.set_gauge_frozen_after(parameter.value)
+            elif parameter.name == 'interval_level':
+                fc.set_interval_level(parameter.value)
+            elif parameter.name == 'imu_topic':
+                self._subscribe(parameter.value, self.get_parameter('wave_height_topic').value)
+            elif parameter.name == 'wave_height_topic':
+                self._subscribe(self.get_parameter('imu_topic').value, parameter.value)
+        return SetParametersResult(successful=True)
 
     def _diagnose(self):
-        fc = self.forecaster
         now = self.get_clock().now().nanoseconds * 1e-9
-        elapsed = max(time.monotonic() - self.rate_since, 1e-9)
-        self.rate_since = time.monotonic()
         staleness_limit = self.get_parameter('max_input_staleness').value
-        array = DiagnosticArray()
-        array.header.stamp = self.get_clock().now().to_msg()
-        name = self.get_fully_qualified_name()
-        for channel in fc.channels:
-            newest = fc.assembler.buffers[channel].newest
-            stale = math.inf if newest is None else now - newest
-            received, rejected = fc.take_period_counts(channel)
-            status = DiagnosticStatus(name=f'{name}: input {channel}', hardware_id=name)
-            status.level, status.message = self._input_status(
-                channel, stale, staleness_limit, rejected)
-            status.values = _key_values(
-                topic=self.topics[channel], rate_hz=received / elapsed,
-                staleness_s=stale, buffer_fill=fc.assembler.fill(channel),
-                rejected_samples=fc.rejected_total[channel], rejected_last_period=rejected)
-            array.status.append(status)
-        latencies = fc.take_latencies()
-        model = DiagnosticStatus(name=f'{name}: model', hardware_id=name,
-                                 level=DiagnosticStatus.OK, message='ok')
-        model.values = _key_values(
-            arch=fc.meta['arch'], d=fc.d, p=self.p, dt=self.dt,
-            channels=','.join(fc.channels), path=fc.model_path, runtime=fc.runtime_note,
-            inference_latency_mean_ms=1e3 * sum(latencies) / len(latencies) if latencies else 0.0,
-            inference_latency_max_ms=1e3 * max(latencies, default=0.0),
-            forecasts_published=fc.forecasts, forecasts_not_finite=fc.not_finite,
-            ticks_skipped=fc.assembler.skipped_ticks,
-            samples_out_of_order=fc.assembler.out_of_order, restarts=fc.assembler.restarts,
-            interval_level=fc.settings.interval_level if fc.intervals is not None else 'none',
-            intervals=self._interval_summary(),
-            inputs_present=','.join(fc.inputs_present) if fc.chosen else 'choosing',
-            experts_left_out='; '.join(f'{n} {why}' for n, why in fc.left_out.items()) or 'none',
-            samples_of_inputs_left_out=sum(fc.ignored.values()),
-            warming_up_ticks=fc.warming_up)
-        if not fc.chosen:
-            watched, settle = fc.settle_progress()
-            model.message = (f'choosing the inputs: {watched:.3g} of {settle:g} s of IMU stamps '
-                             f'watched, waiting for {list(fc.inputs)}')
-        elif fc.stalled:
-            model.level, model.message = DiagnosticStatus.ERROR, fc.stalled
-        elif fc.adaptive and not fc.mixture.active.any():
-            updates = max((learner.updates for _, learner, _ in fc.learners), default=0)
-            model.message = (f'warming up: RLS {updates}/{fc.settings.rls_warmup} updates, '
-                             f'{fc.warming_up} ticks not published yet')
-        if fc.adaptive:
-            learning = fc.take_learn_latencies()
-            ready = bool(fc.names)  # the experts exist once the inputs are chosen
-            model.values += _key_values(
-                learning_latency_mean_ms=1e3 * sum(learning) / len(learning) if learning else 0.0,
-                learning_latency_max_ms=1e3 * max(learning, default=0.0),
-                experts=','.join(fc.names) or 'none yet',
-                expert_weight_mean=','.join(
-                    f'{w:.4f}' for w in fc.expert_weights().mean(axis=1)) if ready else 'none',
-                expert_trailing_rmse_deg=','.join(
-                    f'{math.degrees(r):.4f}' for r in fc.mixture.trailing_rmse())
-                if ready else 'none',
-                rls_resets=','.join(str(learner.resets) for _, learner, _ in fc.learners)
-                if ready and fc.learners else 'none')
-        jumps = fc.assembler.jumps_forward - self.jumps_reported
-        self.jumps_reported = fc.assembler.jumps_forward
-        channel = fc.assembler.last_jump_channel
-        model.values += _key_values(
-            clock_jumps_forward=fc.assembler.jumps_forward,
-            last_jump_input=self.topics.get(channel, 'none') if channel else 'none')
-        if jumps:
-            model.level = DiagnosticStatus.WARN
-            model.message = (f'{jumps} forward clock jump(s) in the last period, the last on '
-                             f'{self.topics.get(channel, channel)}: the grid restarted there')
-        over, self.over_budget = self.over_budget, 0
-        self.over_budget_total += over
-        model.values += _key_values(
-            callbacks_over_budget=self.over_budget_total, tick_budget_ms=1e3 * self.tick_budget,
-            longest_callback_ms=1e3 * self.over_budget_longest)
-        if over:
-            model.level = DiagnosticStatus.WARN
-            model.message = (f'{over} message callbacks over the {1e3 * self.tick_budget:.3g} ms '
-                             f'budget in the last period (longest so far '
-                             f'{1e3 * self.over_budget_longest:.3g} ms)')
-        if fc.not_finite:
-            model.level = DiagnosticStatus.ERROR
-            model.message = f'{fc.not_finite} non-finite forecasts withheld'
-        array.status.append(model)
-        self.diagnostics_pub.publish(array)
-
-
-def _key_values(**values):
-    return [KeyValue(key=k, value=f'{v:.6g}' if isinstance(v, float) else str(v))
-            for k, v in values.items()]
+        self.diagnostics_pub.publish(self.diagnostics.report(
+            self.forecaster, self.topics, now, self.get_clock().now().to_msg(), staleness_limit,
+            self.count_publishers))
 
 
 @cli.run_main
@@ -595,55 +286,26 @@ def main(argv=None):
                         help='lean: roll_forecaster.ros.executor.LeanExecutor (less CPU); '
                         "rclpy: rclpy's SingleThreadedExecutor (default: %(default)s)")
     options = parser.parse_args(remove_ros_args(args)[1:])
-    faulthandler.enable(all_threads=True)  # a fatal signal prints every thread's stack first
-    torch.set_num_threads(1)  # one core: the hot path must not compete with the executor
+    process.prepare()  # every thread's stack on a fatal signal
     stop = SignalStop()  # before rclpy.init: the signals end the spin in order (ros/signals.py)
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     node = None
     executor = EXECUTORS[options.executor]()
     try:
         node = RollForecaster()
-        _release_startup_memory()
+        process.release_startup_memory()
         stop.wake_on(node)
         executor.add_node(node)
         stop.spin(executor, WAKE_PERIOD)
     except ExternalShutdownException:
         pass
     finally:
-        # Bounded shutdown: should rclpy's teardown block (two threads, one lock), faulthandler's
-        # own C thread prints every thread's stack and ends the process (exit 1) after this.
-        faulthandler.dump_traceback_later(SHUTDOWN_DEADLINE, exit=True)
+        process.bound_shutdown()  # should rclpy's teardown block: every stack, then exit 1
         executor.shutdown()
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
-    exit_now(0)
-
-
-def _release_startup_memory():
-    """
-    Give the heap freed after start-up back to the OS (glibc's ``malloc_trim``).
-
-    Loading the experts builds their ONNX graphs, the fused graph and its checks in Python
-    (tens of MB, freed once the sessions exist); glibc keeps freed heap mapped, so the node's
-    RSS would carry it for the life of the process (22 MB of the default set here).
-    """
-    try:
-        ctypes.CDLL(ctypes.util.find_library('c') or 'libc.so.6').malloc_trim(0)
-    except (OSError, AttributeError):  # not glibc: nothing to give back this way
-        pass
-
-
-def exit_now(code):
-    """
-    End the process once the node is shut down and its logs are flushed, without teardown.
-
-    Everything ROS is released in a few ms; the interpreter's own teardown (the finalizers of
-    torch and ONNX Runtime) took another 1.0-1.3 s here, which a supervisor that stops the node
-    with SIGINT or SIGTERM should not wait for (issue 13: exit 0 within 1 s in every state).
-    """
-    rclpy.logging.shutdown()
-    cli.exit_without_teardown(code)
+    process.exit_now(0)
 
 
 if __name__ == '__main__':

@@ -3,7 +3,8 @@ The ROS rig of the benchmarks: drive an installed node over loopback DDS and tim
 
 ``SensorRig`` publishes IMU and gauge messages on a schedule from this process and times the
 forecasts that come back; ``drive`` runs a node process against it and reads its CPU and RSS from
-/proc; ``serve_null_node`` is the framework floor (the node's inputs with no-op callbacks).
+/proc; ``serve_null_node`` is the framework floor (the node's inputs with no-op callbacks);
+``bench_nodes`` is the ``node`` part of ``bench``: every variant, the baseline and the floors.
 ``roll_forecaster.bench`` is the command line that writes docs/benchmarks.md from these.
 """
 
@@ -18,21 +19,15 @@ import time
 
 import numpy as np
 from roll_forecaster import cli
-from roll_forecaster.data.grid import first_tick
-from roll_forecaster.forecast import artifact, live
+from roll_forecaster.data.ticks import first_tick
+from roll_forecaster.forecast import live, model_file
+from roll_forecaster.forecast.bench_report import percentiles_us
 from roll_forecaster.ros.executor import LeanExecutor
 from roll_forecaster.ros.install import installed_environment
 from roll_forecaster.ros.signals import SignalStop
 from tqdm import tqdm
 
 GAUGE_RATE = 20.0  # Hz, as in the simulated bags
-
-
-def percentiles_us(samples_ns):
-    """Return p50 / p99 / max in microseconds."""
-    samples = np.asarray(samples_ns, dtype=np.float64) / 1e3
-    return {'p50': float(np.percentile(samples, 50)), 'p99': float(np.percentile(samples, 99)),
-            'max': float(samples.max()), 'n': int(samples.size)}
 
 
 def proc_cpu_seconds(pid):
@@ -212,7 +207,7 @@ def bench_node(prefix, model_path, imu_rate, duration, node_args=(), all_outputs
     """
     env, node_exe = installed_node(prefix)
     model_args = ['-p', f'model_path:={model_path}'] if model_path else []  # None: the mixture
-    _, meta = artifact.load(model_path or shipped_model(live.SHIPPED_EXPERTS[0], prefix))
+    meta = model_file.read(model_path or shipped_model(live.SHIPPED_EXPERTS[0], prefix))[0]
     rig, result = drive([str(node_exe), *node_args, '--ros-args', *model_args], env, imu_rate,
                         duration, all_outputs)
     latencies, eligible, missed = rig.latencies(meta['dt'], meta['d'])
@@ -228,6 +223,33 @@ def bench_node(prefix, model_path, imu_rate, duration, node_args=(), all_outputs
 def shipped_model(name, prefix):
     """Path of a shipped model file in the install at ``prefix``."""
     return pathlib.Path(prefix) / 'roll_forecaster' / 'share' / 'roll_forecaster' / 'models' / name
+
+
+def bench_nodes(prefix, model_path, duration, baseline_install=None, baseline_label='baseline'):
+    """
+    Run the ``node`` part: this node's variants, the baseline install's node and the floors.
+
+    This node with one model and adaptive at 100 Hz and 1 kHz, with all outputs subscribed and
+    with ``--executor rclpy``; the node of ``baseline_install`` (an earlier commit) at 100 Hz
+    with one model and with its default; the rclpy and lean floors. Keys as in benchmarks.json.
+    """
+    results = {}
+    for rate in (100.0, 1000.0):
+        results[f'node_{rate:g}hz'] = bench_node(prefix, model_path, rate, duration)
+    for rate in (100.0, 1000.0):
+        results[f'node_{rate:g}hz_adaptive'] = bench_node(prefix, None, rate, duration)
+    results['node_100hz_all_outputs'] = bench_node(prefix, model_path, 100.0, duration,
+                                                   all_outputs=True)
+    results['node_100hz_rclpy_executor'] = bench_node(prefix, model_path, 100.0, duration,
+                                                      ('--executor', 'rclpy'))
+    if baseline_install:
+        results['node_100hz_baseline'] = dict(
+            bench_node(baseline_install, model_path, 100.0, duration), label=baseline_label)
+        results['node_100hz_baseline_adaptive'] = dict(
+            bench_node(baseline_install, None, 100.0, duration), label=baseline_label)
+    results['floor'] = {executor: bench_floor(prefix, executor, 100.0, duration)
+                        for executor in ('rclpy', 'lean')}
+    return results
 
 
 def serve_null_node(executor):
@@ -276,8 +298,8 @@ def serve_null_node(executor):
 def bench_floor(prefix, executor, imu_rate, duration):
     """CPU of the no-op node (``serve_null_node``) against the sensor rig."""
     env, _ = installed_node(prefix)
-    _, result = drive([sys.executable, '-m', 'roll_forecaster.bench', '--serve-null-node',
-                       executor], env, imu_rate, duration)
+    _, result = drive([sys.executable, '-m', 'roll_forecaster.ros.rig', executor], env,
+                      imu_rate, duration)
     return dict(result, executor=executor)
 
 
@@ -313,3 +335,7 @@ def bench_replay(prefix, bag, seconds):
     stats = percentiles_us(np.abs(error))
     return {'bag': str(bag), 'seconds': seconds, 'messages': int(len(error)),
             'abs_error_ms': {k: v / 1e3 if k != 'n' else v for k, v in stats.items()}}
+
+
+if __name__ == '__main__':  # the floor's own process (``bench_floor``): no torch, like the node
+    sys.exit(serve_null_node(sys.argv[1]))

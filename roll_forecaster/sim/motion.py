@@ -11,7 +11,7 @@ Time-domain ship motions: the Cummins equation for sway, heave, roll and pitch, 
 - ``C``: linear heave/pitch hydrostatics and the course-keeping sway spring; the roll restoring
   ``R`` is nonlinear: section integrals of the actual hull at the actual heel, heave, pitch
   and local
-  wave elevation along the hull (GZ curve + parametric excitation), ``hydro.RestoringStrips``;
+  wave elevation along the hull (GZ curve + parametric excitation), ``restoring.RestoringStrips``;
 - ``F_exc``: linear wave excitation (Froude-Krylov + diffraction, zero-speed BEM at the wave
   frequency) with the time dependence of the encounter frequency.
 

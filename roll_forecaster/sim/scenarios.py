@@ -3,17 +3,20 @@ The simulator's scenarios: what each preset runs, and the runner that simulates 
 
 A scenario is a JSON-serialisable dict (stored in every bag and array ``simulate`` writes);
 ``run_scenario`` turns it into the truth and sensor streams, ``bag_streams`` picks what its bag
-gets. ``simulate`` is the command line over this module, ``validation`` its report. A scenario
-with a ``hardware`` entry (``timing.from_args``) also gets hardware-like bag streams (per-channel
-rates, stamp jitter, dropouts, gyro noise, channels left out: ``timing``); without one,
-everything is as it always was.
+gets; ``single_scenario`` and ``noise_from_args`` make the scenario of the options without a
+preset. ``batch`` runs and writes them for ``simulate`` (the command line), ``validation`` checks
+them. A scenario with a ``hardware`` entry (``timing.from_args``) also gets hardware-like bag
+streams (per-channel rates, stamp jitter, dropouts, gyro noise, channels left out: ``timing``);
+without one, everything is as it always was.
 """
 
+from dataclasses import replace
 import time
 
 import numpy as np
 
 from roll_forecaster import __version__, CHANNELS, GAUGES
+from roll_forecaster.cli import UserError
 from roll_forecaster.sim.ship import KCS_MODEL
 
 GENERATOR = f'roll_forecaster.simulate {__version__}'
@@ -174,6 +177,36 @@ def make_scenario(name, heading, seed, duration, noise, hs, tp, speed, kg, compo
     if hardware is not None:
         scenario['hardware'] = hardware
     return scenario
+
+
+def noise_from_args(args, default):
+    """Sensor noise of the options (``--noise``, ``--noise-*``; ``default`` when not given)."""
+    from roll_forecaster.sim import sensors
+
+    base = {'none': sensors.NO_NOISE, 'sea': sensors.SEA_SENSORS, None: default}[args.noise]
+    given = {'roll_white': args.noise_roll_deg, 'roll_markov': args.noise_roll_bias_deg,
+             'gauge_white': args.noise_gauge_m, 'gauge_markov': args.noise_gauge_bias_m}
+    changes = {key: float(np.deg2rad(value)) if key.startswith('roll') else value
+               for key, value in given.items() if value is not None}
+    for key, value in changes.items():
+        if value < 0:
+            raise UserError(f'noise {key} must be >= 0, got {value}')
+    return replace(base, **changes)
+
+
+def single_scenario(args):
+    """Make the scenario of the options without a preset (``args``: ``simulate.parse_args``)."""
+    from roll_forecaster.sim import sensors
+    noise = noise_from_args(args, sensors.NO_NOISE)
+    duration = args.duration if args.duration_given else DEFAULTS['duration']
+    spreading = (args.spreading_s or 15.0) if args.short_crested else None
+    name = args.name or f'sim_{heading_name(args.heading)}_s{args.seed}'
+    if any(c in name for c in '/\\') or name.startswith('.'):
+        raise UserError(f'--name {name!r} must be a plain file name stem')
+    return make_scenario(
+        name, args.heading, args.seed, duration, noise, args.hs, args.tp, args.speed, args.kg,
+        args.components, args.dt, args.imu_rate, args.gauge_rate, spreading,
+        hardware=args.hardware)
 
 
 def paper_scenarios(args):

@@ -1,0 +1,176 @@
+"""
+The adaptive mode's work at each tick: the experts, the in-situ learners and their mixture.
+
+``AdaptiveMixture`` is the part of ``roll_forecaster.forecast.live.LiveForecaster`` that runs
+once the inputs are chosen with more than one expert, or an RLS one (ROS-free). At tick k every
+expert forecasts from the window (``_adapt``), the in-situ recursive-least-squares experts
+(``online.RecursiveLeastSquares``: the ARX on the window, the long ARX on two windows back to
+back, the stacked one on the window and the model experts' forecasts) join them, and the
+mixture (``online.ExponentialWeights``) combines them per step. ``learn`` scores the step-j
+forecasts of tick k - j against the roll of tick k, updates the weights, lets the learners take
+the window of tick k - p and its truths, and hands the mixture's misses to the intervals
+(``roll_forecaster.forecast.coverage``). A ring of the last p + 1 ticks holds what is still
+waiting for its truth; every piece restarts with the grid (``_restart_online``).
+"""
+
+import math
+import time
+
+import numpy as np
+from roll_forecaster.forecast import conformal, online
+
+
+class AdaptiveMixture:
+    """The experts' mixture and the in-situ learners of ``LiveForecaster`` (a mixin of it)."""
+
+    def _make_online(self, m, stacked):
+        s, n = self.settings, len(self.names)
+        window_features = self.d * len(self.channels)
+        # The in-situ least-squares experts, as (index in the mixture, RLS, kind): one on the
+        # window (the ARX, 'window'), one on the window of tick k - d and that of k back to
+        # back ('long': 2d ticks; it nests the ARX; where the earlier window is missing, after a
+        # start or a dropout, it forecasts as the ARX does), one on the window and the model
+        # experts' forecasts of the tick ('stacked': linear stacking, it nests the ARX too).
+        self.learners = []
+        if 'rls' in self.names:
+            self.learners.append((m, online.RecursiveLeastSquares(
+                window_features, self.p, s.rls_forgetting, s.rls_ridge), 'window'))
+        if self.long:
+            self.learners.append((m + 1, online.RecursiveLeastSquares(
+                2 * window_features, self.p, s.rls_forgetting, s.rls_ridge), 'long'))
+        if stacked:
+            self.learners.append((n - 1, online.RecursiveLeastSquares(
+                window_features + m * self.p, self.p, s.rls_forgetting, s.rls_ridge),
+                'stacked'))
+        self.rls = self.learners[0][1] if 'rls' in self.names else None
+        self.mixture = online.ExponentialWeights(
+            n, self.p, s.mixture_discount, s.mixture_eta_scale, s.mixture_warmup,
+            scale_free=s.mixture_scale_free, held_out=tuple(i for i, _, _ in self.learners))
+        self.stacked_features = np.zeros(window_features + m * self.p)
+        self._start_intervals()
+        size = self.p + 1  # the forecasts of the last p ticks are still waiting for truths
+        self.ring_tick = np.full(size, -1, dtype=np.int64)
+        self.ring_valid = np.zeros(size, dtype=bool)
+        self.ring_predictions = np.zeros((size, n, self.p))
+        self.ring_combined = np.zeros((size, self.p))
+        self.ring_scale = np.ones(size)
+        self.ring_q = np.full((size, self.p), np.inf)  # the q each interval was issued with
+        self.ring_features = np.zeros((size, self.d * len(self.channels)))
+        self.ring_long = np.zeros((size, 2 * self.d * len(self.channels)))
+        self.ring_long_valid = np.zeros(size, dtype=bool)
+        self.ring_roll = np.zeros((size, self.d))  # the roll column of each tick's window
+        self.predictions = np.zeros((n, self.p))
+        self.steps = np.arange(1, self.p + 1)  # the step-j forecast of tick k matures at k + j
+
+    def _adapt(self, tick):
+        """
+        Forecast tick k with what the mixture and the learners know from ticks before k.
+
+        The truths that mature at k (the roll its window ends on) wait for ``learn``, so the
+        path from a sample to its forecast holds only the experts and the combination.
+        """
+        window = self.window_array.astype(np.float64)
+        features = window.reshape(-1)
+        predictions = self.predictions
+        self.expert_set(self.window_input, predictions)
+        slot = tick % len(self.ring_tick)
+        if self.long:
+            earlier = (tick - self.d) % len(self.ring_tick)
+            known = self.ring_valid[earlier] and self.ring_tick[earlier] == tick - self.d
+            self.ring_long_valid[slot] = known
+            if known:
+                self.ring_long[slot, :len(features)] = self.ring_features[earlier]
+                self.ring_long[slot, len(features):] = features
+        for index, learner, kind in self.learners:
+            if kind == 'long':
+                predictions[index] = (learner.predict(self.ring_long[slot])
+                                      if self.ring_long_valid[slot] else predictions[index - 1])
+            else:
+                predictions[index] = learner.predict(
+                    self._learner_features(features, predictions, kind == 'stacked'))
+        combined = self.mixture.combine(predictions)
+        self.ring_tick[slot], self.ring_valid[slot] = tick, True
+        self.ring_predictions[slot] = predictions
+        self.ring_combined[slot] = combined
+        self.ring_features[slot] = features
+        self.ring_roll[slot] = window[:, self.roll_column]
+        self.ring_q[slot] = self.tracker.q if self.tracker is not None else np.inf
+        if self.intervals is not None:
+            self.ring_scale[slot] = conformal.window_scale(
+                window[None, :, self.roll_column], self.intervals['scale'],
+                self.intervals['scale_floor_rad'])[0]
+        self._learn_tick = tick
+        return combined
+
+    def learn(self):
+        """
+        Score what matured at the last tick forecast, and learn from it; then nothing to do.
+
+        The step-j forecast of tick k - j meets its truth, the roll of tick k, for j = 1..p;
+        the RLS experts take the window of tick k - p and the p rolls after it. The node calls
+        this after publishing the forecast of k; ``forecast`` calls it first when nobody did,
+        so the numbers are the same either way (and offline equals live).
+        """
+        tick, self._learn_tick = self._learn_tick, None
+        if tick is None:
+            return
+        start = time.perf_counter()
+        size = len(self.ring_tick)
+        roll = self.ring_roll[tick % size]
+        truth = roll[-1]
+        slots = (tick - self.steps) % size
+        matured = self.ring_valid[slots] & (self.ring_tick[slots] == tick - self.steps)
+        if matured.any():
+            slots, columns = slots[matured], self.steps[matured] - 1
+            self.mixture.score_steps(columns, self.ring_predictions[slots, :, columns].T, truth)
+            misses = np.abs(truth - self.ring_combined[slots, columns])
+            if self.tracker is not None:
+                issued = self.ring_q[slots, columns]
+                known = np.isfinite(issued)  # not those issued before the intervals started
+                self.tracker.score_steps(columns[known], (misses / self.ring_scale[slots])[known],
+                                         issued[known])
+            else:
+                self._take_early_errors(columns, misses)
+        slot = (tick - self.p) % size
+        if self.learners and self.ring_valid[slot] and self.ring_tick[slot] == tick - self.p:
+            target = roll[-self.p:]
+            for index, learner, kind in self.learners:
+                if kind == 'long':
+                    if not self.ring_long_valid[slot]:
+                        continue
+                    learner.update(self.ring_long[slot], target)
+                else:
+                    learner.update(self._learner_features(
+                        self.ring_features[slot], self.ring_predictions[slot],
+                        kind == 'stacked'), target)
+                if learner.updates == self.settings.rls_warmup:
+                    self.mixture.join(index)
+                elif learner.updates == 0:  # it reset: out until it has warmed up again
+                    self.mixture.active[index] = False
+        self.learn_latencies.append(time.perf_counter() - start)
+
+    def _learner_features(self, window_features, predictions, stacked):
+        """Return the regressors of an RLS expert: the window, and (stacked) the forecasts."""
+        if not stacked:
+            return window_features
+        out, split = self.stacked_features, len(window_features)
+        out[:split] = window_features
+        out[split:] = predictions[:len(self.experts)].reshape(-1)
+        if not math.isfinite(out[split:].sum()):  # an expert gone non-finite is out: zeros
+            np.nan_to_num(out[split:], copy=False)
+        return out
+
+    def _restart_online(self):
+        self._learn_tick = None
+        self.ring_valid[:] = False
+        if self.long:
+            self.ring_long_valid[:] = False
+        for _, learner, _ in self.learners:
+            learner.reset()
+        self.mixture.reset()
+        if self.tracker is not None:
+            self.tracker.reset()
+
+    def expert_weights(self):
+        """Return the mixture weights [N, p] (adaptive), or None."""
+        return self.mixture.weights if self.adaptive else None

@@ -1,0 +1,253 @@
+"""
+The report of ``bench``: docs/benchmarks.json and docs/benchmarks.md, the goals beside the figures.
+
+This module owns the goals (``GOALS``, ``FLEET_GOALS``) and the markdown: the model and experts
+tables, the node runs with their variants, baseline and floors (``node_section``), soak, replay,
+training before/after (``train_section``) and the fleet (``fleet_section``). It formats the
+result dictionaries that ``forecast.benchmarks``, ``forecast.train_runs`` and ``ros.rig`` return,
+and their one summary of timings (``percentiles_us``); it measures nothing, and imports no torch
+(the ROS rig's node runs use it).
+"""
+
+import json
+import os
+import pathlib
+
+import numpy as np
+from roll_forecaster import __version__
+
+GOALS = {
+    'model_p50_us': 150.0,
+    'node_p99_ms_100hz': 2.0,
+    'node_missed_ticks_1khz': 0,
+    'node_cpu_percent_100hz': 5.0,
+    'soak_rss_growth_mb': 5.0,
+}
+FLEET_GOALS = {'rss_ratio_band': 0.10, 'process_efficiency': 0.8}
+
+
+def percentiles_us(samples_ns):
+    """Return p50 / p99 / max in microseconds."""
+    samples = np.asarray(samples_ns, dtype=np.float64) / 1e3
+    return {'p50': float(np.percentile(samples, 50)), 'p99': float(np.percentile(samples, 99)),
+            'max': float(samples.max()), 'n': int(samples.size)}
+
+
+def node_section(results):
+    """Markdown of the node runs: this node, its variants, the baseline and the floors."""
+    first = results['node_100hz']
+    lines = [f"## Node end to end (gauges {first['gauge_rate_hz']:g} Hz, "
+             f"{first['duration_s']:g} s per run)", '',
+             'The installed node in its own process; the sensors and a raw (undecoded) '
+             'subscriber of `roll_forecast/trajectory` on LeanExecutor in this one (the node '
+             'builds only the outputs someone subscribes to; one run subscribes to all three). '
+             'Latency: '
+             'from the publication of the sample that completes a window to the arrival of '
+             "that window's trajectory. CPU: the node process's user + system time over the "
+             'run, in % of one core.', '',
+             '| run | IMU Hz | publish → forecast p50 / p99 / max ms | missed ticks | CPU % | '
+             'RSS start → end MB |', '|---|---|---|---|---|---|']
+    runs = [('this node (LeanExecutor), one model (model_path)', 'node_100hz'),
+            ('this node (LeanExecutor), one model (model_path)', 'node_1000hz'),
+            ('this node, default: adaptive mixture (4 models, 2 RLS)', 'node_100hz_adaptive'),
+            ('this node, default: adaptive mixture (4 models, 2 RLS)', 'node_1000hz_adaptive'),
+            ('this node, all three outputs subscribed', 'node_100hz_all_outputs'),
+            ("this node with `--executor rclpy` (rclpy's SingleThreadedExecutor)",
+             'node_100hz_rclpy_executor'),
+            (f"before: {results.get('node_100hz_baseline', {}).get('label')}, one model",
+             'node_100hz_baseline'),
+            (f"before: {results.get('node_100hz_baseline', {}).get('label')}, its default "
+             '(no model_path)', 'node_100hz_baseline_adaptive')]
+    for name, key in runs:
+        if key not in results:
+            continue
+        n, lat = results[key], results[key]['latency_ms']
+        lines.append(f"| {name} | {n['imu_rate_hz']:g} | {lat['p50']:.2f} / {lat['p99']:.2f} / "
+                     f"{lat['max']:.2f} | {n['missed_ticks']} of {n['eligible_ticks']} | "
+                     f"{n['cpu_percent_of_one_core']:.1f} | {n['rss_mb_start']:.1f} → "
+                     f"{n['rss_mb_end']:.1f} |")
+    floor_names = {'rclpy': 'floor: no-op rclpy node, SingleThreadedExecutor, rclpy messages',
+                   'lean': 'floor: no-op node, LeanExecutor, raw messages decoded by rosbags'}
+    for executor, f in results.get('floor', {}).items():
+        lines.append(f"| {floor_names[executor]} | {f['imu_rate_hz']:g} | – | – | "
+                     f"{f['cpu_percent_of_one_core']:.1f} | {f['rss_mb_start']:.1f} → "
+                     f"{f['rss_mb_end']:.1f} |")
+    if 'node_100hz_baseline' in results:
+        lines += ['', 'The baseline is the colcon install of an earlier commit, run by the same '
+                  'command: `git worktree add /tmp/base COMMIT`, `colcon build --packages-select '
+                  'roll_forecaster` in it, then `--baseline-install /tmp/base/install`.']
+    at_1khz = results.get('node_1000hz', {})
+    soak = results.get('soak')
+    soak_note = (f"; over the 10-minute soak {soak['latency_ms']['p99']:.2f} ms and "
+                 f"{soak['cpu_percent_of_one_core']:.2f} %" if soak else '')
+    adaptive = results.get('node_100hz_adaptive')
+    adaptive_note = (f"; the default adaptive node {adaptive['latency_ms']['p99']:.2f} ms and "
+                     f"{adaptive['cpu_percent_of_one_core']:.1f} %" if adaptive else '')
+    lines += ['', f"Goals: p99 ≤ {GOALS['node_p99_ms_100hz']} ms at 100 Hz (measured "
+              f"{first['latency_ms']['p99']:.2f} with one model{adaptive_note}); CPU ≤ "
+              f"{GOALS['node_cpu_percent_100hz']} % at 100 Hz (measured "
+              f"{first['cpu_percent_of_one_core']:.1f}){soak_note}; no "
+              f"missed tick at 1 kHz (missed {at_1khz.get('missed_ticks', '–')}).", '']
+    return lines
+
+
+def fleet_section(results):
+    """Markdown of the stream engine's figures (``train`` part)."""
+    f = results['fleet_train']
+    fleet = f['fleet']
+    lines = ['## Fleet training (stream engine, `torchrun`)', '',
+             f"Data: `{fleet['command']}` ({fleet['ships']} ships x {fleet['hours']:g} h, "
+             'KG, heading, Hs, Tp and seed varied per ship), simulated in '
+             f"{fleet['wall_s']:.0f} s wall over {fleet['jobs']} processes. Throughput on the "
+             f"first {f['throughput_bags']} bags, convlstmpnet_highway d = p = 20, "
+             f"{f['epochs']} epochs per run, one thread per process; windows/s = windows per "
+             'epoch / epoch time (steps and the validation pass), median over the epochs. '
+             'Fleet-year epoch: 50 ships x 1 year at 10 Hz = '
+             f"{f['fleet_year_windows']:.3g} windows at that rate.", '',
+             '| processes | device | batch per process (global) | lr | windows/s | '
+             'x one process, same batch | per-process efficiency | fleet-year epoch |',
+             '|---|---|---|---|---|---|---|---|']
+    single = {r['batch_per_process']: r['windows_per_s'] for r in f['throughput']
+              if r['processes'] == 1}
+    ceilings = {(r['processes'], r['batch_per_process']): r for r in f.get('independent', [])}
+    for r in f['throughput']:
+        speedup = r['windows_per_s'] / single[r['batch_per_process']]
+        days = f['fleet_year_windows'] / r['windows_per_s'] / 86400
+        how = 'torchrun, DDP' if r['processes'] > 1 else 'torchrun'
+        lines.append(f"| {r['processes']} ({how}) | {r['device']} | {r['batch_per_process']} "
+                     f"({r['global_batch']}) | {r['learning_rate']:.3g} | "
+                     f"{r['windows_per_s']:.0f} | {speedup:.2f} | "
+                     f"{speedup / r['processes']:.2f} | {days:.0f} days |")
+        ceiling = ceilings.get((r['processes'], r['batch_per_process']))
+        if ceiling:
+            speedup = ceiling['windows_per_s'] / single[r['batch_per_process']]
+            lines.append(f"| {r['processes']} independent runs at once, right after (no "
+                         f"gradient exchange: the machine's ceiling) | cpu | "
+                         f"{r['batch_per_process']} | | {ceiling['windows_per_s']:.0f} | "
+                         f"{speedup:.2f} | {speedup / r['processes']:.2f} | |")
+    for r in f['gpu'] if isinstance(f['gpu'], list) else []:
+        days = f['fleet_year_windows'] / r['windows_per_s'] / 86400
+        lines.append(f"| 1 | {r['device']} | {r['batch_per_process']} | | "
+                     f"{r['windows_per_s']:.0f} | | | {days:.1f} days |")
+    lines += ['', f"GPU: {f['gpu'] if isinstance(f['gpu'], str) else 'rows above'}. Goal: N "
+              f"processes >= {FLEET_GOALS['process_efficiency']} N x one process, up to the "
+              f'{os.cpu_count()} cores here.', '',
+              '| bags | engine | fit / validation / test windows | peak RSS MB | wall s |',
+              '|---|---|---|---|---|']
+    for r in f['memory_rss']:
+        w = r['windows']
+        windows = f"{w['fit']} / {w['validation']} / {w['test']}" if w else 'same'
+        lines.append(f"| {r['bags']} | {r['engine']} | {windows} | {r['peak_rss_mb']:.0f} | "
+                     f"{r['wall_s']:.0f} |")
+    stream = {r['bags']: r['peak_rss_mb'] for r in f['memory_rss'] if r['engine'] == 'stream'}
+    if len(stream) > 1:
+        low, high = min(stream), max(stream)
+        change = stream[high] / stream[low] - 1
+        lines += ['', f'Peak RSS of `train --bag` (one process, one epoch; VmHWM, the high-water '
+                  f'mark of its own address space) from {low} to {high} bags: '
+                  f"{100 * change:+.1f} % (goal within ±{100 * FLEET_GOALS['rss_ratio_band']:.0f}"
+                  ' %).', '']
+    return lines
+
+
+def train_section(results):
+    """Markdown of the one-process ``train`` runs: this checkout, the baseline and the ratio."""
+    t = results['train']
+    lines = ['## Training', '',
+             f"One `train` run of {t['arch']} on {', '.join(t['data'])}: {t['epochs']} "
+             f"epochs over {t['train_windows']} windows in {t['wall_s']:.1f} s = "
+             f"{t['windows_per_s']:.0f} windows/s (one thread).", '']
+    if 'runs' in t:
+        lines[-2] += (f" Median of {len(t['runs'])} runs of `{t['command']}`, each its own "
+                      'process (OMP_NUM_THREADS=1) timed from start to exit, start-up '
+                      'included; windows/s = fit windows x epochs run / wall.')
+    if 'baseline' in t:
+        before, ratio = t['baseline'], t['ratio']
+        lines += ['| train | epochs x fit windows | wall s | windows/s |', '|---|---|---|---|']
+        for name, side in ((f"before: {before['label']} (`{before['install']}`)", before),
+                           ('this checkout', t)):
+            lines.append(f"| {name} | {side['epochs']} x {side['train_windows']} | "
+                         f"{side['wall_s']:.2f} | {side['windows_per_s']:.0f} |")
+        lines += [f"| this checkout / before | | {ratio['wall_s']:.2f} | "
+                  f"{ratio['windows_per_s']:.2f} |", '',
+                  f"The two alternate (before, this, before, ...), {t['repeats']} runs each, "
+                  "in the same run of `bench`: the baseline's package first on PYTHONPATH, "
+                  'the same Python.', '']
+    if results.get('full_reproduction_wall_s'):
+        lines += ['Full reproduction (`evaluate studies`): '
+                  f"{results['full_reproduction_wall_s'] / 60:.1f} min, from "
+                  'docs/results.json.', '']
+    return lines
+
+
+def write_report(results, out_dir):
+    """Write benchmarks.json and the markdown table with the goals beside the figures."""
+    out_dir = pathlib.Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / 'benchmarks.json').write_text(json.dumps(results, indent=1))
+    lines = ['# Benchmarks', '',
+             f"Machine: {results['machine']}. Package {__version__}. Regenerate with "
+             f"`{results['command']}`.", '']
+    if 'model' in results:
+        model = results['model']
+        lines += ['## Model only (batch 1, one thread, d = p = 20, 4 channels)', '',
+                  f"GEMM throughput of one core: {model['gemm_gflops_1core']:.1f} GFLOP/s "
+                  '(512x512 float32 torch.mm, best of 20).', '',
+                  '| model | MACs | floor µs | eager p50 / p99 / max µs | TorchScript p50 / p99 / '
+                  'max µs | ONNX Runtime p50 / p99 / max µs | ONNX Runtime p50 / floor | goal |',
+                  '|---|---|---|---|---|---|---|---|']
+        for arch, e in model['archs'].items():
+            eager, script, onnx = e['eager'], e['torchscript'], e['onnxruntime']
+            goal = f"p50 ≤ {GOALS['model_p50_us']:.0f} µs, TorchScript ≤ eager" \
+                if arch == 'convlstmpnet' else ''
+            lines.append(
+                f"| {arch} | {e['macs']:,} | {e['floor_us']:.1f} | {eager['p50']:.0f} / "
+                f"{eager['p99']:.0f} / {eager['max']:.0f} | {script['p50']:.0f} / "
+                f"{script['p99']:.0f} / {script['max']:.0f} | {onnx['p50']:.0f} / "
+                f"{onnx['p99']:.0f} / {onnx['max']:.0f} | {e['measured_over_floor']:.1f}× "
+                f'| {goal} |')
+        lines += ['', f"{model['archs']['convlstmpnet']['torchscript']['n']} calls each after "
+                  '500 warm-up calls. The node runs ONNX Runtime (the in-memory ONNX export of '
+                  'the TorchScript artifact, parity-checked at start-up; `roll_forecaster/'
+                  'runtime.py`); TorchScript is its fallback.', '']
+    if 'experts' in results:
+        experts = results['experts']
+        idle = f"after_{experts['idle_s']:g}s_idle"
+        first_run = next(iter(experts['runs'].values()))
+        calls, cold_calls = first_run['back_to_back']['n'], first_run[idle]['n']
+        lines += ['## One tick of the shipped models, warm and cold', '',
+                  f'Batch 1, one thread, ONNX Runtime: back to back ({calls} calls after 500 '
+                  f"warm-up calls), and each call after {experts['idle_s']:g} s of sleep, as the "
+                  f'node calls them at 10 forecasts per second ({cold_calls} calls).', '',
+                  '| models | back to back p50 / p99 µs | after idle p50 / p99 µs |',
+                  '|---|---|---|']
+        for label, run in experts['runs'].items():
+            warm, cold = run['back_to_back'], run[idle]
+            lines.append(f"| {label} | {warm['p50']:.0f} / {warm['p99']:.0f} | "
+                         f"{cold['p50']:.0f} / {cold['p99']:.0f} |")
+        lines.append('')
+    if 'node_100hz' in results:
+        lines += node_section(results)
+    if 'soak' in results:
+        s = results['soak']
+        lines += [f"## Soak, IMU 100 Hz for {s['duration_s'] / 60:g} min", '',
+                  f"RSS {s['rss_mb_start']:.1f} → {s['rss_mb_end']:.1f} MB "
+                  f"(growth {s['rss_mb_end'] - s['rss_mb_start']:.2f} MB, goal < "
+                  f"{GOALS['soak_rss_growth_mb']} MB); missed ticks {s['missed_ticks']} of "
+                  f"{s['eligible_ticks']}; publish → forecast p50 / p99 / max "
+                  f"{s['latency_ms']['p50']:.2f} / {s['latency_ms']['p99']:.2f} / "
+                  f"{s['latency_ms']['max']:.2f} ms; node CPU "
+                  f"{s['cpu_percent_of_one_core']:.2f} % of one core.", '']
+    if 'replay' in results:
+        r = results['replay']
+        e = r['abs_error_ms']
+        lines += ['## Replay timing fidelity (rate 1)', '',
+                  f"{r['messages']} messages over the last {r['seconds']:g} s of `{r['bag']}`: "
+                  f"|actual − scheduled| send time p50 {e['p50']:.3f} ms, p99 {e['p99']:.3f} ms, "
+                  f"max {e['max']:.3f} ms.", '']
+    if 'train' in results:
+        lines += train_section(results)
+    if 'fleet_train' in results:
+        lines += fleet_section(results)
+    (out_dir / 'benchmarks.md').write_text('\n'.join(lines))
+    return out_dir / 'benchmarks.md'

@@ -1,0 +1,44 @@
+"""
+Feed recorded samples to a live forecaster exactly as the node's callbacks do (ROS-free).
+
+``drive`` is how the offline tools (``evaluate bag``, ``scoring.run_live_forecaster``) and the
+tests replay samples through ``roll_forecaster.forecast.live.LiveForecaster``: the same pushes
+in the same order, the same forecasts per sample (at most ``TICKS_PER_SAMPLE``, which the node
+takes too) and ``learn`` after each, so the forecasts equal the live ones.
+"""
+
+TICKS_PER_SAMPLE = 64  # forecasts the node (and ``drive``) takes after one sample, at most
+
+
+def drive(forecaster, samples, on_forecast=None):
+    """
+    Feed recorded samples to ``forecaster`` as the node does; call ``on_forecast(forecaster)``.
+
+    ``samples`` maps channel to (stamps s, values): roll in rad (from the IMU quaternion, as the
+    node computes it), ``roll_rate`` in rad/s (from the same IMU messages), elevations in m; an
+    input the forecaster may use but ``samples`` lacks is a sensor the vessel does not have.
+    They are pushed in stamp order (roll with its rate, as one IMU message), then ``forecast``
+    until it returns None (at most ``TICKS_PER_SAMPLE`` times) with ``learn`` after each
+    forecast, exactly as the node's callbacks do, so the forecasts equal the live ones.
+    """
+    rates = {}
+    if 'roll_rate' in forecaster.inputs and 'roll_rate' in samples:
+        rates = dict(zip(map(float, samples['roll_rate'][0]), map(float, samples['roll_rate'][1])))
+    events = []
+    for order, channel in enumerate(forecaster.inputs):
+        if channel == 'roll_rate' or channel not in samples:
+            continue
+        stamps, values = samples[channel]
+        events += [(float(s), order, channel, float(v)) for s, v in zip(stamps, values)]
+    events.sort(key=lambda event: (event[0], event[1]))
+    for stamp, _, channel, value in events:
+        if channel == 'roll':
+            forecaster.push_roll(stamp, value, rates.get(stamp))
+        else:
+            forecaster.push_gauge(channel, stamp, value)
+        for _ in range(TICKS_PER_SAMPLE):
+            if forecaster.forecast() is None:
+                break
+            if on_forecast is not None:
+                on_forecast(forecaster)
+            forecaster.learn()  # as the node does after publishing

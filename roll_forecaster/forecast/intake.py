@@ -1,0 +1,131 @@
+"""
+Samples in: the live forecaster's checks of each sample and its way onto the grid (ROS-free).
+
+``SampleIntake`` is the part of ``roll_forecaster.forecast.live.LiveForecaster`` that takes
+samples: ``push_imu`` / ``push_roll`` / ``push_gauge`` check the stamp against ``clock``
+(``roll_forecaster.data.input_checks``), then the value (a physically impossible roll, rate or
+elevation, a frozen gauge), count what was received and rejected per input (``/diagnostics``),
+and put the sample on the grid (``roll_forecaster.data.assembler.WindowAssembler``), a rejected one
+as NaN so no window holds it. It also holds the input settings that may change at run time and
+the restart of every buffer (a new input source).
+"""
+
+import math
+
+from roll_forecaster.data import input_checks
+
+
+class SampleIntake:
+    """The sample checks, counters and grid pushes of ``LiveForecaster`` (a mixin of it)."""
+
+    def set_max_input_staleness(self, seconds):
+        """Set the ceiling of the gap rule: the longest spacing ever interpolated over."""
+        self.settings.max_input_staleness = seconds
+        self.assembler.max_gap = seconds
+
+    def set_gauge_frozen_after(self, seconds):
+        """Set the seconds of one repeated gauge value that make the gauge frozen."""
+        self.settings.gauge_frozen_after = seconds
+        for detector in self.frozen.values():
+            detector.frozen_after = seconds
+
+    def restart(self):
+        """Forget every sample (a new input source never shares a window with the old one)."""
+        self.assembler.restart()
+        self._reset_detectors()
+
+    def _reset_detectors(self):
+        for detector in self.frozen.values():
+            detector.reset()
+
+    def push_imu(self, stamp, x, y, z, w, rate=None):
+        """
+        Take one IMU orientation (quaternion), and its roll rate if it gives one (rad/s).
+
+        Return the rejection reason or None.
+        """
+        roll, reason = input_checks.imu_roll(x, y, z, w, self.settings.max_roll)
+        if reason:
+            self._count_rejection('roll', reason)
+        return self._add_imu(stamp, roll, rate) or reason
+
+    def push_roll(self, stamp, roll, rate=None):
+        """Take one roll angle (rad), as an IMU orientation gives it; return the reason or None."""
+        reason = input_checks.roll_fault(roll, self.settings.max_roll)
+        if reason:
+            self._count_rejection('roll', reason)
+            roll = math.nan
+        return self._add_imu(stamp, roll, rate) or reason
+
+    def _add_imu(self, stamp, roll, rate):
+        reason = self._refuse_stamp('roll', stamp)
+        if reason:
+            if 'roll_rate' in self.received and rate is not None:
+                self._refuse_stamp('roll_rate', stamp)
+            return reason
+        self._add('roll', stamp, roll)
+        if rate is not None and 'roll_rate' in self.received:
+            rate_reason = input_checks.roll_rate_fault(rate, self.settings.max_roll_rate)
+            if rate_reason:
+                self._count_rejection('roll_rate', rate_reason)
+                rate = math.nan
+            self._add('roll_rate', stamp, rate)
+        return None
+
+    def push_gauge(self, channel, stamp, elevation):
+        """Take one wave elevation of ``channel`` (``wave_<gauge>``); return the reason or None."""
+        stamp_reason = self._refuse_stamp(channel, stamp)
+        if stamp_reason:
+            return stamp_reason  # before the frozen check: an untrusted stamp says nothing
+        reason = input_checks.gauge_fault(elevation, self.settings.max_wave_elevation)
+        detector = self.frozen.get(channel)
+        since = None if reason or detector is None else detector.update(stamp, elevation)
+        if since is not None:
+            if self.frozen_since[channel] is None:
+                self.assembler.buffers[channel].invalidate_since(since)
+            reason = f'frozen at {elevation:.6g} m since {since:.3f} s'
+        self.frozen_since[channel] = since
+        if reason:
+            self._count_rejection(channel, reason)
+            elevation = math.nan
+        self._add(channel, stamp, elevation)
+        return reason
+
+    def count_undecodable(self, channel, reason):
+        """Count a message that could not be decoded (nothing enters the grid)."""
+        self._count_rejection(channel, reason)
+
+    def _count_rejection(self, channel, reason):
+        self.rejected[channel] += 1
+        self.rejected_total[channel] += 1
+        self.rejected_reason[channel] = reason
+
+    def _refuse_stamp(self, channel, stamp):
+        """Return why the stamp is refused (counted; the grid blocks its place), or None."""
+        now = self.clock() if self.clock is not None else None
+        reason = input_checks.stamp_fault(stamp, now, self.settings.max_future_stamp)
+        if reason:
+            self.received[channel] += 1
+            self._count_rejection(channel, reason)
+            if channel in self.assembler.buffers:
+                self.assembler.reject(channel)  # no window spans where that sample was
+        return reason
+
+    def _add(self, channel, stamp, value):
+        """Put a sample with an accepted stamp on the grid (unless its input was left out)."""
+        self.received[channel] += 1
+        if channel not in self.assembler.buffers:
+            self.ignored[channel] += 1
+            return
+        restarts = self.assembler.restarts
+        accepted = self.assembler.push(channel, stamp, value)
+        if self.assembler.restarts != restarts:
+            self._reset_detectors()
+        if accepted and not self.chosen:
+            self._watch_settle(channel, stamp)
+
+    def take_period_counts(self, channel):
+        """Return (received, rejected) samples of ``channel`` since the last call; reset them."""
+        counts = self.received[channel], self.rejected[channel]
+        self.received[channel] = self.rejected[channel] = 0
+        return counts

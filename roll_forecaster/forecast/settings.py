@@ -1,0 +1,91 @@
+"""
+What a user may set on the live forecaster, and why a value is refused (ROS-free).
+
+``Settings`` holds every value and its default, the ones the node's parameters, ``evaluate`` and
+the tests start from; ``check_setting`` says why a value is not acceptable (the forecaster at
+construction, the node's parameter callback at run time). ``SHIPPED_EXPERTS`` is the expert set
+the package ships: the node's default ``expert_models``.
+"""
+
+from dataclasses import dataclass
+import math
+
+from roll_forecaster import ALL_CHANNELS, CHANNELS, GAUGES
+from roll_forecaster.data import input_checks
+from roll_forecaster.data.gaps import DEFAULT_MAX_GAP, GAP_FACTOR
+from roll_forecaster.forecast import runtime
+
+# The shipped expert set: the all-heading model (where the mixture starts) and the per-heading
+# ones (files under models/, installed to share/roll_forecaster/models/).
+SHIPPED_EXPERTS = ('convlstmpnet_d20_p20.pt', 'convlstmpnet_d20_p20_h150.pt',
+                   'convlstmpnet_d20_p20_h120.pt', 'convlstmpnet_d20_p20_h090.pt')
+
+
+@dataclass
+class Settings:
+    """What a user may set; every value is checked by ``check_setting``."""
+
+    runtime: str = 'auto'
+    gauge_names: tuple = tuple(GAUGES)
+    channels: tuple = CHANNELS  # the inputs the vessel may have (adaptive: the RLS experts' ones)
+    dt: float = 0.1  # s; the grid step, p and d of the RLS experts without any artifact
+    horizon: int = 20
+    lookback: int = 20
+    input_settle: float = 2.0  # s of IMU stamps watched before the inputs present are chosen
+    max_input_staleness: float = DEFAULT_MAX_GAP  # s; the ceiling of the grid's gap rule
+    gap_factor: float = GAP_FACTOR  # nominal sample intervals that make a dropout
+    max_roll_rate: float = input_checks.DEFAULT_MAX_ROLL_RATE  # rad/s
+    max_roll: float = input_checks.DEFAULT_MAX_ROLL  # rad
+    max_wave_elevation: float = input_checks.DEFAULT_MAX_ELEVATION  # m
+    gauge_frozen_after: float = input_checks.DEFAULT_FROZEN_AFTER  # s
+    interval_level: float = 0.9
+    max_future_stamp: float = input_checks.DEFAULT_MAX_FUTURE  # s ahead of ``clock()`` at most
+    # Adaptive mode (more than one model, or the RLS expert): see roll_forecaster.forecast.online.
+    rls_expert: bool = False  # RLS ARX on the window
+    rls_stacked: bool = False  # RLS on the window and the model experts' forecasts
+    rls_long: bool = False  # RLS ARX on two windows back to back (2d ticks; with rls_expert)
+    rls_forgetting: float = 0.9999
+    rls_ridge: float = 1e-6
+    rls_warmup: int = 200  # updates before the RLS expert joins the mixture
+    mixture_discount: float = 0.999
+    mixture_eta_scale: float = 1.0
+    mixture_scale_free: bool = True  # eta per step from the best expert's mean squared error
+    mixture_warmup: int = 20  # matured truths per step before the weights move off the start
+    interval_adapt_rate: float = 0.2  # quantile-tracking step, a fraction of the start quantile
+    interval_warmup: int = 100  # matured errors per step that start intervals without calibration
+
+
+def check_setting(name, value, meta=None):
+    """Return why ``value`` is not acceptable for setting ``name``, or None."""
+    if name == 'gauge_names':
+        unknown = [g for g in value if g not in GAUGES]
+        if unknown or len(set(value)) != len(value):
+            return f'gauge_names {list(value)} must be distinct names from {list(GAUGES)}'
+    if name == 'channels':
+        unknown = [c for c in value if c not in ALL_CHANNELS]
+        if unknown or len(set(value)) != len(value) or 'roll' not in value:
+            return (f'channels {list(value)} must be distinct names from {list(ALL_CHANNELS)}, '
+                    'roll among them')
+    if name in ('horizon', 'lookback', 'rls_warmup', 'interval_warmup') and not value >= 1:
+        return f'{name} {value} must be at least 1'
+    if name in ('dt', 'gap_factor') and not (math.isfinite(value) and value > 0):
+        return f'{name} {value:g} must be positive'
+    if name == 'input_settle' and not (math.isfinite(value) and value >= 0):
+        return f'input_settle {value:g} must be a time (s) of at least 0'
+    if name == 'runtime' and value not in runtime.RUNTIMES:
+        return f'runtime {value!r} is not one of {runtime.RUNTIMES}'
+    if name == 'rls_forgetting' and not 0.0 < value <= 1.0:
+        return f'rls_forgetting {value:g} is not in (0, 1]'
+    if name == 'mixture_discount' and not 0.0 < value <= 1.0:
+        return f'mixture_discount {value:g} is not in (0, 1]'
+    if name in ('rls_ridge', 'mixture_eta_scale', 'interval_adapt_rate') and not value > 0:
+        return f'{name} {value:g} must be positive'
+    if name == 'interval_level' and meta is not None and meta.get('adaptive'):
+        if not 0.0 < value < 1.0:
+            return f'interval_level {value:g} is not in (0, 1)'
+        return None
+    if name == 'interval_level' and meta is not None and 'intervals' in meta:
+        levels = sorted(meta['intervals']['levels'])
+        if f'{value:g}' not in levels:
+            return f'interval_level {value:g}: the model is calibrated for levels {levels} only'
+    return None

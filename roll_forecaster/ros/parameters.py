@@ -1,0 +1,191 @@
+"""
+The node's parameters: their declarations and descriptors, their defaults and their checks.
+
+``PARAMETERS`` is every parameter the node declares, name -> (default, descriptor); those named
+in ``SETTINGS`` are settings of the ROS-free forecaster (``roll_forecaster.forecast.settings``),
+with its defaults and its checks. ``declare_parameters`` declares them all on the node and
+reads their values, ``forecaster_arguments`` turns the values into the forecaster's models and
+settings, and ``check_parameter`` says why a value is refused: at declaration (a bad value
+exits 2) and at every change at run time (the node's parameter callback).
+"""
+
+import math
+import pathlib
+
+from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor
+from rclpy.exceptions import (InvalidParameterTypeException, InvalidParameterValueException,
+                              ParameterUninitializedException)
+from rclpy.validate_topic_name import validate_topic_name
+from roll_forecaster import ALL_CHANNELS, CHANNELS, cli, GAUGES
+from roll_forecaster.data import input_checks
+from roll_forecaster.data.gaps import DEFAULT_MAX_GAP
+from roll_forecaster.forecast.settings import check_setting, Settings, SHIPPED_EXPERTS
+from roll_forecaster.ros import install
+
+DEFAULT_MODEL = 'convlstmpnet_d20_p20.pt'
+# Parameters that are settings of the ROS-free forecaster (roll_forecaster.forecast.settings).
+SETTINGS = ('runtime', 'gauge_names', 'channels', 'dt', 'lookback', 'horizon', 'input_settle',
+            'max_input_staleness', 'gap_factor', 'max_roll', 'max_wave_elevation',
+            'gauge_frozen_after', 'interval_level', 'max_future_stamp', 'rls_expert',
+            'rls_long', 'rls_stacked', 'rls_forgetting', 'rls_ridge', 'rls_warmup',
+            'mixture_discount', 'mixture_eta_scale', 'mixture_scale_free', 'mixture_warmup',
+            'interval_adapt_rate', 'interval_warmup')
+DEFAULT_EXPERTS = list(SHIPPED_EXPERTS)
+DEFAULTS = Settings()
+
+
+def default_model_path():
+    """Return the shipped all-heading model: package share first, then the source tree."""
+    return install.shipped_model(DEFAULT_MODEL)
+
+
+def _descriptor(description, read_only=True, low=None, high=None):
+    descriptor = ParameterDescriptor(description=description, read_only=read_only)
+    if low is not None:
+        descriptor.floating_point_range = [FloatingPointRange(from_value=low, to_value=high)]
+    return descriptor
+
+
+PARAMETERS = {
+    'model_path': ('', _descriptor(
+        'one TorchScript model artifact, run alone (static); empty: the adaptive mixture of '
+        'expert_models')),
+    'expert_models': (DEFAULT_EXPERTS, _descriptor(
+        'model artifacts of the adaptive mixture (paths, or names under the share models/); '
+        'the first is the start; all with one dt and p; [] for the in-situ RLS experts alone '
+        '(a ship without a trained model)')),
+    'channels': (list(CHANNELS), _descriptor(
+        f'inputs this vessel may have, from {list(ALL_CHANNELS)} (roll_rate: the IMU '
+        'angular_velocity.x); adaptive: the node uses those that deliver in the first '
+        'input_settle s, leaves out each expert that needs another, and the RLS experts use '
+        'them all')),
+    'dt': (DEFAULTS.dt, _descriptor(
+        's: grid step when no model artifact fixes it (expert_models:=[])', low=1e-3, high=10.0)),
+    'lookback': (DEFAULTS.lookback, _descriptor(
+        'look-back steps d of the RLS experts when no model artifact fixes it')),
+    'horizon': (DEFAULTS.horizon, _descriptor(
+        'forecast steps p when no model artifact fixes it')),
+    'input_settle': (DEFAULTS.input_settle, _descriptor(
+        's of IMU stamps watched before the adaptive node chooses the inputs present',
+        low=0.0, high=600.0)),
+    'gap_factor': (DEFAULTS.gap_factor, _descriptor(
+        "a spacing above this many of an input's nominal sample intervals (its running median) "
+        'is a dropout, never interpolated over', low=1.0, high=100.0)),
+    'interval_warmup': (DEFAULTS.interval_warmup, _descriptor(
+        'adaptive intervals without a calibration: matured errors per step that start them')),
+    'rls_expert': (True, _descriptor(
+        'adaptive: add the in-situ recursive-least-squares ARX expert')),
+    'rls_long': (True, _descriptor(
+        'adaptive: add the in-situ RLS ARX on two look-back windows back to back (2d steps; '
+        'it nests the ARX; needs rls_expert and d = p)')),
+    'rls_stacked': (True, _descriptor(
+        "adaptive: add the in-situ RLS expert on the window and the model experts' forecasts "
+        '(linear stacking)')),
+    'rls_forgetting': (DEFAULTS.rls_forgetting, _descriptor(
+        'forgetting factor of the RLS expert, (0, 1]', low=0.9, high=1.0)),
+    'rls_ridge': (DEFAULTS.rls_ridge, _descriptor(
+        'ridge of the RLS prior (P = I / ridge)', low=1e-6, high=1e6)),
+    'mixture_discount': (DEFAULTS.mixture_discount, _descriptor(
+        "per-tick discount of the experts' squared errors, (0, 1]", low=0.9, high=1.0)),
+    'rls_warmup': (DEFAULTS.rls_warmup, _descriptor(
+        'RLS updates before the RLS expert joins the mixture (level with the best expert)')),
+    'mixture_eta_scale': (DEFAULTS.mixture_eta_scale, _descriptor(
+        'learning rate of the exponential weights, in units of 1 / (8 s) with s the best '
+        "expert's discounted mean squared error (mixture_scale_free) or R^2 (largest roll "
+        'seen, squared)', low=1e-3, high=1e4)),
+    'mixture_scale_free': (DEFAULTS.mixture_scale_free, _descriptor(
+        "learning rate per step from the best expert's error (true) or from the roll range "
+        '(false: the exp-concave rate with its regret bound at mixture_eta_scale 1)')),
+    'mixture_warmup': (DEFAULTS.mixture_warmup, _descriptor(
+        'matured truths per step before the weights leave the first expert')),
+    'interval_adapt_rate': (DEFAULTS.interval_adapt_rate, _descriptor(
+        'adaptive intervals: quantile-tracking step as a fraction of the start quantile',
+        low=1e-4, high=1.0)),
+    'runtime': ('auto', _descriptor(
+        'inference runtime: auto (ONNX Runtime when it reproduces the TorchScript output, '
+        'else TorchScript), onnxruntime or torchscript')),
+    'imu_topic': ('imu', _descriptor(
+        'sensor_msgs/Imu input; roll from the orientation', read_only=False)),
+    'wave_height_topic': ('wave_height', _descriptor(
+        'prefix of the PointStamped gauge inputs <prefix>/<gauge>, elevation in point.z',
+        read_only=False)),
+    'gauge_names': (list(GAUGES), _descriptor('wave gauges to subscribe to')),
+    'forecast_topic': ('roll_forecast', _descriptor(
+        'Float64MultiArray output; the JointTrajectory goes to <forecast_topic>/trajectory')),
+    'max_input_staleness': (DEFAULT_MAX_GAP, _descriptor(
+        's: the longest spacing of samples ever interpolated over (the ceiling of the gap '
+        'rule), and the age at which /diagnostics calls an input dropped out', read_only=False,
+        low=0.01, high=10.0)),
+    'max_roll': (input_checks.DEFAULT_MAX_ROLL, _descriptor(
+        'rad: an IMU roll beyond this is rejected as physically impossible', read_only=False,
+        low=0.1, high=math.pi)),
+    'max_wave_elevation': (input_checks.DEFAULT_MAX_ELEVATION, _descriptor(
+        'm: a gauge elevation beyond this is rejected as physically impossible',
+        read_only=False, low=0.01, high=1000.0)),
+    'gauge_frozen_after': (input_checks.DEFAULT_FROZEN_AFTER, _descriptor(
+        's: a gauge repeating one value this long is frozen; its samples are rejected',
+        read_only=False, low=0.05, high=60.0)),
+    'interval_level': (0.9, _descriptor(
+        'coverage of the interval published on <forecast_topic>/interval; static: a level '
+        'the model was calibrated for; adaptive: any level', read_only=False, low=0.01,
+        high=0.99)),
+    'max_future_stamp': (DEFAULTS.max_future_stamp, _descriptor(
+        's: a header stamp further ahead of the node clock (sim time with use_sim_time) is '
+        'rejected; a stamp that is not positive or not finite always is', read_only=False,
+        low=0.0, high=1e9)),
+    'tick_budget': (0.02, _descriptor(
+        's: a message callback (decode, checks, at most one forecast and its publication) '
+        'taking longer is counted and reported as WARN in /diagnostics', read_only=False,
+        low=1e-4, high=10.0)),
+    'publish_trajectory': (True, _descriptor(
+        'also publish the stamped JointTrajectory', read_only=False)),
+    'diagnostics_period': (1.0, _descriptor(
+        's between /diagnostics messages', read_only=False, low=0.1, high=60.0)),
+}
+
+
+def check_parameter(name, value, meta=None):
+    """Return why ``value`` is not acceptable for parameter ``name``, or None."""
+    if value is None and isinstance(PARAMETERS.get(name, (None,))[0], list):
+        value = []  # -p name:=[] is an untyped empty list (rclpy: not set)
+    if name in ('imu_topic', 'wave_height_topic', 'forecast_topic'):
+        try:
+            validate_topic_name(value)
+        except Exception as error:  # rclpy raises InvalidTopicNameException with the reason
+            return f'{name}: {error}'.splitlines()[0]
+    if name == 'model_path' and value and not pathlib.Path(value).is_file():
+        return f'model_path {value!r} is not a file'
+    return check_setting(name, value, meta)
+
+
+def declare_parameters(node):
+    """Declare every parameter on ``node``; return {name: value} (a bad value: UserError)."""
+    value = {}
+    for name, (default, descriptor) in PARAMETERS.items():
+        try:
+            node.declare_parameter(name, default, descriptor)
+            value[name] = node.get_parameter(name).value
+        except ParameterUninitializedException:  # -p name:=[] (an untyped empty list)
+            if not isinstance(default, list):
+                raise cli.UserError(f'parameter {name} has no value') from None
+            value[name] = []
+        except (InvalidParameterTypeException, InvalidParameterValueException) as error:
+            raise cli.UserError(str(error).splitlines()[0]) from None
+    for name in ('channels', 'lookback', 'horizon', 'interval_warmup', 'rls_warmup'):
+        reason = check_parameter(name, value[name])
+        if reason:
+            raise cli.UserError(reason)
+    return value
+
+
+def forecaster_arguments(value):
+    """Return (model paths, ``Settings``) of the forecaster the parameter values ask for."""
+    settings = Settings(**{name: value[name] for name in SETTINGS})
+    settings.gauge_names, settings.channels = tuple(settings.gauge_names), tuple(
+        settings.channels)
+    if value['model_path']:
+        settings.rls_expert = settings.rls_stacked = settings.rls_long = False
+        models = [value['model_path']]
+    else:
+        models = [install.shipped_model(name) for name in value['expert_models']]
+    return models, settings
