@@ -25,12 +25,11 @@ import sys
 import time
 import traceback
 
-import numpy as np
 from roll_forecaster import CHANNELS, cli
-from roll_forecaster.data import grid
+from roll_forecaster.data import gaps
 from roll_forecaster.data.dataset import load_series
-from roll_forecaster.forecast import (catalogue, distributed, engine, layout, sources, stream,
-                                      training, tsqr)
+from roll_forecaster.forecast import (distributed, engine, layout, sources, stream,
+                                      train_summary, training, tsqr)
 from roll_forecaster.forecast.artifact import save
 from roll_forecaster.forecast.artifact import save_checkpoint
 from roll_forecaster.forecast.models import ARCHS, hyperparameters_of, make_config
@@ -65,10 +64,10 @@ def build_parser():
     parser.add_argument('-d', '--lookback', type=int, default=20, help='look-back steps d')
     parser.add_argument('-p', '--horizon', type=int, default=20, help='forecast steps p')
     parser.add_argument('--dt', type=float, help='grid step [s] (bags; default 0.1)')
-    parser.add_argument('--gap-factor', type=float, default=grid.GAP_FACTOR,
+    parser.add_argument('--gap-factor', type=float, default=gaps.GAP_FACTOR,
                         help="bags: a spacing above this many of a sensor's nominal sample "
                         'intervals is a dropout (the node parameter gap_factor)')
-    parser.add_argument('--max-gap', type=float, default=grid.DEFAULT_MAX_GAP,
+    parser.add_argument('--max-gap', type=float, default=gaps.DEFAULT_MAX_GAP,
                         help="bags: the gap rule's ceiling [s] (the node parameter "
                         'max_input_staleness)')
     parser.add_argument('--seed', type=int, default=0)
@@ -157,42 +156,6 @@ def run(argv=None):
         distributed.stop(context)
 
 
-def report(args, meta, history, labels, validation, pooled=None, limit=None):
-    """Print what was written: the artifact, the validation RMSE, the ARX ridge, test RMSE."""
-    channels = meta['channels']
-    print(f'wrote {args.out}: {args.arch} d={args.lookback} p={args.horizon} '
-          f"dt={meta['dt']} channels={','.join(channels)}; validation RMSE "
-          f'{np.mean(validation):.4f} deg (mean over steps)')
-    if 'highway_arx' in history:
-        chosen = history['highway_arx']
-        print(f"highway ARX ridge chosen on validation: {chosen['ridge']:g} (validation RMSE "
-              f"{chosen['validation_rmse_deg']:.4f} deg); best epoch {history['best_epoch']} "
-              f"of {history['epochs_run']}")
-    calibration = meta.get('intervals')
-    if calibration is not None:
-        half = calibration['levels'].get('0.9')
-        small = (' (few windows: a rough calibration)' if calibration.get('small_calibration')
-                 else '')
-        print(f"intervals: split conformal on {calibration['calibration_data'][0]}{small}, "
-              f"scale {calibration['scale']}"
-              + (f', 90 % half-width step 1 / p: {half[0]:.4g} / {half[-1]:.4g}' if half else ''))
-    by_heading = meta['test_rmse_deg_per_step_by_heading']
-    shown = labels if limit is None else labels[:limit]
-    for label in shown:
-        if label not in by_heading:
-            continue
-        row = [f'{args.arch} {np.mean(by_heading[label]):.4f}']
-        for name, scores in meta['baseline_test_rmse_deg_per_step_by_heading'].items():
-            row.append(f'{name} {np.mean(scores[label]):.4f}')
-        print(f"test RMSE deg, {label}: {', '.join(row)}")
-    if len(shown) < len(labels):
-        print(f'... {len(labels) - len(shown)} more series in the artifact metadata')
-    if pooled is not None:
-        row = [f"{args.arch if name == 'model' else name} {np.mean(scores):.4f}"
-               for name, scores in pooled.items()]
-        print(f"test RMSE deg, all {len(labels)} series: {', '.join(row)}")
-
-
 def _train(context, args, channels, hyperparameters):
     """Train on this rank through the one engine; rank 0 writes the artifact and reports."""
     started = time.perf_counter()
@@ -237,35 +200,15 @@ def _train(context, args, channels, hyperparameters):
     peaks = context.gather_objects(distributed.peak_rss_mb())
     if context.rank != 0:
         return 0
-    labels = plan.labels
-    history['timing']['peak_rss_mb_by_rank'] = peaks
-    history['timing'].update(evaluation_s=plan.timing['evaluation_s'],
+    history['timing'].update(peak_rss_mb_by_rank=peaks, evaluation_s=plan.timing['evaluation_s'],
                              total_s=time.perf_counter() - started)
-    arguments = args.data + args.bag
-    info = {'data': [str(p) for p in arguments], 'labels': labels[:catalogue.DETAIL_LIMIT],
-            'seed': args.seed, **history, 'data_seen': catalogue.data_summary(plan, arguments)}
-    splits = training.Splits(fit=None, validation=None, test=None, scaler=plan.scaler,
-                             channels=tuple(channels), d=args.lookback, p=args.horizon)
-    meta = training.model_meta(args.arch, hyperparameters, splits, plan.dt, info)
-    meta['validation_rmse_deg_per_step'] = validation
-    kept = labels[:catalogue.DETAIL_LIMIT]
-    meta['test_rmse_deg_per_step_by_heading'] = {k: by_label[k]['model'] for k in kept
-                                                 if k in by_label}
-    meta['baseline_test_rmse_deg_per_step_by_heading'] = {
-        name: {k: by_label[k][name] for k in kept if k in by_label}
-        for name in pooled if name != 'model'}
-    meta['test_rmse_deg_per_step'] = pooled
-    meta['intervals'] = intervals
+    arguments = [str(p) for p in args.data + args.bag]
+    meta = train_summary.artifact_meta(args.arch, hyperparameters, plan, history, arguments,
+                                       args.seed, (validation, by_label, pooled), intervals)
     save(module, meta, args.out)
     if args.checkpoint:
         save_checkpoint(module, meta, args.checkpoint)
-    report(args, meta, history, kept, validation, pooled, limit=20)
-    timing, run = history['timing'], history['distributed']
-    print(f"engine: {run['world_size']} process(es) on {run['device']}, batch "
-          f"{run['batch_size_per_process']} x {run['world_size']}, lr {run['learning_rate']:.3g}; "
-          f"{timing['windows_per_s']:.0f} windows/s over {history['epochs_run']} epoch(s); "
-          f"first pass {timing['catalogue_s'] + timing['arx_statistics_s']:.1f} s, "
-          f"total {timing['total_s']:.1f} s")
+    print('\n'.join(train_summary.lines(args.out, meta, history, plan.labels)))
     return 0
 
 

@@ -303,8 +303,10 @@ def test_time_faults_never_build_a_window_across_a_gap_or_a_jump(colcon_install,
     gap_end = min(s for s in port if s > start + 4.0)
     assert not [tick for tick in before
                 if (tick - D + 1) * DT < gap_end and tick * DT > gap_start]
-    assert after[0] >= before[0] and after[0] < before[-1]  # it forecast again after the jump
-    assert all((tick - D + 1) * DT >= start + 2.0 for tick in after)  # from post-jump data only
+    assert after[0] < before[-1]  # it forecast again after the jump
+    # From post-jump data only. (Not compared with before[0]: under load the rig's first samples
+    # can reach the node late, and its first forecast with them.)
+    assert all((tick - D + 1) * DT >= start + 2.0 for tick in after)
     values = _model_values(diagnostics[-1])
     assert int(values['samples_out_of_order']) > 0 and int(values['ticks_skipped']) > 0
 

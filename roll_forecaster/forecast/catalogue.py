@@ -15,7 +15,7 @@ import time
 
 import numpy as np
 from roll_forecaster.cli import UserError
-from roll_forecaster.data import grid
+from roll_forecaster.data import gaps
 from roll_forecaster.forecast import training
 from roll_forecaster.forecast.layout import Layout
 from roll_forecaster.forecast.sources import ordered_map, read_source
@@ -95,7 +95,7 @@ def _fail_together(context, errors):
 
 
 def catalogue(context, sources, layout, protocol, dt, cache_dir, workers=0, max_gap=None,
-              gap_factor=grid.GAP_FACTOR):
+              gap_factor=gaps.GAP_FACTOR):
     """
     Run the first pass: every rank reads its sources (round robin), the records are gathered.
 

@@ -27,7 +27,7 @@ import time
 
 import numpy as np
 from roll_forecaster.cli import UserError
-from roll_forecaster.data import grid
+from roll_forecaster.data import gaps
 from roll_forecaster.forecast import training
 from roll_forecaster.forecast.catalogue import catalogue, DETAIL_LIMIT
 from roll_forecaster.forecast.distributed import Context
@@ -44,7 +44,7 @@ LR_SCALINGS = ('sqrt', 'linear', 'none')
 
 
 def prepare(context, sources, layout, protocol, dt, cache_dir, workers=0, max_gap=None,
-            gap_factor=grid.GAP_FACTOR):
+            gap_factor=gaps.GAP_FACTOR):
     """First pass: the catalogue, the scaler, the balance weights and the ARX statistics."""
     plan = catalogue(context, sources, layout, protocol, dt, cache_dir, workers, max_gap,
                      gap_factor)

@@ -2,11 +2,11 @@
 Where the training data come from, and the first pass's on-disk cache.
 
 A source is a rosbag2 bag (put on the model grid by the node's own code,
-``grid.segments_from_bag``), a grid-array file of the simulator (``--data``) or a grid series
-already in memory (the studies, the benchmarks). ``expand_bags``/``expand_data`` turn the command
-line's paths and globs into files; ``read_source`` reads one source once and returns the records
-of its contiguous segments, with their grid arrays in a cache directory (``.npy``, reused for an
-unchanged file) or, in memory, the arrays themselves. ``ordered_map`` runs the reads over
+``segments.segments_from_bag``), a grid-array file of the simulator (``--data``) or a grid
+series already in memory (the studies, the benchmarks). ``expand_bags``/``expand_data`` turn
+the command line's paths and globs into files; ``read_source`` reads one source once and returns
+the records of its contiguous segments, with their grid arrays in a cache directory (``.npy``,
+reused for an unchanged file) or, in memory, the arrays themselves. ``ordered_map`` runs the reads over
 DataLoader workers in order; ``make_cache_dir``/``remove_cache_dir`` own the cache's lifetime
 on every rank.
 """
@@ -23,7 +23,7 @@ import tempfile
 import numpy as np
 from roll_forecaster.cli import UserError
 from roll_forecaster.data import dataset as datasets
-from roll_forecaster.data import grid
+from roll_forecaster.data import gaps, segments
 from roll_forecaster.forecast import training
 from roll_forecaster.forecast.layout import save_rows, segment_record
 from torch.utils.data import DataLoader, Dataset
@@ -137,7 +137,7 @@ def _read_series(source, layout, protocol):
 
 
 def read_source(source, dt, layout, protocol, cache_dir, max_gap=None,
-                gap_factor=grid.GAP_FACTOR):
+                gap_factor=gaps.GAP_FACTOR):
     """
     First pass over one source: cache its segments' grid arrays, return their records.
 
@@ -150,7 +150,7 @@ def read_source(source, dt, layout, protocol, cache_dir, max_gap=None,
     try:
         key_text = json.dumps([str(pathlib.Path(source.path).resolve()), source.kind,
                                _signature(source.path), dt, layout.columns, max_gap,
-                               'gap rule', gap_factor, grid.CADENCE_WINDOW,
+                               'gap rule', gap_factor, gaps.CADENCE_WINDOW,
                                protocol.train_fraction, protocol.validation_fraction,
                                protocol.max_fit_windows, layout.d, layout.p, layout.channels])
         key = hashlib.sha1(key_text.encode()).hexdigest()[:20]
@@ -158,7 +158,7 @@ def read_source(source, dt, layout, protocol, cache_dir, max_gap=None,
         if index_path.is_file():
             return json.loads(index_path.read_text())
         if source.kind == 'bag':
-            series_list = grid.segments_from_bag(source.path, dt, layout.columns, max_gap,
+            series_list = segments.segments_from_bag(source.path, dt, layout.columns, max_gap,
                                                  gap_factor)
             labels = [f'{pathlib.Path(source.path).name}#{k}' for k in range(len(series_list))]
             series_dt = dt

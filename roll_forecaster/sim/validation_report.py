@@ -159,6 +159,15 @@ def build_report(done, kg, n_spread_seeds=10, quiet=False):
     return '\n'.join(lines) + '\n', data
 
 
+def _save(fig, path):
+    """Lay out, write (110 dpi) and close a figure; return its path."""
+    import matplotlib.pyplot as plt
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def write_figures(data, directory):
     """Write the validation figures sim_*.png into ``directory``; returns the paths."""
     import matplotlib
@@ -186,10 +195,7 @@ def write_figures(data, directory):
         ax.set_title(f"{s['name']}: heading {s['heading_deg']:g} deg", fontsize=9)
     np.atleast_1d(axes)[-1].set_xlabel('t [s] (model scale)')
     fig.legend(loc='upper right', fontsize=7, ncol=4)
-    fig.tight_layout()
-    paths.append(directory / f'{FIGURE_PREFIX}datasets.png')
-    fig.savefig(paths[-1], dpi=110)
-    plt.close(fig)
+    paths.append(_save(fig, directory / f'{FIGURE_PREFIX}datasets.png'))
 
     # wave spectrum (paper Fig. 8)
     s0 = done[0][0]
@@ -208,10 +214,7 @@ def write_figures(data, directory):
     ax.set_ylabel('S [m^2 s/rad]')
     ax.set_title(f"Wave spectrum, Hs {s0['hs']} m, Tp {s0['tp']} s", fontsize=9)
     ax.legend()
-    fig.tight_layout()
-    paths.append(directory / f'{FIGURE_PREFIX}wave_spectrum.png')
-    fig.savefig(paths[-1], dpi=110)
-    plt.close(fig)
+    paths.append(_save(fig, directory / f'{FIGURE_PREFIX}wave_spectrum.png'))
 
     # roll spectra vs linear transfer function
     fig, axes = plt.subplots(1, len(done), figsize=(4 * len(done), 3.4))
@@ -227,10 +230,7 @@ def write_figures(data, directory):
         ax.set_title(f"roll, heading {s['heading_deg']:g} deg", fontsize=9)
     np.atleast_1d(axes)[0].set_ylabel('S_roll [rad^2 s/rad]')
     np.atleast_1d(axes)[0].legend(fontsize=7)
-    fig.tight_layout()
-    paths.append(directory / f'{FIGURE_PREFIX}roll_spectra.png')
-    fig.savefig(paths[-1], dpi=110)
-    plt.close(fig)
+    paths.append(_save(fig, directory / f'{FIGURE_PREFIX}roll_spectra.png'))
 
     # roll decay
     fig, ax = plt.subplots(figsize=(6.5, 3.4))
@@ -240,10 +240,7 @@ def write_figures(data, directory):
     ax.set_ylabel('roll [deg]')
     ax.set_title(f'Roll decay, calm water, U = {model.speed} m/s', fontsize=9)
     ax.legend()
-    fig.tight_layout()
-    paths.append(directory / f'{FIGURE_PREFIX}roll_decay.png')
-    fig.savefig(paths[-1], dpi=110)
-    plt.close(fig)
+    paths.append(_save(fig, directory / f'{FIGURE_PREFIX}roll_decay.png'))
 
     # hydrodynamics: roll added inertia, damping, kernel, GZ
     fig, axes = plt.subplots(1, 3, figsize=(12, 3.4))
@@ -268,10 +265,7 @@ def write_figures(data, directory):
     axes[2].set_ylabel('GZ [m]')
     axes[2].set_title('calm-water GZ', fontsize=9)
     axes[2].legend(fontsize=7)
-    fig.tight_layout()
-    paths.append(directory / f'{FIGURE_PREFIX}hydrodynamics.png')
-    fig.savefig(paths[-1], dpi=110)
-    plt.close(fig)
+    paths.append(_save(fig, directory / f'{FIGURE_PREFIX}hydrodynamics.png'))
     return paths
 
 
