@@ -22,6 +22,7 @@ import pathlib
 import platform
 import shlex
 import sys
+import time
 
 from roll_forecaster import cli
 from roll_forecaster.forecast import bench_report, benchmarks, live, train_runs
@@ -87,7 +88,9 @@ def main(argv=None):
     results.update(machine=f'{platform.machine()}, {os.cpu_count()} cores, '
                    f'torch {torch.__version__}, Python {platform.python_version()}',
                    command='python -m roll_forecaster.bench ' + shlex.join(
-                       argv if argv is not None else sys.argv[1:]))
+                       argv if argv is not None else sys.argv[1:]),
+                   started=time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime()),
+                   load_average_start=list(os.getloadavg()))
     if 'model' in args.parts:
         results['model'] = benchmarks.bench_model(args.calls)
         results['experts'] = benchmarks.bench_experts(
@@ -116,6 +119,7 @@ def main(argv=None):
         if summary.is_file():
             results['full_reproduction_wall_s'] = json.loads(summary.read_text()).get(
                 'wall_time_s')
+    results['load_average_end'] = list(os.getloadavg())  # other work on the machine meanwhile
     report = bench_report.write_report(results, args.out)
     print(report.read_text())
 

@@ -53,11 +53,14 @@ def test_node_benchmark_runs_every_variant_against_the_installed_node(colcon_ins
         run = results[key]
         assert run['exit_code'] == 0 and run['latency_ms']['n'] > 10, (key, run)
         assert run['eligible_ticks'] > 10 and 0 < run['cpu_percent_of_one_core'] < 100
+        assert run['ready_s'] > 0 and isinstance(run['libtorch_mapped'], bool)
     assert results['node_100hz_rclpy_executor']['node_args'] == ['--executor', 'rclpy']
     assert set(results['floor']) == {'rclpy', 'lean'}
-    assert all(f['exit_code'] == 0 for f in results['floor'].values())
+    assert all(f['exit_code'] == 0 and f['ready_s'] is None and not f['libtorch_mapped']
+               for f in results['floor'].values())  # the floors are no-op nodes without torch
     text = (tmp_path / 'benchmarks.md').read_text()
     assert 'floor: no-op rclpy node' in text and 'all three outputs subscribed' in text
+    assert 'default CPU / lean floor' in text and 'ready s' in text
 
 
 def test_train_part_alternates_the_baseline_and_this_checkout(colcon_install, tmp_path):

@@ -4,6 +4,7 @@ The colcon-installed node, started as `ros2 run` resolves it, fed by the replay 
 Real processes on loopback: the node and the replay run as their installed executables, a probe
 node in this process subscribes to the forecasts.
 """
+import json
 import pathlib
 import signal
 import subprocess
@@ -226,3 +227,28 @@ def test_unusable_configuration_exits_at_start_up_with_one_line(
                             timeout=TIMEOUT)
     assert result.returncode == 2
     assert len(result.stderr.strip().splitlines()) == 1 and reason in result.stderr
+
+
+def _maps(pid):
+    return pathlib.Path(f'/proc/{pid}/maps').read_text()
+
+
+def test_the_node_process_holds_no_torch_and_an_older_file_says_it_needs_it(
+        colcon_install, data, probe):
+    """The file's ONNX graph runs without torch; a file without one loads through it, once said."""
+    experts = f"expert_models:=['{data['model']}', '{data['roll_model']}']"
+    node = start_node(colcon_install, '-p', experts)
+    wait_for(lambda: probe.count_publishers('/roll_forecast/trajectory') > 0, node)
+    maps = _maps(node.pid)
+    assert 'libonnxruntime' in maps and 'libtorch' not in maps and '/torch/' not in maps
+    assert 'through torch' not in stop(node)
+
+    old = data['dir'] / 'old.pt'  # as written before files held their ONNX graph
+    torch.jit.script(WindowLinear(len(CHANNELS))).save(str(old), _extra_files={
+        'meta.json': json.dumps({'format': 'roll_forecaster/1', 'arch': 'window-linear',
+                                 'd': D, 'p': P, 'dt': DT, 'channels': list(CHANNELS)})})
+    node = start_node(colcon_install, '-p', f'model_path:={old}', '-p', 'forecast_topic:=old')
+    wait_for(lambda: probe.count_publishers('/old/trajectory') > 0, node)
+    assert 'libtorch' in _maps(node.pid)
+    said = [line for line in stop(node).splitlines() if 'through torch' in line]
+    assert len(said) == 1 and 'no ONNX graph in the file' in said[0]

@@ -1,36 +1,98 @@
-"""The fast runtime reproduces the TorchScript artifact, and falls back when it cannot."""
+"""The model file's ONNX graph runs without torch, reproduces TorchScript, and falls back."""
+import json
+import subprocess
+import sys
+import zipfile
+
 import numpy as np
 import pytest
 from roll_forecaster import CHANNELS
-from roll_forecaster.forecast import artifact, models, runtime
+from roll_forecaster.forecast import artifact, model_file, models, runtime
 from roll_forecaster.forecast.experts import ExpertSet, load_experts
 import torch
 
-MODEL = 'models/convlstmpnet_d20_p20.pt'
+META = {'arch': 'convlstmpnet', 'd': 20, 'p': 20, 'dt': 0.1, 'channels': list(CHANNELS)}
+
+
+def _net(channels, d, p, seed):
+    torch.manual_seed(seed)
+    net = models.make_model('convlstmpnet', len(channels), d, p).eval()
+    return models.ScaledForecaster(net, [0.0] * len(channels), [1.0] * len(channels), 0.0, 1.0)
 
 
 @pytest.fixture(scope='module')
-def shipped():
-    return artifact.load(MODEL)
+def model_path(tmp_path_factory):
+    path = tmp_path_factory.mktemp('models') / 'convlstmpnet.pt'
+    artifact.save(_net(CHANNELS, 20, 20, 0), META, path)
+    return str(path)
 
 
-def test_onnx_runtime_matches_torchscript_on_real_scale_windows(shipped):
-    module, meta = shipped
-    runner, note = runtime.make_runner(module, meta, 'onnxruntime')
-    assert runner.name == 'onnxruntime' and 'parity' in note
+def _old_file(module, meta, path):
+    """Write a model file as before files held their ONNX graph: meta.json only."""
+    torch.jit.script(module.eval()).save(
+        str(path), _extra_files={'meta.json': json.dumps(dict(
+            meta, format=model_file.FORMAT, package_version='0.0.9'))})
+    return str(path)
+
+
+def test_the_file_holds_its_onnx_graph_and_torchscript_probe_outputs(model_path):
+    meta, graph, probes = model_file.read(model_path)
+    assert graph and np.shape(probes['windows']) == (8, 20, 4)
+    module, _ = artifact.load(model_path)
+    with torch.no_grad():
+        expected = module(torch.tensor(probes['windows'], dtype=torch.float32)).numpy()
+    np.testing.assert_array_equal(np.float32(probes['outputs']), expected)
+
+
+def test_onnx_runtime_reproduces_torchscript_on_real_scale_windows(model_path):
+    model = runtime.load(model_path, 'onnxruntime')
+    assert model.runner.name == 'onnxruntime' and 'stored TorchScript outputs' in model.note
+    assert model.warning is None
+    module, _ = artifact.load(model_path)
     window = np.random.default_rng(3).normal(0, 0.1, (1, 20, 4)).astype(np.float32)
-    with torch.inference_mode():
+    with torch.no_grad():
         expected = module(torch.from_numpy(window))[0].numpy()
-    np.testing.assert_allclose(runner(window), expected, atol=runtime.PARITY_RAD)
-    assert runner(window).shape == (meta['p'],)
+    np.testing.assert_allclose(model.runner(window), expected, atol=runtime.PARITY_RAD)
+    assert model.runner(window).shape == (20,)
 
 
-def test_auto_prefers_onnx_runtime_and_torchscript_can_be_forced(shipped):
-    module, meta = shipped
-    assert runtime.make_runner(module, meta)[0].name == 'onnxruntime'
-    assert runtime.make_runner(module, meta, 'torchscript')[0].name == 'torchscript'
+def test_auto_prefers_onnx_runtime_and_torchscript_can_be_forced(model_path):
+    assert runtime.load(model_path).runner.name == 'onnxruntime'
+    forced = runtime.load(model_path, 'torchscript')
+    assert forced.runner.name == 'torchscript' and forced.warning is None
     with pytest.raises(ValueError, match='not one of'):
-        runtime.make_runner(module, meta, 'tensorrt')
+        runtime.load(model_path, 'tensorrt')
+
+
+def test_a_file_whose_onnx_misses_its_probes_runs_through_torch(model_path, tmp_path):
+    """The probes are the contract: an ONNX graph that does not reproduce them is not used."""
+    bad = tmp_path / 'bad.pt'
+    with zipfile.ZipFile(model_path) as source, zipfile.ZipFile(bad, 'w') as target:
+        for info in source.infolist():
+            data = source.read(info)
+            if info.filename.endswith('/extra/probes.json'):
+                probes = json.loads(data)
+                probes['outputs'][0][0] += 1e-3
+                data = json.dumps(probes)
+            target.writestr(info, data)
+    model = runtime.load(bad)
+    assert model.runner.name == 'torchscript'
+    assert 'differs from its stored TorchScript outputs by 1.00e-03 rad' in model.warning
+    with pytest.raises(RuntimeError, match='differs'):
+        runtime.load(bad, 'onnxruntime')
+
+
+def test_an_older_file_without_onnx_still_loads_through_torch_with_one_warning(tmp_path):
+    path = _old_file(_net(CHANNELS, 20, 20, 1), META, tmp_path / 'old.pt')
+    assert model_file.read(path)[1] is None
+    model = runtime.load(path)
+    assert 'no ONNX graph in the file' in model.warning and 'through torch' in model.warning
+    assert model.runner.name == 'onnxruntime' and 'in-memory export' in model.note
+    module, _ = artifact.load(path)
+    window = np.random.default_rng(4).normal(0, 0.1, (1, 20, 4)).astype(np.float32)
+    with torch.no_grad():
+        expected = module(torch.from_numpy(window))[0].numpy()
+    np.testing.assert_allclose(model.runner(window), expected, atol=runtime.PARITY_RAD)
 
 
 class NotExportable(torch.nn.Module):
@@ -40,37 +102,52 @@ class NotExportable(torch.nn.Module):
         return torch.fft.rfft(x[:, :, 0], dim=1).abs()[:, :3].float()
 
 
-def test_a_model_onnx_cannot_express_falls_back_to_torchscript(tmp_path):
+FFT_META = {'arch': 'fft', 'd': 4, 'p': 3, 'dt': 0.1, 'channels': ['roll']}
+
+
+def test_a_model_onnx_cannot_express_has_no_graph_and_runs_as_torchscript(tmp_path):
     path = tmp_path / 'fft.pt'
-    artifact.save(NotExportable(), {'arch': 'fft', 'd': 4, 'p': 3, 'dt': 0.1,
-                                    'channels': ['roll']}, path)
-    module, meta = artifact.load(path)
-    runner, note = runtime.make_runner(module, meta)
-    assert runner.name == 'torchscript' and 'ONNX export failed' in note
+    artifact.save(NotExportable(), FFT_META, path)
+    assert model_file.read(path)[1:] == (None, None)
+    model = runtime.load(path)
+    assert model.runner.name == 'torchscript' and 'ONNX export failed' in model.note
+    assert 'no ONNX graph' in model.warning
     window = np.array([[[1.0], [0.0], [0.0], [0.0]]], dtype=np.float32)
-    np.testing.assert_allclose(runner(window), [1.0, 1.0, 1.0], atol=1e-6)
+    np.testing.assert_allclose(model.runner(window), [1.0, 1.0, 1.0], atol=1e-6)
     with pytest.raises(RuntimeError, match='unavailable'):
-        runtime.make_runner(module, meta, 'onnxruntime')
+        runtime.load(path, 'onnxruntime')
 
 
-def _expert(tmp_path, name, channels, d, seed):
-    torch.manual_seed(seed)
-    net = models.make_model('convlstmpnet', len(channels), d, 3).eval()
-    scaled = models.ScaledForecaster(net, [0.0] * len(channels), [1.0] * len(channels), 0.0, 1.0)
-    path = tmp_path / f'{name}.pt'
-    artifact.save(scaled, {'arch': 'convlstmpnet', 'd': d, 'p': 3, 'dt': 0.1,
-                           'channels': list(channels)}, path)
-    return str(path)
+def test_loading_a_model_file_and_the_node_module_import_no_torch(model_path):
+    """A fresh interpreter: the node's modules, a file with ONNX loaded and run, no torch."""
+    code = (
+        'import sys\n'
+        'import roll_forecaster.ros.node, roll_forecaster.ros.rig\n'
+        'from roll_forecaster.forecast import runtime\n'
+        f'model = runtime.load({model_path!r})\n'
+        'import numpy as np\n'
+        'model.runner(np.zeros((1, 20, 4), np.float32))\n'
+        'assert model.warning is None, model.warning\n'
+        "leaked = sorted(m for m in sys.modules if m.split('.')[0] in ('torch', 'onnx'))\n"
+        'assert not leaked, leaked\n'
+        'print("ok", model.note)\n')
+    done = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 0 and done.stdout.startswith('ok'), done.stderr[-2000:]
 
 
 def test_one_session_runs_every_onnx_expert_as_its_own_session_does(tmp_path):
     """Experts of other look-backs and channel subsets, and one ONNX cannot take, in one set."""
     fft = tmp_path / 'fft.pt'
-    artifact.save(NotExportable(), {'arch': 'fft', 'd': 4, 'p': 3, 'dt': 0.1,
-                                    'channels': ['roll']}, fft)
-    paths = [_expert(tmp_path, 'all', CHANNELS, 12, 0), str(fft),
-             _expert(tmp_path, 'short', ('roll', 'wave_port'), 8, 1),
-             _expert(tmp_path, 'other', CHANNELS, 12, 2)]
+    artifact.save(NotExportable(), FFT_META, fft)
+
+    def expert(name, channels, d, seed):
+        path = tmp_path / f'{name}.pt'
+        artifact.save(_net(channels, d, 3, seed), dict(
+            META, d=d, p=3, channels=list(channels)), path)
+        return str(path)
+    paths = [expert('all', CHANNELS, 12, 0), str(fft),
+             expert('short', ('roll', 'wave_port'), 8, 1), expert('other', CHANNELS, 12, 2)]
     experts, channels, d = load_experts(paths, 'auto')
     assert channels == CHANNELS and d == 12
     experts_set = ExpertSet(experts, (1, d, len(channels)))
@@ -81,7 +158,7 @@ def test_one_session_runs_every_onnx_expert_as_its_own_session_does(tmp_path):
     for _ in range(5):
         window = rng.normal(0, 0.3, (1, d, len(channels))).astype(np.float32)
         experts_set(window, out)
-        for i, expert in enumerate(experts):
-            assert np.array_equal(out[i], expert(window).astype(np.float64))
+        for i, one in enumerate(experts):
+            assert np.array_equal(out[i], one(window).astype(np.float64))
     assert isinstance(experts[0].runner, runtime.OnnxRuntimeRunner)
-    assert experts[1].runner.name == 'torchscript'
+    assert experts[1].runner.name == 'torchscript' and experts[1].load_warning

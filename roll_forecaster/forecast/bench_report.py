@@ -22,6 +22,12 @@ GOALS = {
     'node_missed_ticks_1khz': 0,
     'node_cpu_percent_100hz': 5.0,
     'soak_rss_growth_mb': 5.0,
+    # the lean node (no torch): ratios within one run of ``bench node``
+    'default_rss_over_baseline_default': 0.35,
+    'default_ready_s': 1.5,
+    'default_cpu_over_lean_floor': 1.35,
+    'one_model_cpu_over_lean_floor': 1.2,
+    'default_p99_over_one_model_p99': 1.25,
 }
 FLEET_GOALS = {'rss_ratio_band': 0.10, 'process_efficiency': 0.8}
 
@@ -44,9 +50,20 @@ def node_section(results):
              'Latency: '
              'from the publication of the sample that completes a window to the arrival of '
              "that window's trajectory. CPU: the node process's user + system time over the "
-             'run, in % of one core.', '',
+             'run, in % of one core. Ready: from the start of the process to the line it logs '
+             'once built (the experts loaded and checked; one model: `model ...`, adaptive: '
+             '`waiting for inputs ...`). torch: libtorch in the memory maps of the process.', '',
              '| run | IMU Hz | publish → forecast p50 / p99 / max ms | missed ticks | CPU % | '
-             'RSS start → end MB |', '|---|---|---|---|---|---|']
+             'CPU / lean floor | RSS start → end MB | ready s | torch |',
+             '|---|---|---|---|---|---|---|---|---|']
+    floor_cpu = results.get('floor', {}).get('lean', {}).get('cpu_percent_of_one_core')
+
+    def common(n):
+        ratio = f"{n['cpu_percent_of_one_core'] / floor_cpu:.2f}x" if floor_cpu else '–'
+        ready = '–' if n.get('ready_s') is None else f"{n['ready_s']:.2f}"
+        torch = {True: 'yes', False: 'no'}.get(n.get('libtorch_mapped'), '–')
+        return (f"{n['cpu_percent_of_one_core']:.1f} | {ratio} | {n['rss_mb_start']:.1f} → "
+                f"{n['rss_mb_end']:.1f} | {ready} | {torch} |")
     runs = [('this node (LeanExecutor), one model (model_path)', 'node_100hz'),
             ('this node (LeanExecutor), one model (model_path)', 'node_1000hz'),
             ('this node, default: adaptive mixture (4 models, 2 RLS)', 'node_100hz_adaptive'),
@@ -64,14 +81,11 @@ def node_section(results):
         n, lat = results[key], results[key]['latency_ms']
         lines.append(f"| {name} | {n['imu_rate_hz']:g} | {lat['p50']:.2f} / {lat['p99']:.2f} / "
                      f"{lat['max']:.2f} | {n['missed_ticks']} of {n['eligible_ticks']} | "
-                     f"{n['cpu_percent_of_one_core']:.1f} | {n['rss_mb_start']:.1f} → "
-                     f"{n['rss_mb_end']:.1f} |")
+                     + common(n))
     floor_names = {'rclpy': 'floor: no-op rclpy node, SingleThreadedExecutor, rclpy messages',
                    'lean': 'floor: no-op node, LeanExecutor, raw messages decoded by rosbags'}
     for executor, f in results.get('floor', {}).items():
-        lines.append(f"| {floor_names[executor]} | {f['imu_rate_hz']:g} | – | – | "
-                     f"{f['cpu_percent_of_one_core']:.1f} | {f['rss_mb_start']:.1f} → "
-                     f"{f['rss_mb_end']:.1f} |")
+        lines.append(f"| {floor_names[executor]} | {f['imu_rate_hz']:g} | – | – | " + common(f))
     if 'node_100hz_baseline' in results:
         lines += ['', 'The baseline is the colcon install of an earlier commit, run by the same '
                   'command: `git worktree add /tmp/base COMMIT`, `colcon build --packages-select '
@@ -88,7 +102,38 @@ def node_section(results):
               f"{GOALS['node_cpu_percent_100hz']} % at 100 Hz (measured "
               f"{first['cpu_percent_of_one_core']:.1f}){soak_note}; no "
               f"missed tick at 1 kHz (missed {at_1khz.get('missed_ticks', '–')}).", '']
-    return lines
+    return lines + lean_goals(results)
+
+
+def lean_goals(results):
+    """Return the lean node's goals (ratios within this run), each beside its figure."""
+    one, default = results.get('node_100hz'), results.get('node_100hz_adaptive')
+    floor = results.get('floor', {}).get('lean')
+    before = results.get('node_100hz_baseline_adaptive')
+    if not (one and default and floor):
+        return []
+    cpu = floor['cpu_percent_of_one_core']
+    mapped = {True: 'yes', False: 'no'}
+    items = [('libtorch mapped: default / one model',
+              f"{mapped.get(default.get('libtorch_mapped'), '–')} / "
+              f"{mapped.get(one.get('libtorch_mapped'), '–')}", 'no / no'),
+             ('default ready s', f"{default['ready_s']:.2f}" if default.get('ready_s') else '–',
+              f"≤ {GOALS['default_ready_s']}"),
+             ('default CPU / lean floor', f"{default['cpu_percent_of_one_core'] / cpu:.2f}",
+              f"≤ {GOALS['default_cpu_over_lean_floor']}"),
+             ('one model CPU / lean floor', f"{one['cpu_percent_of_one_core'] / cpu:.2f}",
+              f"≤ {GOALS['one_model_cpu_over_lean_floor']}"),
+             ('default p99 / one model p99',
+              f"{default['latency_ms']['p99'] / one['latency_ms']['p99']:.2f}",
+              f"≤ {GOALS['default_p99_over_one_model_p99']}")]
+    if before:
+        items.insert(2, ('default RSS / baseline default RSS',
+                         f"{default['rss_mb_end'] / before['rss_mb_end']:.2f} "
+                         f"({default['rss_mb_end']:.0f} / {before['rss_mb_end']:.0f} MB)",
+                         f"≤ {GOALS['default_rss_over_baseline_default']}"))
+    return (['The lean node (this run, IMU 100 Hz):', '', '| | measured | goal |',
+             '|---|---|---|'] + [f'| {name} | {value} | {goal} |' for name, value, goal in items]
+            + [''])
 
 
 def fleet_section(results):
@@ -188,6 +233,12 @@ def write_report(results, out_dir):
     lines = ['# Benchmarks', '',
              f"Machine: {results['machine']}. Package {__version__}. Regenerate with "
              f"`{results['command']}`.", '']
+    if 'load_average_start' in results:
+        start, end = (', '.join(f'{v:.2f}' for v in results[key])
+                      for key in ('load_average_start', 'load_average_end'))
+        lines += [f"This run began {results['started']}; load average (1, 5, 15 min) "
+                  f'{start} at its start and {end} at its end, on {os.cpu_count()} cores: '
+                  'other work shared the machine; compare figures within one run.', '']
     if 'model' in results:
         model = results['model']
         lines += ['## Model only (batch 1, one thread, d = p = 20, 4 channels)', '',
@@ -207,9 +258,10 @@ def write_report(results, out_dir):
                 f"{onnx['p99']:.0f} / {onnx['max']:.0f} | {e['measured_over_floor']:.1f}× "
                 f'| {goal} |')
         lines += ['', f"{model['archs']['convlstmpnet']['torchscript']['n']} calls each after "
-                  '500 warm-up calls. The node runs ONNX Runtime (the in-memory ONNX export of '
-                  'the TorchScript artifact, parity-checked at start-up; `roll_forecaster/'
-                  'runtime.py`); TorchScript is its fallback.', '']
+                  '500 warm-up calls. The node runs ONNX Runtime on the ONNX graph stored in the '
+                  'model file, checked at start-up against the TorchScript outputs stored with '
+                  'it (`roll_forecaster/forecast/runtime.py`), without torch; TorchScript, '
+                  'through torch, is the fallback of a file without the graph.', '']
     if 'experts' in results:
         experts = results['experts']
         idle = f"after_{experts['idle_s']:g}s_idle"

@@ -4,9 +4,10 @@ The model, experts and one-process training figures of ``bench`` (docs/benchmark
 This module owns the timing of model calls (``call_latency``, p50 / p99 / max by
 ``bench_report.percentiles_us``, which the ROS rig uses too), the multiply-add floor
 (``count_macs`` at the measured one-core GEMM throughput, ``gemm_gflops``), the ``model`` part
-(eager, TorchScript and ONNX Runtime at batch 1), the shipped experts warm and cold (``bench_experts``) and the ``train``
-part's before/after measurement (``bench_train``: the one-process ``train`` of this checkout and
-of an earlier commit's colcon install, alternating, each a child process run by ``train_runs``).
+(eager, TorchScript and ONNX Runtime at batch 1), the shipped experts warm and cold
+(``bench_experts``) and the ``train`` part's before/after measurement (``bench_train``: the
+one-process ``train`` of this checkout and of an earlier commit's colcon install, alternating,
+each a child process run by ``train_runs``).
 """
 
 import dataclasses

@@ -75,10 +75,13 @@ def read(path):
                 raw_meta = _extra(archive, META_NAME)
                 graph = _extra(archive, ONNX_NAME)
                 raw_probes = _extra(archive, PROBES_NAME)
+                scripted = any(name.split('/')[1:2] == ['code'] for name in archive.namelist())
     except OSError as error:
         raise ArtifactError(f'{path}: cannot read model file ({error.strerror})') from None
     except (zipfile.BadZipFile, EOFError) as error:
         raise ArtifactError(f'{path}: not a TorchScript archive ({error})') from None
+    if not raw_meta and not scripted:
+        raise ArtifactError(f'{path}: not a loadable TorchScript model (a zip without its code)')
     if not raw_meta:
         raise ArtifactError(
             f'{path}: TorchScript file has no {META_NAME} (not a roll_forecaster model)')

@@ -63,7 +63,7 @@ class OnnxRuntimeRunner:
 
 
 def session(graph_bytes):
-    """An ONNX Runtime CPU session of ``graph_bytes`` on one thread, warnings off."""
+    """Open an ONNX Runtime CPU session of ``graph_bytes`` on one thread, warnings off."""
     import onnxruntime
     options = onnxruntime.SessionOptions()
     options.intra_op_num_threads = 1
@@ -77,7 +77,7 @@ def probe_error(runner, probes):
     expected = np.asarray(probes['outputs'], dtype=np.float64)
     got = np.asarray(runner.batch(np.asarray(probes['windows'], dtype=np.float32)))
     if got.shape != expected.shape:
-        raise ValueError(f'output {got.shape} is not the probes\' {expected.shape}')
+        raise ValueError(f"output {got.shape} is not the probes' {expected.shape}")
     return float(np.max(np.abs(got - expected)))
 
 

@@ -6,9 +6,9 @@ A source is a rosbag2 bag (put on the model grid by the node's own code,
 series already in memory (the studies, the benchmarks). ``expand_bags``/``expand_data`` turn
 the command line's paths and globs into files; ``read_source`` reads one source once and returns
 the records of its contiguous segments, with their grid arrays in a cache directory (``.npy``,
-reused for an unchanged file) or, in memory, the arrays themselves. ``ordered_map`` runs the reads over
-DataLoader workers in order; ``make_cache_dir``/``remove_cache_dir`` own the cache's lifetime
-on every rank.
+reused for an unchanged file) or, in memory, the arrays themselves. ``ordered_map`` runs the
+reads over DataLoader workers in order; ``make_cache_dir``/``remove_cache_dir`` own the cache's
+lifetime on every rank.
 """
 
 from dataclasses import dataclass
@@ -159,7 +159,7 @@ def read_source(source, dt, layout, protocol, cache_dir, max_gap=None,
             return json.loads(index_path.read_text())
         if source.kind == 'bag':
             series_list = segments.segments_from_bag(source.path, dt, layout.columns, max_gap,
-                                                 gap_factor)
+                                                     gap_factor)
             labels = [f'{pathlib.Path(source.path).name}#{k}' for k in range(len(series_list))]
             series_dt = dt
         else:

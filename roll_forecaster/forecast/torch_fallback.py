@@ -41,6 +41,6 @@ class TorchScriptRunner:
 
 
 def probes(runner, meta):
-    """The artifact's probe windows with ``runner``'s outputs on them (``probes.json``'s form)."""
+    """Return the artifact's probe windows with ``runner``'s outputs (``probes.json``'s form)."""
     windows = artifact.probe_windows(meta)
     return {'windows': windows, 'outputs': runner.batch(windows)}

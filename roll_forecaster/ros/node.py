@@ -20,6 +20,7 @@ sample and publishes the forecasts it allows; a parameter set at run time reache
 sets. ``main`` spins it between the process helpers (``roll_forecaster.ros.process``).
 """
 
+import struct
 import sys
 import time
 
@@ -35,10 +36,10 @@ from rclpy.qos_overriding_options import QoSOverridingOptions
 from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
 from roll_forecaster import cli
-from roll_forecaster.data import bagio
+from roll_forecaster.data import bagio, cdr
 from roll_forecaster.forecast import live
 from roll_forecaster.forecast.feed import TICKS_PER_SAMPLE
-from roll_forecaster.ros import outputs, process
+from roll_forecaster.ros import process
 from roll_forecaster.ros.diagnostics import Diagnostics
 from roll_forecaster.ros.executor import LeanExecutor
 from roll_forecaster.ros.parameters import (check_parameter, declare_parameters,
@@ -47,7 +48,6 @@ from roll_forecaster.ros.publishing import ForecastOutputs
 from roll_forecaster.ros.signals import SignalStop
 from sensor_msgs.msg import Imu
 
-TYPESTORE = outputs.TYPESTORE  # rosbags' Jazzy types: the inputs' decoder, the outputs' encoder
 OUTPUT_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
 # Sensor-data QoS (best effort, volatile, keep last), with a history of 50 instead of 5: a stall
 # of the node (a busy core, a page fault) up to 0.5 s of a 100 Hz IMU then loses no sample, where
@@ -82,7 +82,10 @@ class RollForecaster(Node):
             if expert.load_warning:
                 self.get_logger().warning(expert.load_warning)
         clock = self.get_clock()
-        fc.clock = lambda: clock.now().nanoseconds * 1e-9
+        # The stamp check reads the clock for every sample: rclpy's Clock.now() without its Time
+        # object (the same rcl clock, sim time included): 1.7 against 6 µs here.
+        handle = clock.handle
+        fc.clock = lambda: handle.get_now().nanoseconds * 1e-9
         self.meta, self.p, self.dt = fc.meta, fc.p, fc.dt
         self.diagnostics = Diagnostics(self.get_fully_qualified_name(), value['tick_budget'])
         self.topics = {}
@@ -118,66 +121,61 @@ class RollForecaster(Node):
         topics = {'roll': imu_topic}
         topics.update({f'wave_{g}': f'{wave_height_topic}/{g}' for g in gauges})
         self.subscriptions_by_channel = {'roll': self.create_subscription(
-            Imu, imu_topic, self._decoding('roll', bagio.IMU_TYPE, self._on_imu),
+            Imu, imu_topic, self._decoding('roll', bagio.IMU_TYPE, cdr.imu, self._on_imu),
             INPUT_QOS, qos_overriding_options=qos_options,
             event_callbacks=SUBSCRIPTION_EVENTS, raw=True)}
         for gauge in gauges:
             channel = f'wave_{gauge}'
             self.subscriptions_by_channel[channel] = self.create_subscription(
                 PointStamped, topics[channel],
-                self._decoding(channel, bagio.POINT_TYPE, self._gauge_callback(channel)),
+                self._decoding(channel, bagio.POINT_TYPE, cdr.point,
+                               self._gauge_callback(channel)),
                 INPUT_QOS, qos_overriding_options=qos_options,
                 event_callbacks=SUBSCRIPTION_EVENTS, raw=True)
         if self.topics:
             self.forecaster.restart()
         self.topics = topics
 
-    def _decoding(self, channel, type_name, callback):
+    def _decoding(self, channel, type_name, decode, callback):
         """
         Wrap ``callback`` to take the serialized message (a raw subscription) and decode it.
 
-        rosbags' CDR decoder, the one the bag tools use, gives the same fields as rclpy's
-        message classes in about half the time (8 against 19 µs for an Imu); a no-op node on
-        LeanExecutor used about 1.5 points less of a core at 100 Hz decoding this way.
+        ``decode`` (``roll_forecaster.data.cdr``) reads only the fields the node uses from the
+        CDR bytes: 1-2 µs a message, where rosbags' full decode took 8 µs for an Imu and
+        rclpy's message classes 19 µs. ``callback`` gets those fields.
         """
-        decode = TYPESTORE.deserialize_cdr
         clock = time.perf_counter
         diagnostics = self.diagnostics
 
         def on_message(data):
             start = clock()
             try:
-                message = decode(data, type_name)
-            except Exception as error:  # rosbags raises several kinds on a malformed payload
+                fields = decode(data)
+            except (ValueError, struct.error) as error:  # a payload that is no such message
                 self.forecaster.count_undecodable(channel, f'undecodable {type_name}: {error}')
                 self._warn_rejected(channel, f'undecodable {type_name}: {error}')
             else:
-                callback(message)
+                callback(*fields)
             elapsed = clock() - start
             if elapsed > diagnostics.tick_budget:  # the watchdog: counted, reported as WARN
                 diagnostics.count_over_budget(elapsed)
         return on_message
 
-    @staticmethod
-    def _stamp(header):
-        return header.stamp.sec + header.stamp.nanosec * 1e-9
-
-    def _on_imu(self, msg):
-        if msg.orientation_covariance[0] == -1.0:
+    def _on_imu(self, stamp, x, y, z, w, orientation_cov0, rate_x, rate_cov0):
+        if orientation_cov0 == -1.0:
             return  # REP-145: this IMU gives no orientation
-        q = msg.orientation
         # REP-145: a covariance of -1 says the IMU gives no angular velocity.
-        rate = None if msg.angular_velocity_covariance[0] == -1.0 else msg.angular_velocity.x
+        rate = None if rate_cov0 == -1.0 else rate_x
         restarts = self.forecaster.assembler.restarts
-        reason = self.forecaster.push_imu(self._stamp(msg.header), q.x, q.y, q.z, q.w, rate)
+        reason = self.forecaster.push_imu(stamp, x, y, z, w, rate)
         self._after_push('roll', reason, restarts)
 
     def _gauge_callback(self, channel):
         push = self.forecaster.push_gauge
 
-        def on_gauge(msg):
+        def on_gauge(stamp, elevation):
             restarts = self.forecaster.assembler.restarts
-            reason = push(channel, self._stamp(msg.header), msg.point.z)
+            reason = push(channel, stamp, elevation)
             self._after_push(channel, reason, restarts)
         return on_gauge
 

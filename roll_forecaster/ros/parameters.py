@@ -102,8 +102,9 @@ PARAMETERS = {
         'adaptive intervals: quantile-tracking step as a fraction of the start quantile',
         low=1e-4, high=1.0)),
     'runtime': ('auto', _descriptor(
-        'inference runtime: auto (ONNX Runtime when it reproduces the TorchScript output, '
-        'else TorchScript), onnxruntime or torchscript')),
+        "inference runtime: auto (ONNX Runtime on the file's ONNX graph when it reproduces "
+        'the stored TorchScript outputs, else TorchScript through torch), onnxruntime or '
+        'torchscript')),
     'imu_topic': ('imu', _descriptor(
         'sensor_msgs/Imu input; roll from the orientation', read_only=False)),
     'wave_height_topic': ('wave_height', _descriptor(

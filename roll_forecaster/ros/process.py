@@ -52,7 +52,8 @@ def exit_now(code):
 
     Everything ROS is released in a few ms; the interpreter's own teardown (the finalizers of
     ONNX Runtime, and of torch when a file runs through it) took another 1.0-1.3 s here, which
-    a supervisor that stops the node with SIGINT or SIGTERM should not wait for (issue 13: exit 0 within 1 s in every state).
+    a supervisor that stops the node with SIGINT or SIGTERM should not wait for (issue 13: exit
+    0 within 1 s in every state).
     """
     rclpy.logging.shutdown()
     cli.exit_without_teardown(code)

@@ -2,14 +2,17 @@
 The ROS rig of the benchmarks: drive an installed node over loopback DDS and time it.
 
 ``SensorRig`` publishes IMU and gauge messages on a schedule from this process and times the
-forecasts that come back; ``drive`` runs a node process against it and reads its CPU and RSS from
-/proc; ``serve_null_node`` is the framework floor (the node's inputs with no-op callbacks);
-``bench_nodes`` is the ``node`` part of ``bench``: every variant, the baseline and the floors.
-``roll_forecaster.bench`` is the command line that writes docs/benchmarks.md from these.
+forecasts that come back; ``drive`` runs a node process against it and reads its start-up time
+to ready (its log), CPU, RSS and whether libtorch is mapped (/proc); ``serve_null_node`` is the
+framework floor (the node's inputs with no-op callbacks, run as ``python -m
+roll_forecaster.ros.rig EXECUTOR``: no torch, like the node); ``bench_nodes`` is the ``node``
+part of ``bench``: every variant, the baseline and the floors. ``roll_forecaster.bench`` is the
+command line that writes docs/benchmarks.md from these.
 """
 
 import os
 import pathlib
+import re
 import signal
 import subprocess
 import sys
@@ -173,14 +176,34 @@ class SensorRig:
         self.context.try_shutdown()
 
 
+# The line a node logs once it is built (experts loaded and checked, subscribed, publishing):
+# the static node's "model ..." line, the adaptive node's "waiting for inputs ...".
+READY_LINE = re.compile(r'\]: (model |waiting for inputs )')
+
+
+def holds_torch(pid):
+    """Whether process ``pid`` has libtorch mapped (/proc/PID/maps)."""
+    return 'libtorch' in pathlib.Path(f'/proc/{pid}/maps').read_text()
+
+
 def drive(command, env, imu_rate, duration, all_outputs=False):
-    """Run ``command`` (a node process) against the sensor rig; return (rig, CPU/RSS figures)."""
-    process = subprocess.Popen(command, env=env, stdout=subprocess.DEVNULL,
-                               stderr=subprocess.PIPE, text=True)
+    """
+    Run ``command`` (a node process) against the sensor rig; return (rig, figures).
+
+    Figures: CPU and RSS over the run, libtorch mapped or not, and ``ready_s``: from the start
+    of the process to its ``READY_LINE`` on stderr (None if it logs none, e.g. the floors).
+    """
+    started = time.monotonic()
+    process = subprocess.Popen(command, env=dict(env, RCUTILS_LOGGING_BUFFERED_STREAM='0'),
+                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    lines = []  # (seconds since the start, line) of everything the node writes to stderr
+    reader = threading.Thread(target=lambda: lines.extend(
+        (time.monotonic() - started, line) for line in process.stderr), daemon=True)
+    reader.start()
     rig = SensorRig(imu_rate, duration, all_outputs)
     try:
         rig.wait_for_node()
-        rss_start = proc_rss_mb(process.pid)
+        rss_start, torch_mapped = proc_rss_mb(process.pid), holds_torch(process.pid)
         cpu_start, wall_start = proc_cpu_seconds(process.pid), time.monotonic()
         rig.run()
         cpu = (proc_cpu_seconds(process.pid) - cpu_start) / (time.monotonic() - wall_start)
@@ -189,14 +212,17 @@ def drive(command, env, imu_rate, duration, all_outputs=False):
         rig.close()
         process.send_signal(signal.SIGINT)
         try:
-            _, errors = process.communicate(timeout=20)
+            process.wait(timeout=20)
         except subprocess.TimeoutExpired:
             process.kill()
-            _, errors = process.communicate()
+            process.wait()
+        reader.join(timeout=5)
+    ready = [t for t, line in lines if READY_LINE.search(line)]
     return rig, {'imu_rate_hz': imu_rate, 'gauge_rate_hz': GAUGE_RATE, 'duration_s': duration,
                  'cpu_percent_of_one_core': 100 * cpu, 'rss_mb_start': rss_start,
-                 'rss_mb_end': rss_end, 'exit_code': process.returncode,
-                 'stderr_tail': errors[-500:]}
+                 'rss_mb_end': rss_end, 'libtorch_mapped': torch_mapped,
+                 'ready_s': ready[0] if ready else None, 'exit_code': process.returncode,
+                 'stderr_tail': ''.join(line for _, line in lines)[-500:]}
 
 
 def bench_node(prefix, model_path, imu_rate, duration, node_args=(), all_outputs=False):
