@@ -22,13 +22,9 @@ import pathlib
 import sys
 
 from roll_forecaster import cli
-from roll_forecaster.forecast import calibration, conformal, interval_report
+from roll_forecaster.forecast import calibration, interval_report
 
 REPO = calibration.REPO
-NORMALISE_ABOVE = conformal.NORMALISE_ABOVE
-FLOOR_FRACTION = conformal.FLOOR_FRACTION
-# The calibration itself lives in forecast.calibration; these stay importable from here.
-windows, calibrate = calibration.windows, calibration.calibrate
 
 
 @cli.run_main

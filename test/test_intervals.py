@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from roll_forecaster import CHANNELS, intervals
 from roll_forecaster.data.dataset import save_series, Series
-from roll_forecaster.forecast import artifact
+from roll_forecaster.forecast import artifact, conformal
 import torch
 
 
@@ -48,7 +48,7 @@ def test_calibration_is_stored_in_the_model_file_and_keeps_the_module(model, tmp
     torch.testing.assert_close(module(torch.ones(2, 8, 4)), before)
     calibration = meta['intervals']
     assert calibration['scale'] == 'roll_rms'  # the errors here grow with the amplitude
-    assert calibration['spearman_abs_residual_vs_roll_rms'] > intervals.NORMALISE_ABOVE
+    assert calibration['spearman_abs_residual_vs_roll_rms'] > conformal.NORMALISE_ABOVE
     assert set(calibration['levels']) == {'0.5', '0.9', '0.95'}
     assert all(len(q) == 5 for q in calibration['levels'].values())
     assert np.all(np.diff(calibration['levels']['0.9']) > 0)  # wider further ahead

@@ -9,6 +9,7 @@ from roll_forecaster.data.dataset import load_series, save_series
 from roll_forecaster.data.segments import segments_from_bag
 from roll_forecaster.forecast import (artifact, conformal, distributed, engine, layout, live,
                                       sources, training)
+from roll_forecaster.forecast.calibration import calibrate, windows
 from scipy import stats
 from synthetic import oscillator_series
 from test_fleet import run_train, TINY, write_ship_bag
@@ -44,7 +45,7 @@ def check_against_the_validation_slice(module, meta, series):
     rms = np.sqrt(np.mean(splits.validation.x[:, :, 0] ** 2, axis=1))
     rho = stats.spearmanr(np.abs(residuals).mean(axis=1), rms).statistic
     assert np.isclose(calibration['spearman_abs_residual_vs_roll_rms'], rho, rtol=1e-9)
-    assert calibration['scale'] == ('roll_rms' if rho > intervals.NORMALISE_ABOVE else 'none')
+    assert calibration['scale'] == ('roll_rms' if rho > conformal.NORMALISE_ABOVE else 'none')
     assert calibration['scale'] == 'none'  # these series: the plain |y - forecast| scores
     assert calibration['scale_floor_rad'] == 0.0
     expected = direct_quantiles(residuals, np.ones(n), conformal.DEFAULT_LEVELS)
@@ -87,9 +88,9 @@ def test_intervals_calibrate_still_replaces_the_train_calibration(grid_model, tm
     calibration = meta['intervals']
     assert calibration['calibration_data'] == data and 'calibrated_by' not in calibration
     assert live.check_intervals(calibration, P) is None
-    x, y = intervals.windows(meta, data)
+    x, y = windows(meta, data)
     assert calibration['n_calibration_windows'] == len(x)
-    assert calibration == intervals.calibrate(module, meta, x, y, data)
+    assert calibration == calibrate(module, meta, x, y, data)
 
 
 def test_train_on_bags_stores_its_validation_calibration(tmp_path):
