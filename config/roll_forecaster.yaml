@@ -2,6 +2,7 @@
 # --params-file config/roll_forecaster.yaml` (matches the node in any namespace).
 /**/roll_forecaster:
   ros__parameters:
+    autostart: true                 # configure and activate at start; false: wait unconfigured (lifecycle)
     model_path: ''                  # one model, static; empty: the adaptive mixture of expert_models
     expert_models: [convlstmpnet_d20_p20.pt, convlstmpnet_d20_p20_h150.pt, convlstmpnet_d20_p20_h120.pt, convlstmpnet_d20_p20_h090.pt]
     rls_expert: true                # in-situ recursive-least-squares ARX expert
@@ -14,7 +15,8 @@
     mixture_eta_scale: 1.0          # exponential weights' rate in units of 1/(8 s)
     mixture_scale_free: true        # s: best expert's mean squared error per step (false: R^2)
     mixture_warmup: 20
-    interval_adapt_rate: 0.2        # quantile tracking, fraction of the start quantile
+    error_window: 200               # whole-horizon error vectors kept for the band and probabilities
+    interval_warmup: 100            # of them matured before the band and probabilities use them
     max_future_stamp: 1.0           # s: stamps further ahead of the node clock are rejected
     runtime: auto                   # auto | onnxruntime | torchscript (auto: ONNX Runtime if it matches)
     imu_topic: imu                  # sensor_msgs/Imu, roll from the orientation quaternion
@@ -25,6 +27,7 @@
     max_roll: 0.7853981633974483    # rad (45 deg): larger IMU roll is rejected as implausible
     gauge_frozen_after: 1.0         # s: a gauge value unchanged this long is a stuck gauge
     interval_level: 0.9             # coverage of roll_forecast/interval (static: a calibrated level)
+    roll_limits: [0.08726646259971647, 0.17453292519943295]  # rad (5 and 10 deg): roll_forecast/exceedance, settable
     publish_trajectory: true
     diagnostics_period: 1.0         # s
     use_sim_time: false             # true when a replay publishes /clock

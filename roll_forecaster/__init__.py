@@ -12,7 +12,8 @@ The package's rooms, lowest first (the layers are an import-linter contract in s
   runtime, scoring and the stateful forecaster the node drives (ROS-free, independent of ``sim``);
 - ``ros``: the rclpy adapters (the node, its executor, replay, the benchmark rig);
 - the tools on top: ``simulate``, ``train``, ``evaluate``, ``export``, ``intervals``, ``bench``,
-  ``demo``, ``node``, ``replay`` (console scripts and ``python -m roll_forecaster.<tool>``).
+  ``demo``, ``node``, ``replay``, ``view`` (console scripts and
+  ``python -m roll_forecaster.<tool>``).
 """
 
 __version__ = '0.1.0'

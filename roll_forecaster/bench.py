@@ -3,7 +3,9 @@ Benchmarks of the forecast path and of training, beside the physical floor and t
 
 ``bench`` writes ``docs/benchmarks.md`` and ``docs/benchmarks.json``; every figure carries the
 command that made it. Parts: ``model`` (network latency, TorchScript vs eager, and the
-multiply-add floor at this machine's measured GEMM throughput), ``node`` (end to end over DDS on
+multiply-add floor at this machine's measured GEMM throughput; then the ``experts`` part),
+``experts`` (one tick of the shipped models warm and after 100 ms idle, their stored graph beside
+the plain float32 export), ``node`` (end to end over DDS on
 loopback: the node in its own process, the sensors and the forecast subscriber in this one),
 ``replay`` (timing fidelity at rate 1), ``train`` (windows per second of one-process ``train``
 runs, with ``--baseline-install`` before and after, and the fleet figures of the stream engine:
@@ -30,7 +32,7 @@ from roll_forecaster.ros import install, rig
 import torch
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
-PARTS = ('model', 'node', 'replay', 'train', 'soak')
+PARTS = ('model', 'experts', 'node', 'replay', 'train', 'soak')
 
 
 @cli.run_main
@@ -39,7 +41,7 @@ def main(argv=None):
     parser = cli.parser(__doc__.strip().splitlines()[0])
     parser.add_argument('parts', nargs='*', metavar='PART',
                         help=f"what to measure, of {', '.join(PARTS)} (default: all but soak, "
-                        'the separate 10-minute mode)')
+                        'the separate 10-minute mode, and experts, which model includes)')
     parser.add_argument('--calls', type=int, default=10000, help='model calls per variant')
     parser.add_argument('--node-seconds', type=float, default=30.0,
                         help='publishing time per node rate')
@@ -75,7 +77,7 @@ def main(argv=None):
                         help='what the baseline install is, for the report')
     parser.add_argument('--out', default=str(REPO / 'docs'))
     args = parser.parse_args(argv)
-    args.parts = args.parts or [part for part in PARTS if part != 'soak']
+    args.parts = args.parts or [part for part in PARTS if part not in ('soak', 'experts')]
     unknown = sorted(set(args.parts) - set(PARTS))
     if unknown:
         raise cli.UserError(f"unknown part(s) {unknown}; choose from {', '.join(PARTS)}")
@@ -93,9 +95,12 @@ def main(argv=None):
                    load_average_start=list(os.getloadavg()))
     if 'model' in args.parts:
         results['model'] = benchmarks.bench_model(args.calls)
+    if 'model' in args.parts or 'experts' in args.parts:
         results['experts'] = benchmarks.bench_experts(
             [install.shipped_model(name) for name in live.SHIPPED_EXPERTS], args.calls,
-            idle_calls=min(50, max(10, args.calls // 20)))
+            idle_calls=min(50, max(10, args.calls // 20)),
+            bags=[bag for bag in sorted((REPO / 'bags').glob('paper_*')) if bag.is_dir()]
+            if 'experts' in args.parts else ())
     if 'node' in args.parts:
         for key in [key for key in results if key.startswith('node_')]:
             del results[key]  # a baseline of an earlier run must not stand beside this one

@@ -10,7 +10,8 @@ class UserError(Exception):
     """A problem with the user's arguments or files, reported as one line."""
 
 
-TOOLS = ('node', 'replay', 'simulate', 'train', 'evaluate', 'export', 'bench', 'demo', 'bem')
+TOOLS = ('node', 'replay', 'simulate', 'train', 'evaluate', 'export', 'intervals', 'bench', 'demo',
+         'view', 'bem')
 
 
 def tool_name(module=None):

@@ -9,6 +9,7 @@ a PNG of forecast vs actual roll and a JSON of the scores.
 """
 
 import json
+import math
 import os
 import pathlib
 import shutil
@@ -21,7 +22,8 @@ import numpy as np
 
 from roll_forecaster import cli
 from roll_forecaster.cli import UserError
-from roll_forecaster.forecast import artifact, scoring
+from roll_forecaster.forecast import artifact, score_report, scoring
+from roll_forecaster.forecast import recording as recording_io
 from roll_forecaster.forecast.settings import Settings, SHIPPED_EXPERTS
 from roll_forecaster.ros import install
 import torch
@@ -30,10 +32,13 @@ REPO = pathlib.Path(__file__).resolve().parents[1]
 STARTUP_TIMEOUT = 60.0  # s the replay waits for the node's subscriptions
 DEFAULT_EXPERTS = SHIPPED_EXPERTS  # the node's default
 RECORD_TOPICS = ('roll_forecast', 'roll_forecast/trajectory', 'roll_forecast/interval',
-                 'roll_forecast/expert_weights')
+                 'roll_forecast/exceedance', 'roll_forecast/expert_weights')
+# The demo's roll limits (rad): about 1.2x and 2.3x the roll's standard deviation on the shipped
+# 150-degree bag (1.29 deg), so that calm and rough horizons both occur.
+DEMO_LIMITS = (math.radians(1.5), math.radians(3.0))
 
 
-def run_live(lib, env, model, bag, rate, recording, no_experts=False):
+def run_live(lib, env, model, bag, rate, recording, no_experts=False, limits=DEMO_LIMITS):
     """Run node and replay as processes; return once the recording is closed."""
     config = pathlib.Path(env['AMENT_PREFIX_PATH'].split(os.pathsep)[0]) / 'share' / \
         'roll_forecaster' / 'config' / 'roll_forecaster.yaml'
@@ -42,7 +47,8 @@ def run_live(lib, env, model, bag, rate, recording, no_experts=False):
         model_args = ['-p', 'expert_models:=[]']  # the in-situ RLS experts alone
     node = subprocess.Popen(
         [str(lib / 'node'), '--ros-args', '--params-file', str(config),
-         '-p', 'use_sim_time:=true', *model_args], env=env)
+         '-p', 'use_sim_time:=true', '-p', f"roll_limits:=[{','.join(map(repr, limits))}]",
+         *model_args], env=env)
     try:
         replay = subprocess.Popen(
             [str(lib / 'replay'), str(bag), '--clock', '--rate', str(rate), '--record',
@@ -79,21 +85,25 @@ def read_weights(recording):
     return np.array(times), np.array(weights)
 
 
-def plot(path, recording, bag, score, dt, p, title, names=None):
+def plot(path, recording, bag, score, dt, p, title, names=None, limits=DEMO_LIMITS):
     """Write the PNG: roll, live forecasts 1 and p steps ahead, the p-step band; weights; RMSE."""
     import matplotlib
     matplotlib.use('Agg')
     from matplotlib import pyplot
 
-    live, received, _ = scoring.read_recording(recording, dt)
-    intervals = scoring.read_live_intervals(recording, live, received)
+    live, received, _ = recording_io.read_recording(recording, dt)
+    intervals = recording_io.read_live_intervals(recording, live, received)
     truth = scoring.roll_on_grid(bag, dt)
     ticks = np.array(sorted(truth))
+    tables = recording_io.read_live_exceedance(recording, live, received) or {}
     times, weights = read_weights(recording) if names else (np.array([]), None)
-    rows = 3 if weights is not None and len(weights) else 2
-    figure, axes = pyplot.subplots(rows, 1, figsize=(11, 3.2 * rows),
-                                   height_ratios=(3, 2, 2)[:rows])
-    top, bottom = axes[0], axes[-1]
+    panels = ['forecast'] + (['quiet'] if tables else []) + (
+        ['weights'] if weights is not None and len(weights) else []) + ['rmse']
+    heights = {'forecast': 3, 'quiet': 2, 'weights': 2, 'rmse': 2}
+    figure, axes = pyplot.subplots(len(panels), 1, figsize=(11, 3.2 * len(panels)),
+                                   height_ratios=[heights[name] for name in panels])
+    axes = dict(zip(panels, axes))
+    top, bottom = axes['forecast'], axes['rmse']
     origin = ticks[0] * dt
     made = np.array(sorted(live))
     if intervals:
@@ -110,8 +120,23 @@ def plot(path, recording, bag, score, dt, p, title, names=None):
     top.set_xlim(0, (ticks[-1] - ticks[0]) * dt)
     top.set(xlabel='bag time [s]', ylabel='roll [deg]', title=title)
     top.legend(loc='upper right', fontsize=8)
-    if rows == 3:
-        middle = axes[1]
+    if tables:
+        quiet = axes['quiet']
+        at = np.array(sorted(tables))
+        limit = math.degrees(limits[0])
+        probability = np.array([tables[t][0, -1] for t in at])
+        whole = np.array([all(t + j in truth for j in range(1, p + 1)) for t in at])
+        outcome = np.array([all(abs(truth[t + j]) <= limits[0] for j in range(1, p + 1))
+                            if w else np.nan for t, w in zip(at, whole)], dtype=float)
+        quiet.plot(at * dt - origin, probability, color='tab:green', lw=1.0,
+                   label=f'live P(|roll| <= {limit:.1f} deg for the next {p * dt:g} s)')
+        quiet.fill_between(at * dt - origin, 0, outcome, step='post', color='0.6', alpha=0.3,
+                           lw=0, label='it did stay within (hindsight)')
+        quiet.set(xlabel='forecast time [s]', ylabel='probability', ylim=(-0.02, 1.02),
+                  xlim=top.get_xlim())
+        quiet.legend(loc='upper right', fontsize=8)
+    if 'weights' in axes:
+        middle = axes['weights']
         span = max(times[-1] - times[0], 1e-9)
         elapsed = (times - times[0]) * (ticks[-1] - ticks[0]) * dt / span
         for i, name in enumerate(names):
@@ -134,7 +159,7 @@ def plot(path, recording, bag, score, dt, p, title, names=None):
 
 def report(score):
     """Print the live and offline table and the live figures."""
-    print(scoring.adaptive_table(score))
+    print(score_report.adaptive_table(score))
     print(f"ticks forecast: {score['fraction_forecast']:.2%} "
           f"({score['live_forecasts']} of {score['eligible_ticks']} eligible grid ticks)")
     print(f"median publish-to-forecast latency: {score['latency_ms_median']:.2f} ms")
@@ -164,6 +189,7 @@ def main(argv=None):
         models = [] if args.no_experts else [
             str(REPO / 'models' / name) for name in DEFAULT_EXPERTS]
         settings = Settings(rls_expert=True, rls_stacked=True, rls_long=True)
+    settings.roll_limits = DEMO_LIMITS
     if not (pathlib.Path(args.bag) / 'metadata.yaml').is_file():
         raise UserError(f'{args.bag}: no such bag (metadata.yaml missing)')
     env, lib = install.installed_environment(args.install)

@@ -2,8 +2,10 @@
 Evaluate: the paper's studies on our data (docs/results.md, JSON, PNG), or score a bag.
 
 ``evaluate studies`` regenerates Tables 4-6 and Figs 13-16 on the paper-sized and the benchmark
-datasets and can write the shipped models; ``evaluate bag`` runs a model over every window of a
-bag offline; ``evaluate live`` compares a node's recorded forecasts with that offline run.
+datasets and can write the shipped models; ``evaluate bag`` drives the node's forecaster over a
+bag offline (or one model over every window, ``--model``) and scores its second half: RMSE, the
+band's coverage and sharpness, the exceedance probabilities' Brier scores and reliability beside
+climatology; ``evaluate live`` compares a node's recorded forecasts with that offline run.
 
 This module is the command line only. The runs of the studies and the shipped models are
 ``forecast.study_run``, their report (results.md, results.json) ``forecast.report`` and their
@@ -17,6 +19,7 @@ import sys
 from roll_forecaster import CHANNELS, cli
 from roll_forecaster.data import gaps
 from roll_forecaster.forecast import report, study_figures, study_run
+from roll_forecaster.forecast.settings import Settings
 from roll_forecaster.ros import install
 import torch
 
@@ -42,14 +45,14 @@ def report_command(args):
 
 def bag_command(args):
     """Score the live forecaster over a bag: the adaptive mixture, or one model (--model)."""
-    from roll_forecaster.forecast import scoring
+    from roll_forecaster.forecast import score_report, scoring
     if args.model:
-        for line in scoring.score_lines(scoring.score_bag_offline(args.model, args.bag)):
+        for line in score_report.score_lines(scoring.score_bag_offline(args.model, args.bag)):
             print(line)
         return
     experts, settings = adaptive_setup(args)
     result = scoring.score_adaptive(args.bag, experts, settings)
-    print(scoring.adaptive_table(result))
+    print(score_report.adaptive_table(result))
     if args.json:
         pathlib.Path(args.json).write_text(json.dumps(result, indent=1) + '\n')
 
@@ -65,22 +68,24 @@ def adaptive_setup(args):
         rls_expert=not args.no_rls, rls_stacked=not args.no_rls, rls_long=not args.no_rls,
         interval_level=args.interval_level, channels=tuple(args.channels.split(',')),
         dt=args.dt, lookback=args.lookback, horizon=args.horizon, gap_factor=args.gap_factor,
-        max_input_staleness=args.max_gap)
+        max_input_staleness=args.max_gap, error_window=args.error_window,
+        interval_warmup=args.interval_warmup,
+        roll_limits=tuple(float(v) for v in args.roll_limits.split(',')))
     return experts, settings
 
 
 def live_command(args):
     """Compare a node's recorded forecasts with the offline run over the same inputs."""
-    from roll_forecaster.forecast import scoring
+    from roll_forecaster.forecast import score_report, scoring
     if args.model:
-        for line in scoring.score_lines(scoring.score_live(args.recorded, args.inputs,
-                                                           args.model)):
+        score = scoring.score_live(args.recorded, args.inputs, args.model)
+        for line in score_report.score_lines(score):
             print(line)
         return
     experts, settings = adaptive_setup(args)
     result = scoring.score_live_adaptive(args.recorded, args.inputs, experts, settings)
-    print(scoring.adaptive_table(result))
-    print(scoring.live_summary(result))
+    print(score_report.adaptive_table(result))
+    print(score_report.live_summary(result))
     if args.json:
         pathlib.Path(args.json).write_text(json.dumps(result, indent=1) + '\n')
 
@@ -134,6 +139,13 @@ def main(argv=None):
         sub.add_argument('--max-gap', type=float, default=gaps.DEFAULT_MAX_GAP,
                          help="the gap rule's ceiling [s] (the node's max_input_staleness)")
         sub.add_argument('--interval-level', type=float, default=0.9)
+        sub.add_argument('--roll-limits', default=','.join(
+            f'{v!r}' for v in Settings.roll_limits), help="the node's roll_limits: limits [rad] "
+            'of the exceedance probabilities, comma-separated (default: 5 and 10 deg)')
+        sub.add_argument('--error-window', type=int, default=Settings.error_window,
+                         help='whole-horizon errors of the predictive distribution')
+        sub.add_argument('--interval-warmup', type=int, default=Settings.interval_warmup,
+                         help='matured whole-horizon errors before it serves')
         sub.add_argument('--json', help='also write the scores here')
     args = parser.parse_args(argv)
     torch.set_num_threads(1)

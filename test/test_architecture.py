@@ -23,4 +23,4 @@ def test_every_module_lives_in_a_room():
     """Only the contract, cli and the tools sit in the package root."""
     root = {p.stem for p in (REPO / 'roll_forecaster').glob('*.py')}
     assert root == {'__init__', 'cli', 'node', 'replay', 'simulate', 'train', 'evaluate',
-                    'export', 'intervals', 'bench', 'demo'}
+                    'export', 'intervals', 'bench', 'demo', 'view'}

@@ -33,10 +33,22 @@ def test_model_benchmark_writes_markdown_and_json(tmp_path):
     for entry in results['model']['archs'].values():
         assert entry['torchscript']['n'] == 200 and entry['floor_us'] > 0
     runs = results['experts']['runs']
-    assert len(runs) == 3 and all(r['after_0.1s_idle']['n'] == 10 for r in runs.values())
+    # The shipped files hold 8-bit dense layers: their plain float32 export runs beside them.
+    assert len(runs) == 5 and all(r['after_0.1s_idle']['n'] == 10 for r in runs.values())
     text = (tmp_path / 'benchmarks.md').read_text()
     assert 'p50 ≤ 150 µs' in text and 'GFLOP/s' in text
     assert '4 experts, one session each (before)' in text and 'in one ONNX Runtime session' in text
+    assert '4 experts, one session, float32 dense layers (the plain export, before)' in text
+    assert 'rmse' not in results['experts']  # the experts part alone scores the bags
+
+
+def test_experts_part_times_both_graphs_and_scores_each_expert_on_the_bags(tmp_path):
+    assert bench.main(['experts', '--calls', '100', '--out', str(tmp_path)]) == 0
+    results = json.loads((tmp_path / 'benchmarks.json').read_text())
+    assert 'model' not in results and len(results['experts']['runs']) == 5
+    rows = results['experts']['rmse']
+    assert len(rows) == 12 and all(abs(r['change']) < 0.01 for r in rows)
+    assert 'Largest change' in (tmp_path / 'benchmarks.md').read_text()
 
 
 def test_bad_arguments_give_one_line(capsys):

@@ -1,6 +1,7 @@
 """evaluate: the studies in quick mode end to end, and scoring a bag with a model."""
 import json
 import os
+import pathlib
 import subprocess
 import sys
 
@@ -109,3 +110,27 @@ def test_evaluate_fails_with_one_line_on_missing_data(tmp_path):
 def test_paper_numbers_are_the_published_ones():
     assert report.PAPER_TABLE6['120']['convlstmpnet'] == 3.22126
     assert report.PAPER_TABLE5['090']['20']['roll+waves'] == 1.46759
+
+
+def test_evaluate_bag_scores_through_the_node_runtime_without_torch():
+    # score_bag_offline runs the file's ONNX graph as the node does: no torch in the process.
+    model, bag = 'models/convlstmpnet_d10_p10.pt', 'bags/paper_150'
+    code = ('import json, sys\nfrom roll_forecaster.forecast import scoring\n'
+            f'r = scoring.score_bag_offline({model!r}, {bag!r})\n'
+            "print(json.dumps([r['rmse_deg_per_step'], 'torch' in sys.modules]))")
+    root = pathlib.Path(__file__).resolve().parents[1]
+    done = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
+                          timeout=300, cwd=root, env=dict(os.environ, PYTHONPATH=str(root)))
+    assert done.returncode == 0, done.stderr
+    rmse, torch_loaded = json.loads(done.stdout.splitlines()[-1])
+    assert not torch_loaded
+    # The same forecasts as the TorchScript module (the old path) within the parity bound.
+    from roll_forecaster.forecast import runtime, scoring
+    module, meta = artifact.load(root / model)
+    through_torch = scoring.offline_forecasts(module, meta, root / bag)
+    through_onnx = scoring.offline_forecasts(runtime.load(root / model).runner, meta, root / bag)
+    assert through_torch.keys() == through_onnx.keys()
+    assert max(np.max(np.abs(through_torch[k] - through_onnx[k])) for k in through_torch) <= 1e-5
+    truth = scoring.roll_on_grid(root / bag, meta['dt'])
+    old = np.degrees(scoring.per_step_rmse(through_torch, truth, meta['p'])[0])
+    np.testing.assert_allclose(rmse, old, atol=1e-6)

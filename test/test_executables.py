@@ -5,7 +5,8 @@ import subprocess
 
 import pytest
 
-TOOLS = ['node', 'replay', 'simulate', 'train', 'evaluate', 'export', 'intervals', 'bench', 'demo']
+TOOLS = ['node', 'replay', 'simulate', 'train', 'evaluate', 'export', 'intervals', 'bench', 'demo',
+         'view']
 
 
 @pytest.mark.parametrize('tool', TOOLS)

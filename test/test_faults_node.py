@@ -457,12 +457,14 @@ def test_intervals_bracket_the_forecast_and_equal_the_offline_bounds(
     assert values['interval_level'] == '0.9' and 'split_conformal' in values['intervals']
 
 
-def test_without_calibration_nothing_is_published_on_interval_and_diagnostics_say_so(
+def test_without_calibration_the_band_waits_for_the_errors_and_diagnostics_say_so(
         colcon_install, models, rig):
     diagnostics, subscription = collect(rig, DiagnosticArray, '/diagnostics')
     node = start_node(colcon_install, models['plain'], '-p', 'diagnostics_period:=0.2')
     wait_for(lambda: rig.count_publishers('/roll_forecast') > 0 and len(diagnostics) > 0, node)
-    assert rig.count_publishers('/roll_forecast/interval') == 0
     stop(node)
     rig.destroy_subscription(subscription)
-    assert 'no calibration' in _model_values(diagnostics[-1])['intervals']
+    # The band of a model without a calibration comes from the forecasts' own matured errors
+    # (forecast.predictive), once there are interval_warmup of them; until then none.
+    assert _model_values(diagnostics[-1])['intervals'] == (
+        'none until 0/100 whole-horizon errors so far, then the newest 200')

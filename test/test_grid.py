@@ -7,6 +7,7 @@ from roll_forecaster.data.assembler import BUFFER_MARGIN, WindowAssembler
 from roll_forecaster.data.gaps import DEFAULT_MAX_GAP
 from roll_forecaster.data.segments import segments_from_bag, segments_from_channels
 from roll_forecaster.data.ticks import first_tick, last_tick
+import test_faults_grid as faults
 
 DT = 0.1
 D = 20
@@ -119,3 +120,50 @@ def test_segments_from_bag_put_a_recorded_bag_on_the_grid(tmp_path):
     assert len(segment.time) == 50  # 0.0 .. 4.9 s: the gauges end at 4.95 s
     np.testing.assert_allclose(segment.values[:, 0],
                                0.1 * np.sin(segment.time - bagio.STAMP_ORIGIN), atol=1e-4)
+
+
+class SearchEveryCall(WindowAssembler):
+    """The assembler with the channels short of the next tick recomputed at every call."""
+
+    def next_window(self, out):
+        self._refresh_short()
+        return super().next_window(out)
+
+
+class CountedSearch(WindowAssembler):
+    """The assembler, counting its searches for a ready window."""
+
+    searches = 0
+
+    def _window_bounds(self):
+        self.searches += 1
+        return super()._window_bounds()
+
+
+@settings(max_examples=300, deadline=None)
+@given(faults.streams())
+def test_the_set_kept_on_push_is_the_one_recomputed_and_gives_the_same_windows(stream):
+    # Stamps of any kind, gaps, repeats, jumps both ways, NaNs: keeping the channels short of
+    # the next tick on push (O(1) a sample) hands out exactly what recomputing it does.
+    events = faults.stamped(stream)
+    kept = WindowAssembler(faults.CHANNELS, faults.D, faults.DT)
+    recomputed = SearchEveryCall(faults.CHANNELS, faults.D, faults.DT)
+    kept_windows, expected = faults.feed(kept, events), faults.feed(recomputed, events)
+    assert [(t, r) for t, _, _, r in kept_windows] == [(t, r) for t, _, _, r in expected]
+    for (_, window, _, _), (_, want, _, _) in zip(kept_windows, expected):
+        np.testing.assert_array_equal(window, want)
+    assert (kept.skipped_ticks, kept.assembly_attempts, kept.restarts) == (
+        recomputed.skipped_ticks, recomputed.assembly_attempts, recomputed.restarts)
+
+
+def test_only_a_sample_that_can_complete_the_next_window_starts_a_search():
+    samples = recording(5, drop=(1004.0, 1005.0))
+    assembler = CountedSearch(CHANNELS, D, DT)
+    live = live_windows(samples, assembler)
+    assert sorted(live) == sorted(offline_windows(samples))
+    pushes = sum(len(stamps) for stamps, _ in samples.values())
+    polls = pushes + len(live)  # live_windows calls next_window after each push and window
+    # 100 Hz and 20 Hz on a 10 Hz grid, a dropout of the gauge: a search only once the last
+    # channel reached the next tick's time (one per window handed out, a few at the start and
+    # at the dropout), out of some 1,400 calls.
+    assert assembler.searches <= len(live) + 5 and polls > 10 * len(live)

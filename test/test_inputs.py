@@ -72,10 +72,12 @@ def test_no_model_runs_the_rls_experts_alone_with_the_dt_lookback_and_horizon_gi
     # Nothing before the RLS experts have learnt from rls_warmup matured windows.
     assert forecaster.warming_up >= SETTINGS.rls_warmup
     assert first > forecaster.warming_up
-    # Intervals start once interval_warmup errors per step have matured, then on every forecast.
+    # The band starts once interval_warmup whole-horizon errors have matured (the vector of the
+    # first forecast matures p ticks later), then comes with every forecast.
     bounded = [tick for tick in sorted(made) if made[tick] is not None]
     assert bounded and bounded == sorted(made)[len(made) - len(bounded):]
-    assert 'quantile tracking from the first 40 matured errors' in forecaster.interval_source()
+    assert bounded[0] == first + SETTINGS.interval_warmup - 1 + forecaster.p
+    assert forecaster.interval_source() == 'the last 200 whole-horizon errors, level=0.9'
 
 
 def test_without_a_model_or_an_rls_expert_there_is_nothing_to_forecast_with():

@@ -45,7 +45,8 @@ def test_the_adaptive_node_equals_its_offline_mirror(colcon_install, voyage, pro
              and matched(probe, '/roll_forecast/expert_weights', '/diagnostics'), node)
     record = tmp_path / 'live'
     replay(colcon_install, voyage, '--clock', '--rate', '2', '--record', record, '--linger',
-           '2', '--record-topics', 'roll_forecast/trajectory', 'roll_forecast/interval')
+           '2', '--record-topics', 'roll_forecast/trajectory', 'roll_forecast/interval',
+           'roll_forecast/exceedance')
     forecaster, made = scoring.run_live_forecaster(voyage, EXPERTS, NODE_DEFAULTS)
     wait_for(lambda: len(weights) >= len(made) - 5, node)
     stop(node)
@@ -54,6 +55,12 @@ def test_the_adaptive_node_equals_its_offline_mirror(colcon_install, voyage, pro
     assert score['fraction_forecast'] >= 0.99
     assert score['max_abs_diff_rad'] <= 1e-5
     assert score['intervals_recorded']
+    # The probabilities, once the predictive distribution serves: one table per forecast from
+    # then on, equal to the offline run's.
+    tabled = [k for k in made if made[k][3] is not None]
+    assert len(tabled) > 100 and len(tabled) - 5 <= score['exceedance_recorded'] <= len(tabled)
+    assert score['exceedance_max_abs_diff'] <= 1e-9
+    assert len(score['exceedance']) == len(NODE_DEFAULTS.roll_limits)
     rmse = score['rmse_deg_per_step']
     np.testing.assert_allclose(rmse['live (recorded from the node)'], rmse['mixture'], atol=1e-4)
     assert 'ARX (least squares on the first half)' in rmse and 'expert rls' in rmse

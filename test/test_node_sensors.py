@@ -101,7 +101,7 @@ def test_no_model_on_an_imu_only_ship(colcon_install, runs, probe, tmp_path):
     assert np.all(np.abs(coverage - 0.9) <= 0.1), coverage  # a short run: a loose check
     values = {kv.key: kv.value for kv in model[-1].values}
     assert values['arch'] == 'rls' and values['inputs_present'] == 'roll'
-    assert 'quantile tracking from the first 100 matured errors' in values['intervals']
+    assert values['intervals'].startswith('the last 200 whole-horizon errors')
 
 
 @pytest.mark.parametrize('value, message', [
@@ -146,5 +146,7 @@ def test_the_node_publishes_the_intervals_of_a_model_train_wrote(
     record, model, _ = run_live(colcon_install, probe, runs['imu_only'], tmp_path,
                                 '-p', f'model_path:={imu_model[0]}')
     check_live(record, runs['imu_only'], [str(imu_model[0])], Settings())
-    intervals = {kv.key: kv.value for kv in model[-1].values}['intervals']
-    assert 'on train validation slice (' in intervals, intervals
+    # The model's calibration gives the band until the forecasts' own errors do (12 s in).
+    intervals = [{kv.key: kv.value for kv in m.values}['intervals'] for m in model]
+    assert 'on train validation slice (' in intervals[0], intervals[0]
+    assert intervals[-1].startswith('the last 200 whole-horizon errors'), intervals[-1]

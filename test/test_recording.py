@@ -23,7 +23,7 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from roll_forecaster import CHANNELS
 from roll_forecaster.cli import UserError
 from roll_forecaster.data import bagio, bagread, bagwrite
-from roll_forecaster.forecast import artifact, scoring
+from roll_forecaster.forecast import artifact, recording, scoring
 from rosbags.rosbag2 import Reader
 from rosbags.typesys import get_typestore, Stores
 import test_replay
@@ -295,7 +295,7 @@ def test_replay_record_killed_with_sigkill_mid_run_is_read_scored_and_reindexed(
     assert process.returncode == -signal.SIGKILL
     assert not bagread.ends_complete(mcap_of(out))
 
-    live, received, inputs = scoring.read_recording(out, DT)  # the project's readers
+    live, received, inputs = recording.read_recording(out, DT)  # the project's readers
     assert len(live) >= known['/roll_forecast/trajectory'] and set(live) <= set(published)
     for tick, forecast in live.items():
         np.testing.assert_array_equal(forecast, published[tick])
@@ -328,4 +328,4 @@ def test_replay_record_killed_with_sigkill_mid_run_is_read_scored_and_reindexed(
     with Reader(out) as reader:  # stock rosbags reads it now: summary and metadata.yaml agree
         assert reader.message_count == sum(held.values())
         assert {c.topic: c.msgcount for c in reader.connections} == held
-    assert scoring.read_recording(out, DT)[0].keys() == live.keys()
+    assert recording.read_recording(out, DT)[0].keys() == live.keys()

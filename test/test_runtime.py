@@ -1,4 +1,4 @@
-"""The model file's ONNX graph runs without torch, reproduces TorchScript, and falls back."""
+"""The model file's ONNX graph runs without torch, reproduces its stored outputs, falls back."""
 import json
 import subprocess
 import sys
@@ -22,8 +22,17 @@ def _net(channels, d, p, seed):
 
 @pytest.fixture(scope='module')
 def model_path(tmp_path_factory):
+    """Write a file as ``train`` does: its dense layer in 8 bits (test_compact.py)."""
     path = tmp_path_factory.mktemp('models') / 'convlstmpnet.pt'
     artifact.save(_net(CHANNELS, 20, 20, 0), META, path)
+    return str(path)
+
+
+@pytest.fixture(scope='module')
+def plain_path(tmp_path_factory):
+    """Write the same model with the plain export (float32): TorchScript's outputs."""
+    path = tmp_path_factory.mktemp('models') / 'plain.pt'
+    artifact.save(_net(CHANNELS, 20, 20, 0), META, path, compact=False)
     return str(path)
 
 
@@ -35,25 +44,36 @@ def _old_file(module, meta, path):
     return str(path)
 
 
-def test_the_file_holds_its_onnx_graph_and_torchscript_probe_outputs(model_path):
-    meta, graph, probes = model_file.read(model_path)
+def test_the_file_holds_its_onnx_graph_and_torchscript_probe_outputs(model_path, plain_path):
+    module, _ = artifact.load(plain_path)
+    meta, graph, probes = model_file.read(plain_path)
     assert graph and np.shape(probes['windows']) == (8, 20, 4)
-    module, _ = artifact.load(model_path)
     with torch.no_grad():
         expected = module(torch.tensor(probes['windows'], dtype=torch.float32)).numpy()
     np.testing.assert_array_equal(np.float32(probes['outputs']), expected)
+    # The 8-bit graph stores its own outputs, TorchScript's beside them, on the same windows.
+    _, small, compact = model_file.read(model_path)
+    assert len(small) < len(graph) / 2 and compact['windows'] == probes['windows']
+    np.testing.assert_array_equal(np.float32(compact['torchscript_outputs']), expected)
+    error = np.max(np.abs(np.float32(compact['outputs']) - expected))
+    assert 0 < error <= artifact.COMPACT_TOLERANCE_RAD
+    assert compact['torchscript_error_rad'] == pytest.approx(error, abs=1e-12)
 
 
-def test_onnx_runtime_reproduces_torchscript_on_real_scale_windows(model_path):
-    model = runtime.load(model_path, 'onnxruntime')
+def test_onnx_runtime_reproduces_torchscript_on_real_scale_windows(model_path, plain_path):
+    compact = runtime.load(model_path, 'onnxruntime')
+    assert '8-bit' in compact.note and 'stored outputs of this graph' in compact.note
+    model = runtime.load(plain_path, 'onnxruntime')
     assert model.runner.name == 'onnxruntime' and 'stored TorchScript outputs' in model.note
     assert model.warning is None
-    module, _ = artifact.load(model_path)
+    module, _ = artifact.load(plain_path)
     window = np.random.default_rng(3).normal(0, 0.1, (1, 20, 4)).astype(np.float32)
     with torch.no_grad():
         expected = module(torch.from_numpy(window))[0].numpy()
     np.testing.assert_allclose(model.runner(window), expected, atol=runtime.PARITY_RAD)
     assert model.runner(window).shape == (20,)
+    np.testing.assert_allclose(compact.runner(window), expected,
+                               atol=artifact.COMPACT_TOLERANCE_RAD)
 
 
 def test_auto_prefers_onnx_runtime_and_torchscript_can_be_forced(model_path):
@@ -77,7 +97,7 @@ def test_a_file_whose_onnx_misses_its_probes_runs_through_torch(model_path, tmp_
             target.writestr(info, data)
     model = runtime.load(bad)
     assert model.runner.name == 'torchscript'
-    assert 'differs from its stored TorchScript outputs by 1.00e-03 rad' in model.warning
+    assert 'differs from its stored outputs by 1.00e-03 rad' in model.warning
     with pytest.raises(RuntimeError, match='differs'):
         runtime.load(bad, 'onnxruntime')
 

@@ -10,7 +10,9 @@ ever built. It hands out exactly the windows the offline ``segments`` cut from t
 Whatever the stamps (NaN, inf, 0, negative, 1e18, repeats, jumps of any size either way), the
 work per ``push`` and per ``next_window`` call is bounded by the buffer sizes, never by the length
 of a time jump: a refused window moves the grid straight past the dropout or rejected sample that
-refused it (computed, not walked tick by tick).
+refused it (computed, not walked tick by tick). Most samples complete no window (about one in
+sixteen does at 100 Hz IMU, 20 Hz gauges, 10 Hz grid), so ``next_window`` searches only once
+every channel reached the next tick's time (``_short``, kept on push: O(1) a sample).
 """
 
 import math
@@ -45,6 +47,7 @@ class ChannelBuffer:
         self._gaps = np.zeros(2 * self.capacity, bool)
         self._start = 0
         self._end = 0
+        self.newest = None  # stamp of the newest sample (a float), None while empty
 
     def __len__(self):
         return self._end - self._start
@@ -52,11 +55,7 @@ class ChannelBuffer:
     def clear(self):
         """Forget every sample."""
         self._start = self._end = 0
-
-    @property
-    def newest(self):
-        """Stamp of the newest sample, or None."""
-        return self._stamps[self._end - 1] if self._end > self._start else None
+        self.newest = None
 
     @property
     def oldest(self):
@@ -65,29 +64,33 @@ class ChannelBuffer:
 
     def push(self, stamp, value, gap=False):
         """Append a sample; return False (and keep nothing) unless it is newer than the newest."""
-        if self._end > self._start and stamp <= self._stamps[self._end - 1]:
+        newest = self.newest
+        if newest is not None and stamp <= newest:
             return False
-        if self._end == len(self._stamps):
-            count = self._end - self._start
-            self._stamps[:count] = self._stamps[self._start:self._end]
-            self._values[:count] = self._values[self._start:self._end]
-            self._gaps[:count] = self._gaps[self._start:self._end]
-            self._start, self._end = 0, count
-        self._stamps[self._end] = stamp
-        self._values[self._end] = value
-        self._gaps[self._end] = gap
-        self._end += 1
-        if self._end - self._start > self.capacity:
-            self._start += 1
+        start, end, stamps = self._start, self._end, self._stamps
+        if end == len(stamps):
+            count = end - start
+            stamps[:count] = stamps[start:end]
+            self._values[:count] = self._values[start:end]
+            self._gaps[:count] = self._gaps[start:end]
+            start, end = 0, count
+        stamps[end] = stamp
+        self._values[end] = value
+        self._gaps[end] = gap
+        end += 1
+        if end - start > self.capacity:
+            start += 1
         horizon = stamp - self.history
-        while self._end - self._start > 2 and self._stamps[self._start + 1] <= horizon:
-            self._start += 1
+        while end - start > 2 and stamps[start + 1] <= horizon:
+            start += 1
+        self._start, self._end, self.newest = start, end, float(stamp)
         return True
 
     def pop(self):
         """Forget the newest sample."""
         if self._end > self._start:
             self._end -= 1
+            self.newest = float(self._stamps[self._end - 1]) if self._end > self._start else None
 
     def invalidate_since(self, stamp):
         """Mark the held samples stamped at or after ``stamp`` as rejected (NaN)."""
@@ -124,6 +127,11 @@ class WindowAssembler:
 
     ``assembly_attempts`` counts the windows tried: each ``next_window`` call tries at most one
     more than the dropouts and rejected samples its buffers hold, whatever the stamps.
+
+    ``_short``: exactly the channels without a sample at or after ``_due`` (the next tick's time;
+    -inf before the grid has a tick), so no window is ready while it is non-empty. A channel
+    leaves it once a sample reaches ``_due`` (stamps only grow between restarts); it is recomputed
+    whenever the next tick moves, the buffers are cleared or the channels change.
     """
 
     def __init__(self, channels, d, dt, max_gap=None, margin=BUFFER_MARGIN,
@@ -152,6 +160,7 @@ class WindowAssembler:
         self.assembly_attempts = 0
         self._max_stamp = MAX_TICKS * self.dt
         self._unplaced = set()  # channels whose last arrival was a sample without a usable stamp
+        self._refresh_short()
 
     @property
     def max_gap(self):
@@ -161,6 +170,7 @@ class WindowAssembler:
     @max_gap.setter
     def max_gap(self, seconds):
         self._max_gap = float(seconds)
+        self._back = min(self._max_gap, self.dt)  # a step back beyond this restarts
         self._set_history()
         for cadence in self.cadences.values():
             cadence.ceiling = self._max_gap
@@ -191,19 +201,19 @@ class WindowAssembler:
         previous = newest = buffer.newest
         if newest is None:  # a channel's first sample: compare it with the other channels
             newest = max((b.newest for b in self.buffers.values() if len(b)), default=None)
-        if newest is not None and stamp < newest - min(self.max_gap, self.dt):
+        if newest is not None and stamp < newest - self._back:
             self.restart()
             self.last_restart_channel = channel
             previous = None
         elif (newest is not None and stamp - newest > self.history
-              and stamp - newest > self.max_gap):  # the cheap test first: far ahead of one
+              and stamp - newest > self._max_gap):  # the cheap test first: far ahead of one
             latest = max(b.newest for b in self.buffers.values() if len(b))
             if stamp > latest + self.jump_after:  # ahead of every sample held
                 self.restart(same_sensors=True)
                 self.jumps_forward += 1
                 self.last_restart_channel = self.last_jump_channel = channel
                 previous = None
-        if buffer.newest is not None and stamp <= buffer.newest:
+        if previous is not None and stamp <= previous:  # (a restart emptied the buffer)
             self.out_of_order += 1
             return False
         buffer.push(stamp, value, self.cadences[channel].take(stamp))
@@ -211,6 +221,8 @@ class WindowAssembler:
             self._unplaced.discard(channel)
             if previous is not None:  # a rejected sample between the last two: block windows
                 self._block_between(buffer, previous, stamp, value)
+        if stamp >= self._due:  # this channel now reaches the next tick's time
+            self._short.discard(channel)
         return True
 
     @property
@@ -253,6 +265,7 @@ class WindowAssembler:
         self._unplaced.clear()
         self.restarts += 1
         self.last_restart_channel = None
+        self._refresh_short()
 
     def keep_only(self, channels, d):
         """
@@ -270,6 +283,7 @@ class WindowAssembler:
                 self._unplaced.discard(channel)
         self.d = int(d)
         self._set_history()
+        self._refresh_short()
 
     def fill(self, channel):
         """Return the seconds of history held for ``channel`` as a fraction of d*dt."""
@@ -286,10 +300,10 @@ class WindowAssembler:
         latest = min(last_tick(b.newest, self.dt) for b in self.buffers.values())
         return earliest, latest
 
-    def _waiting(self):
-        """Return True while some channel has no sample at or after the next tick's time."""
-        due = self.next_tick * self.dt
-        return any(b.newest is None or b.newest < due for b in self.buffers.values())
+    def _refresh_short(self):
+        """Recompute ``_due`` and ``_short`` for the next tick (see the class docstring)."""
+        self._due = due = -math.inf if self.next_tick is None else self.next_tick * self.dt
+        self._short = {c for c, b in self.buffers.items() if b.newest is None or b.newest < due}
 
     def next_window(self, out):
         """
@@ -298,9 +312,7 @@ class WindowAssembler:
         Call it until it returns None to drain the ready ticks; at most one window per call so
         a caller can bound the time it spends. Ticks whose window spans a dropout are skipped.
         """
-        while True:
-            if self.next_tick is not None and self._waiting():
-                return None  # the common case, without computing the bounds
+        while not self._short:  # else the common case: a set's truth value, O(1)
             bounds = self._window_bounds()
             if bounds is None:
                 return None
@@ -311,6 +323,7 @@ class WindowAssembler:
                 self.skipped_ticks += earliest - self.next_tick
                 self.next_tick = earliest
             if self.next_tick > latest:
+                self._refresh_short()
                 return None
             tick = self.next_tick
             times = tick_times(tick - self.d + 1, tick, self.dt)
@@ -318,10 +331,13 @@ class WindowAssembler:
             resume = self._assemble(times, out)
             if resume is None:
                 self.next_tick = tick + 1
+                self._refresh_short()
                 return tick
             # Every tick before ``resume`` has the refusing dropout or sample in its window.
             self.next_tick = resume
             self.skipped_ticks += resume - tick
+            self._refresh_short()
+        return None
 
     def _assemble(self, times, out):
         """Fill ``out``; return None, or the first tick whose window avoids what refused this."""

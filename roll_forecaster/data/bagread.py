@@ -1,7 +1,7 @@
 """
 Read rosbag2 bags from their MCAP files, in whatever state a crash left them.
 
-Every reader of the project (``bagio.read_bag``, ``scoring.read_recording``, ``replay``, and
+Every reader of the project (``bagio.read_bag``, ``recording.read_recording``, ``replay``, and
 through them ``evaluate bag|live`` and ``train --bag``) opens bags with ``open_bag``. It reads
 the MCAP files themselves, never trusting ``metadata.yaml`` for what they hold: a complete file
 through its summary (rosbags' indexed reader), a file without its summary (a recording whose

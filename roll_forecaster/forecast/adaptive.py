@@ -7,9 +7,9 @@ expert forecasts from the window (``_adapt``), the in-situ recursive-least-squar
 (``online.RecursiveLeastSquares``: the ARX on the window, the long ARX on two windows back to
 back, the stacked one on the window and the model experts' forecasts) join them, and the
 mixture (``online.ExponentialWeights``) combines them per step. ``learn`` scores the step-j
-forecasts of tick k - j against the roll of tick k, updates the weights, lets the learners take
-the window of tick k - p and its truths, and hands the mixture's misses to the intervals
-(``roll_forecaster.forecast.coverage``). A ring of the last p + 1 ticks holds what is still
+forecasts of tick k - j against the roll of tick k, updates the weights and lets the learners
+take the window of tick k - p and its truths (the band and the probabilities have their own
+errors: ``roll_forecaster.forecast.coverage``). A ring of the last p + 1 ticks holds what is still
 waiting for its truth; every piece restarts with the grid (``_restart_online``).
 """
 
@@ -17,7 +17,7 @@ import math
 import time
 
 import numpy as np
-from roll_forecaster.forecast import conformal, online
+from roll_forecaster.forecast import online
 
 
 class AdaptiveMixture:
@@ -47,14 +47,10 @@ class AdaptiveMixture:
             n, self.p, s.mixture_discount, s.mixture_eta_scale, s.mixture_warmup,
             scale_free=s.mixture_scale_free, held_out=tuple(i for i, _, _ in self.learners))
         self.stacked_features = np.zeros(window_features + m * self.p)
-        self._start_intervals()
         size = self.p + 1  # the forecasts of the last p ticks are still waiting for truths
         self.ring_tick = np.full(size, -1, dtype=np.int64)
         self.ring_valid = np.zeros(size, dtype=bool)
         self.ring_predictions = np.zeros((size, n, self.p))
-        self.ring_combined = np.zeros((size, self.p))
-        self.ring_scale = np.ones(size)
-        self.ring_q = np.full((size, self.p), np.inf)  # the q each interval was issued with
         self.ring_features = np.zeros((size, self.d * len(self.channels)))
         self.ring_long = np.zeros((size, 2 * self.d * len(self.channels)))
         self.ring_long_valid = np.zeros(size, dtype=bool)
@@ -91,14 +87,8 @@ class AdaptiveMixture:
         combined = self.mixture.combine(predictions)
         self.ring_tick[slot], self.ring_valid[slot] = tick, True
         self.ring_predictions[slot] = predictions
-        self.ring_combined[slot] = combined
         self.ring_features[slot] = features
         self.ring_roll[slot] = window[:, self.roll_column]
-        self.ring_q[slot] = self.tracker.q if self.tracker is not None else np.inf
-        if self.intervals is not None:
-            self.ring_scale[slot] = conformal.window_scale(
-                window[None, :, self.roll_column], self.intervals['scale'],
-                self.intervals['scale_floor_rad'])[0]
         self._learn_tick = tick
         return combined
 
@@ -123,14 +113,6 @@ class AdaptiveMixture:
         if matured.any():
             slots, columns = slots[matured], self.steps[matured] - 1
             self.mixture.score_steps(columns, self.ring_predictions[slots, :, columns].T, truth)
-            misses = np.abs(truth - self.ring_combined[slots, columns])
-            if self.tracker is not None:
-                issued = self.ring_q[slots, columns]
-                known = np.isfinite(issued)  # not those issued before the intervals started
-                self.tracker.score_steps(columns[known], (misses / self.ring_scale[slots])[known],
-                                         issued[known])
-            else:
-                self._take_early_errors(columns, misses)
         slot = (tick - self.p) % size
         if self.learners and self.ring_valid[slot] and self.ring_tick[slot] == tick - self.p:
             target = roll[-self.p:]
@@ -168,8 +150,6 @@ class AdaptiveMixture:
         for _, learner, _ in self.learners:
             learner.reset()
         self.mixture.reset()
-        if self.tracker is not None:
-            self.tracker.reset()
 
     def expert_weights(self):
         """Return the mixture weights [N, p] (adaptive), or None."""

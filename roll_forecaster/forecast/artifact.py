@@ -5,9 +5,15 @@ The scripted module takes raw SI inputs ``[batch, d, channels]`` (float32) and r
 ``[batch, p]`` in radians; normalisation lives inside it. Files are loaded with ``torch.jit.load``
 only: a user-supplied file is never unpickled.
 
-``save`` also writes the module's ONNX export (``model.onnx``) and probe windows with their
-TorchScript outputs (``probes.json``) into the archive, so that a process without torch can run
-the model in ONNX Runtime and check that it is the same model (``model_file``, ``runtime``).
+``save`` also writes the module's ONNX export (``model.onnx``) and probe windows with that
+graph's outputs (``probes.json``) into the archive, so that a process without torch can run the
+model in ONNX Runtime and check that it is the same graph (``model_file``, ``runtime``). By
+default (``compact``) the export's large dense layers hold 8-bit weights
+(``model_file.compact_graph``: the experts' 2304x100 layer, a quarter of the bytes a call reads)
+when that graph stays within ``COMPACT_TOLERANCE_RAD`` of TorchScript on the probe windows;
+``probes.json`` then holds its ONNX Runtime outputs, TorchScript's beside them
+(``torchscript_outputs``) and their largest difference. Otherwise, or with ``compact=False``, it
+holds the plain export and TorchScript's outputs.
 """
 
 import io
@@ -18,12 +24,16 @@ import zipfile
 import numpy as np
 from roll_forecaster import __version__
 from roll_forecaster.cli import UserError
+from roll_forecaster.forecast import model_file
 from roll_forecaster.forecast.model_file import (  # noqa: F401 (the artifact's public names)
     ArtifactError, check_meta, FORMAT, META_NAME, ONNX_NAME, parse_meta, PROBES_NAME)
 from roll_forecaster.forecast.models import make_model, ScaledForecaster
 import torch
 
-PROBE_WINDOWS = 8  # windows stored with their TorchScript outputs (ONNX parity at load time)
+PROBE_WINDOWS = 8  # windows stored with their graph's outputs (ONNX parity at load time)
+# rad: the 8-bit graph is stored only if no probe forecast moves more than this from TorchScript
+# (the shipped experts: at most 1.1e-4 rad, their RMSE on the shipped bags within 0.03 %)
+COMPACT_TOLERANCE_RAD = 1e-3
 
 
 def export_onnx(module, meta):
@@ -48,9 +58,9 @@ def probe_windows(meta, count=PROBE_WINDOWS, seed=0):
         np.float32)
 
 
-def _extra_files(scripted, meta):
+def _extra_files(scripted, meta, compact=True):
     """
-    Return the archive's extra files: metadata, ONNX export, probes with TorchScript outputs.
+    Return the archive's extra files: metadata, ONNX graph, probes with that graph's outputs.
 
     A module ONNX cannot express gets no ``model.onnx`` (its users run it through torch).
     """
@@ -64,23 +74,50 @@ def _extra_files(scripted, meta):
         outputs = scripted(torch.from_numpy(windows)).numpy()
     probes = {'windows': windows.tolist(), 'outputs': outputs.tolist(),
               'source': 'TorchScript outputs of this archive on windows in the training range'}
+    if compact:
+        graph, probes = _compacted(graph, windows, outputs, probes)
     return dict(extra, **{ONNX_NAME: graph, PROBES_NAME: json.dumps(probes)})
 
 
-def save(module, meta, path):
-    """Script ``module`` and write it with ``meta`` (plus format and version) to ``path``."""
+def _compacted(graph, windows, outputs, probes):
+    """Return (graph, probes) with 8-bit dense layers if that stays within the tolerance."""
+    small, layers = model_file.compact_graph(graph)
+    if not layers:
+        return graph, probes
+    try:
+        got = model_file.session(small).run(None, {'window': windows})[0]
+    except Exception:  # an ONNX Runtime without MatMulNBits: the plain export
+        return graph, probes
+    error = float(np.max(np.abs(got.astype(np.float64) - outputs)))
+    if not error <= COMPACT_TOLERANCE_RAD:
+        return graph, probes
+    return small, dict(
+        probes, outputs=got.tolist(), torchscript_outputs=outputs.tolist(),
+        torchscript_error_rad=error,
+        graph=f'{layers} dense layer(s) with 8-bit weights (MatMulNBits)',
+        source='ONNX Runtime outputs of this graph on windows in the training range '
+               "(torchscript_outputs: the archive's TorchScript module on the same windows)")
+
+
+def save(module, meta, path, compact=True):
+    """
+    Script ``module`` and write it with ``meta`` (plus format and version) to ``path``.
+
+    ``compact``: store the ONNX graph with 8-bit dense layers when it is within
+    ``COMPACT_TOLERANCE_RAD`` of TorchScript (the module docstring).
+    """
     meta = dict(meta, format=FORMAT, package_version=__version__)
     check_meta(meta)
     scripted = torch.jit.script(module.eval())
-    scripted.save(str(path), _extra_files=_extra_files(scripted, meta))
+    scripted.save(str(path), _extra_files=_extra_files(scripted, meta, compact))
     load(path)  # a file that does not load back is never left behind silently
     return meta
 
 
-def resave(scripted, meta, path):
-    """Write an already scripted ``module`` with new ``meta`` (e.g. an added calibration)."""
+def resave(scripted, meta, path, compact=True):
+    """Write an already scripted ``module`` with new ``meta`` (an added calibration, say)."""
     check_meta(meta)
-    scripted.save(str(path), _extra_files=_extra_files(scripted, meta))
+    scripted.save(str(path), _extra_files=_extra_files(scripted, meta, compact))
     load(path)
     return meta
 

@@ -136,6 +136,24 @@ def lean_goals(results):
             + [''])
 
 
+def experts_rmse_lines(rows):
+    """Markdown: each expert's RMSE through its stored (8-bit dense) and its plain graph."""
+    if not rows:
+        return []
+    worst = max(abs(r['change']) for r in rows)
+    lines = ["The stored graphs' large dense layers hold 8-bit weights "
+             '(`model_file.compact_graph`, what `train` writes; the plain export keeps them in '
+             "float32). Each expert's offline RMSE (`scoring`, mean over the steps) through "
+             'both, on the same windows:', '',
+             '| model | bag | float32 RMSE deg | stored RMSE deg | change |',
+             '|---|---|---|---|---|']
+    for r in rows:
+        lines.append(f"| {r['model']} | {r['bag'].rsplit('/', 1)[-1]} | "
+                     f"{r['plain_rmse_deg']:.5f} | {r['stored_rmse_deg']:.5f} | "
+                     f"{100 * r['change']:+.3f} % |")
+    return lines + ['', f'Largest change {100 * worst:.3f} % (accepted below 1 %).', '']
+
+
 def fleet_section(results):
     """Markdown of the stream engine's figures (``train`` part)."""
     f = results['fleet_train']
@@ -259,18 +277,20 @@ def write_report(results, out_dir):
                 f'| {goal} |')
         lines += ['', f"{model['archs']['convlstmpnet']['torchscript']['n']} calls each after "
                   '500 warm-up calls. The node runs ONNX Runtime on the ONNX graph stored in the '
-                  'model file, checked at start-up against the TorchScript outputs stored with '
-                  'it (`roll_forecaster/forecast/runtime.py`), without torch; TorchScript, '
+                  'model file, checked at start-up against the outputs stored with it '
+                  '(`roll_forecaster/forecast/runtime.py`), without torch; TorchScript, '
                   'through torch, is the fallback of a file without the graph.', '']
     if 'experts' in results:
         experts = results['experts']
         idle = f"after_{experts['idle_s']:g}s_idle"
         first_run = next(iter(experts['runs'].values()))
         calls, cold_calls = first_run['back_to_back']['n'], first_run[idle]['n']
+        turns = (f", the runs taking turns {experts['rounds']} times" if 'rounds' in experts
+                 else '')
         lines += ['## One tick of the shipped models, warm and cold', '',
-                  f'Batch 1, one thread, ONNX Runtime: back to back ({calls} calls after 500 '
+                  f'Batch 1, one thread, ONNX Runtime: back to back ({calls} calls after '
                   f"warm-up calls), and each call after {experts['idle_s']:g} s of sleep, as the "
-                  f'node calls them at 10 forecasts per second ({cold_calls} calls).', '',
+                  f'node calls them at 10 forecasts per second ({cold_calls} calls){turns}.', '',
                   '| models | back to back p50 / p99 µs | after idle p50 / p99 µs |',
                   '|---|---|---|']
         for label, run in experts['runs'].items():
@@ -278,6 +298,7 @@ def write_report(results, out_dir):
             lines.append(f"| {label} | {warm['p50']:.0f} / {warm['p99']:.0f} | "
                          f"{cold['p50']:.0f} / {cold['p99']:.0f} |")
         lines.append('')
+        lines += experts_rmse_lines(experts.get('rmse'))
     if 'node_100hz' in results:
         lines += node_section(results)
     if 'soak' in results:

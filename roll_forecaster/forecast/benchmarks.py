@@ -10,6 +10,7 @@ one-process ``train`` of this checkout and of an earlier commit's colcon install
 each a child process run by ``train_runs``).
 """
 
+import copy
 import dataclasses
 import pathlib
 import shlex
@@ -19,7 +20,8 @@ import time
 import numpy as np
 from roll_forecaster import CHANNELS, cli
 from roll_forecaster.data import dataset
-from roll_forecaster.forecast import artifact, live, models, runtime, train_runs, training
+from roll_forecaster.forecast import (
+    artifact, live, model_file, models, runtime, train_runs, training)
 from roll_forecaster.forecast.bench_report import percentiles_us
 import torch
 from tqdm import tqdm
@@ -101,15 +103,47 @@ def bench_model(calls):
     return result
 
 
-def bench_experts(model_paths, calls, idle_calls=50, idle_s=0.1):
+def _plain_experts(experts):
+    """Return the experts on their plain ONNX export (float32), or None if they run it."""
+    if not any('torchscript_outputs' in (model_file.read(e.path)[2] or {}) for e in experts):
+        return None
+    plain = []
+    for expert in experts:
+        module, meta = artifact.load(expert.path)
+        twin = copy.copy(expert)
+        twin.runner = runtime.OnnxRuntimeRunner(artifact.export_onnx(module, meta))
+        plain.append(twin)
+    return plain
+
+
+def rmse_stored_over_plain(plain, experts, bags):
+    """Return each expert's offline RMSE (``scoring``, deg) on ``bags`` through both graphs."""
+    from roll_forecaster.forecast import scoring
+    rows = []
+    for before, after in zip(plain, experts):
+        for bag in bags:
+            truth = scoring.roll_on_grid(bag, after.dt)
+            plain_deg, stored_deg = (float(np.degrees(scoring.per_step_rmse(
+                scoring.offline_forecasts(e.runner, e.meta, bag), truth, e.p)[0]).mean())
+                for e in (before, after))
+            rows.append({'model': after.name, 'bag': str(bag), 'plain_rmse_deg': plain_deg,
+                         'stored_rmse_deg': stored_deg, 'change': stored_deg / plain_deg - 1})
+    return rows
+
+
+def bench_experts(model_paths, calls, idle_calls=50, idle_s=0.1, rounds=5, bags=()):
     """
     One tick's model calls of the models at ``model_paths``, back to back and after ``idle_s``.
 
     The node forecasts 10 times a second, so each call finds its weights (about 0.95 MB per
-    model, most of it the first dense layer) and code cold; the idle figure is that case.
-    Runs (the shipped experts, ``live.SHIPPED_EXPERTS``, the first the all-heading model): the
-    first model alone (the static node), the experts one session each (the adaptive node before
-    the fused session) and in one session (``live.ExpertSet``).
+    model in float32, most of it the first dense layer) and code cold; the idle figure is that
+    case. Runs (the shipped experts, ``live.SHIPPED_EXPERTS``, the first the all-heading
+    model): the first model alone (the static node), the experts one session each (the
+    adaptive node before the fused session) and in one session (``live.ExpertSet``); for files
+    whose graph holds 8-bit dense layers (``model_file.compact_graph``) also the first model and
+    the one session on the plain export (float32), as before, and each expert's RMSE on
+    ``bags`` through both graphs. The runs take turns, ``rounds`` times, so load on the machine
+    meanwhile falls on each alike.
     """
     experts, channels, d = live.load_experts(model_paths, 'auto')
     window = np.random.default_rng(0).normal(0, 0.1, (1, d, len(channels))).astype(np.float32)
@@ -122,17 +156,36 @@ def bench_experts(model_paths, calls, idle_calls=50, idle_s=0.1):
     runs = {'one model (static node)': experts[0],
             f'{len(experts)} experts, one session each (before)': separate,
             f'{len(experts)} experts, one session ({fused.note})': lambda x: fused(x, out)}
-    result = {}
-    for label, function in runs.items():
-        idle = np.empty(idle_calls, dtype=np.int64)
-        for i in range(idle_calls):
-            time.sleep(idle_s)
-            start = time.perf_counter_ns()
-            function(window)
-            idle[i] = time.perf_counter_ns() - start
-        result[label] = {'back_to_back': call_latency(function, window, calls),
-                         f'after_{idle_s:g}s_idle': percentiles_us(idle)}
-    return {'idle_s': idle_s, 'runs': result}
+    plain = _plain_experts(experts)
+    if plain:
+        plain_set = live.ExpertSet(plain, window.shape)
+        runs = {'one model, float32 dense layers (the plain export, before)': plain[0],
+                'one model (static node)': experts[0],
+                f'{len(experts)} experts, one session each (before)': separate,
+                f'{len(experts)} experts, one session, float32 dense layers (the plain '
+                'export, before)': lambda x: plain_set(x, out),
+                f'{len(experts)} experts, one session ({fused.note})': lambda x: fused(x, out)}
+    warm = {label: [] for label in runs}
+    idle = {label: [] for label in runs}
+    for turn in range(rounds):
+        for label, function in runs.items():
+            for _ in range(100 if turn else 500):  # warm-up
+                function(window)
+            for _ in range(-(-calls // rounds)):
+                start = time.perf_counter_ns()
+                function(window)
+                warm[label].append(time.perf_counter_ns() - start)
+            for _ in range(-(-idle_calls // rounds)):
+                time.sleep(idle_s)
+                start = time.perf_counter_ns()
+                function(window)
+                idle[label].append(time.perf_counter_ns() - start)
+    result = {label: {'back_to_back': percentiles_us(warm[label]),
+                      f'after_{idle_s:g}s_idle': percentiles_us(idle[label])} for label in runs}
+    summary = {'idle_s': idle_s, 'rounds': rounds, 'runs': result}
+    if plain and bags:
+        summary['rmse'] = rmse_stored_over_plain(plain, experts, bags)
+    return summary
 
 
 def site_packages(prefix):

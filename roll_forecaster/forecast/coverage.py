@@ -1,91 +1,95 @@
 """
-The intervals the live forecaster publishes: where they start, how they adapt, their bounds.
+The band and the probabilities the live forecaster publishes, from one predictive distribution.
 
 ``IntervalTracking`` is the part of ``roll_forecaster.forecast.live.LiveForecaster`` that owns
-the intervals (ROS-free). The static forecaster gives its model's split-conformal bounds at
-``interval_level`` (``roll_forecaster.forecast.conformal``). The adaptive one tracks a quantile
-of the mixture's misses per step (``online.QuantileTracker``), scaled by each window's roll
-scale where the artifact's calibration has one: it starts from the calibrated level nearest
-``interval_level`` or, without a calibration, from the first ``interval_warmup`` matured errors
-per step (nothing is published on the interval before). Each forecast keeps the quantile it was
-issued with, so a bound is scored against the quantile it had.
+them (ROS-free). Every published forecast, static or adaptive, goes into
+``roll_forecaster.forecast.predictive.HorizonErrors`` with the roll of every tick the grid
+serves; once ``interval_warmup`` whole-horizon error vectors have matured (of the newest
+``error_window`` kept), the band at ``interval_level`` and the exceedance probabilities of each
+of ``roll_limits`` come from them. Before that, the band is the artifact's split-conformal one
+(``roll_forecaster.forecast.conformal``: the calibrated level nearest ``interval_level``, with
+the calibration's scale), or nothing without a calibration; the probabilities wait for the
+distribution. The errors are not scaled: on fresh noisy runs the roll-RMS scale widened the band
+by 10-25 % at equal coverage (docs/node.md), so the in-situ band does without it.
 """
 
 import numpy as np
-from roll_forecaster.forecast import conformal, online
+from roll_forecaster.cli import UserError
+from roll_forecaster.forecast import conformal
+from roll_forecaster.forecast.predictive import HorizonErrors
 
 
 class IntervalTracking:
-    """The intervals of ``LiveForecaster``: their start, adaptation and bounds (a mixin of it)."""
+    """The band and probabilities of ``LiveForecaster`` (a mixin of it)."""
 
     def _start_intervals(self):
-        """Start the quantile tracker from the calibration, or wait for the first errors."""
+        """Make the predictive distribution (empty) once p and the inputs are known."""
         s = self.settings
-        self.tracker = None
-        if self.intervals is not None:
-            self.tracker = online.QuantileTracker(
-                self._start_quantiles(s.interval_level), s.interval_level, s.interval_adapt_rate)
-        # Without a calibration: the newest interval_warmup matured errors per step start it.
-        self.early_errors = np.zeros((s.interval_warmup, self.p))
-        self.early_count = np.zeros(self.p, dtype=np.int64)
-
-    def _take_early_errors(self, columns, misses):
-        """Keep the newest matured errors; start the intervals from them once there are enough."""
-        warmup = len(self.early_errors)
-        self.early_errors[self.early_count[columns] % warmup, columns] = misses
-        self.early_count[columns] += 1
-        if self.early_count.min() >= warmup and self.mixture.active.any():
-            s = self.settings
-            self.tracker = online.QuantileTracker(
-                self._start_quantiles(s.interval_level), s.interval_level, s.interval_adapt_rate)
-
-    def _start_quantiles(self, level):
-        """Return the start quantiles: the calibrated level nearest ``level``, or the errors."""
-        if self.intervals is None:
-            return conformal.calibrate(self.early_errors, np.ones(len(self.early_errors)),
-                                       (level,), clip=True)[float(level)]
-        levels = self.intervals['levels']
-        nearest = min(levels, key=lambda key: abs(float(key) - level))
-        return levels[nearest]
+        if s.interval_warmup > s.error_window:
+            raise UserError(f'interval_warmup {s.interval_warmup} exceeds error_window '
+                            f'{s.error_window}: the distribution would never serve')
+        self.errors = HorizonErrors(self.p, s.error_window, s.interval_warmup)
+        self.limits = tuple(float(limit) for limit in s.roll_limits)
+        self.exceedance_out = np.empty((len(self.limits), self.p + 1))
 
     def interval(self):
-        """Return (lower, upper), p floats each, of the last forecast; None before intervals."""
+        """Return (lower, upper), p floats each, of the last forecast; None without a band."""
         if self._forecast is None:
             return None
-        if self.adaptive:
-            slot = self.tick % len(self.ring_tick)
-            if not np.isfinite(self.ring_q[slot]).all():
-                return None  # no calibration, and too few matured errors yet
-            half = self.ring_scale[slot] * self.ring_q[slot]
-            return (self._forecast - half).tolist(), (self._forecast + half).tolist()
+        band = self.errors.band(self._forecast, self.settings.interval_level)
+        if band is not None:
+            return band[0].tolist(), band[1].tolist()
         if self.intervals is None:
             return None
         lower, upper = conformal.bounds(
             self._forecast[None], self.window_array[None, :, self.roll_column],
-            self.intervals, self.settings.interval_level)
+            self.intervals, self._calibrated_level())
         return lower[0].tolist(), upper[0].tolist()
 
+    def exceedance(self):
+        """
+        Return the last forecast's probabilities, limit by limit, as one list; None before.
+
+        Per limit L: the p probabilities P(|roll| > L) at steps 1..p, then P(|roll| <= L at
+        every step of the horizon): len(roll_limits) * (p + 1) floats.
+        """
+        if self._forecast is None:
+            return None
+        out = self.errors.exceedance(self._forecast, self.limits, self.exceedance_out)
+        return None if out is None else out.ravel().tolist()
+
+    def set_roll_limits(self, limits):
+        """Set the exceedance limits [rad] (at run time: the next forecast uses them)."""
+        self.settings.roll_limits = tuple(float(limit) for limit in limits)
+        if self.chosen and self.ready:
+            self.limits = self.settings.roll_limits
+            self.exceedance_out = np.empty((len(self.limits), self.p + 1))
+
+    def _calibrated_level(self):
+        """Return the calibrated level nearest ``interval_level`` (the band before it serves)."""
+        level = self.settings.interval_level
+        return float(min(self.intervals['levels'], key=lambda key: abs(float(key) - level)))
+
     def interval_source(self):
-        """Say where the intervals come from (for the log and ``/diagnostics``)."""
+        """Say where the band comes from (for the log and ``/diagnostics``)."""
+        s = self.settings
+        if not self.chosen:
+            return 'chosen with the inputs'
+        if not self.ready:
+            return 'none: nothing forecasts on these inputs'
+        distribution = (f'the last {min(self.errors.count, s.error_window)} whole-horizon '
+                        f'errors, level={s.interval_level:g}')
+        if self.errors.ready:
+            return distribution
+        waiting = (f'{self.errors.count}/{s.interval_warmup} whole-horizon errors so far, then '
+                   f'the newest {s.error_window}')
         if self.intervals is not None:
             data = self.intervals.get('calibration_data') or []
             source = data[0] if len(data) == 1 else f'{len(data)} calibration files'
             return (f"{self.intervals['method']} on {source} scale={self.intervals['scale']} "
-                    f'level={self.settings.interval_level:g}')
-        if self.adaptive and self.chosen and self.names:
-            state = ('started' if self.tracker is not None else
-                     f'{int(self.early_count.min())}/{self.settings.interval_warmup} so far')
-            return (f'no calibration: quantile tracking from the first '
-                    f'{self.settings.interval_warmup} matured errors per step ({state}), '
-                    f'level={self.settings.interval_level:g}')
-        if self.adaptive and not self.chosen:
-            return 'chosen with the inputs'
-        return 'none: the model carries no calibration, nothing is published on .../interval'
+                    f'level={self._calibrated_level():g} until {waiting}')
+        return f'none until {waiting}'
 
     def set_interval_level(self, level):
-        """Coverage of the published interval (adaptive: any level in (0, 1))."""
+        """Coverage of the published band."""
         self.settings.interval_level = level
-        if self.adaptive and self.tracker is not None:
-            self.tracker.start = np.asarray(self._start_quantiles(level), dtype=np.float64)
-            self.tracker.set_level(level)
-            self.tracker.reset()

@@ -78,6 +78,7 @@ class InputChoice:
             reason = check_intervals(expert.meta['intervals'], self.p)
             if reason:
                 raise UserError(f'{expert.path}: {reason}')
+        self._start_intervals()
         if experts and experts[0] is not self.candidates[0]:
             self.model_path = experts[0].path
             self.meta = dict(experts[0].meta, adaptive=self.adaptive)

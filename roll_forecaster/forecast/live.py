@@ -16,14 +16,15 @@ request), watches the first ``input_settle`` seconds of IMU stamps, then keeps t
 delivered samples. An expert that needs an input the vessel lacks is left out (``left_out``
 says why); the in-situ RLS experts use every input present, and run alone on a ship nobody
 trained a model for (no artifact: ``dt``, ``lookback`` and ``horizon`` apply). Nothing is
-published until some expert may be (the RLS ones after ``rls_warmup`` updates); the intervals
-start from an artifact's calibration or, without one, from the first ``interval_warmup``
-matured errors.
+published until some expert may be (the RLS ones after ``rls_warmup`` updates). The band and
+the exceedance probabilities come from the forecast's recent whole-horizon errors
+(``forecast.predictive``) once ``interval_warmup`` have matured; the band starts from an
+artifact's calibration before that.
 
 This module holds the object, its construction and the forecast of each tick; its parts live
 in their own modules, one idea each: the settings (``forecast.settings``), the samples in
 (``forecast.intake``), the choice of inputs (``forecast.inputs``), the adaptive mixture and its
-learners (``forecast.adaptive``) and the intervals (``forecast.coverage``).
+learners (``forecast.adaptive``), and the band and probabilities (``forecast.coverage``).
 """
 
 import collections
@@ -58,15 +59,16 @@ class LiveForecaster(InputChoice, SampleIntake, AdaptiveMixture, IntervalTrackin
     Push samples with ``push_imu`` / ``push_roll`` / ``push_gauge`` (each returns the reason a
     sample was rejected, or None); then call ``forecast`` until it returns None: each call
     returns the next tick k whose forecast ``roll`` (p floats, rad, for (k+1..k+p)*dt) may be
-    published. ``interval`` gives the bounds of that forecast.
+    published. ``interval`` gives the bounds of that forecast, ``exceedance`` its probabilities.
 
-    With one model and no RLS expert it is the static forecaster: that model's output and its
-    split-conformal intervals, on the model's inputs. Otherwise it is adaptive: once the inputs
+    With one model and no RLS expert it is the static forecaster: that model's output on the
+    model's inputs. Otherwise it is adaptive: once the inputs
     are chosen (``choose_inputs``), every expert that can run forecasts each tick, the step-j
     forecasts made at tick k are scored when the grid reaches tick k+j (against the roll the
     window of tick k+j holds), the mixture weighs the experts per step by those scores
-    (``online.ExponentialWeights``), the RLS experts learn from them, and the intervals adapt
-    to the mixture's misses (``online.QuantileTracker``). Every piece restarts with the grid.
+    (``online.ExponentialWeights``) and the RLS experts learn from them. Either way the band
+    and the probabilities come from the published forecasts' whole-horizon errors
+    (``forecast.coverage``). Every piece restarts with the grid.
     The forecast of tick k uses what was learnt up to tick k - 1; ``learn`` (after publishing)
     adds what matured at k.
     """
@@ -74,9 +76,9 @@ class LiveForecaster(InputChoice, SampleIntake, AdaptiveMixture, IntervalTrackin
     def __init__(self, model_paths, settings=None):
         self.settings = settings = settings or Settings()
         for name in ('runtime', 'gauge_names', 'channels', 'rls_forgetting', 'rls_ridge',
-                     'mixture_discount', 'mixture_eta_scale', 'interval_adapt_rate', 'dt',
-                     'horizon', 'lookback', 'gap_factor', 'input_settle', 'rls_warmup',
-                     'interval_warmup'):
+                     'mixture_discount', 'mixture_eta_scale', 'dt', 'horizon', 'lookback',
+                     'gap_factor', 'input_settle', 'rls_warmup', 'interval_warmup',
+                     'error_window', 'roll_limits'):
             reason = check_setting(name, getattr(settings, name))
             if reason:
                 raise UserError(reason)
@@ -156,7 +158,7 @@ class LiveForecaster(InputChoice, SampleIntake, AdaptiveMixture, IntervalTrackin
         self._restarts_seen = 0
         self.clock = None  # callable giving the receiving clock (s), for the stamp check
         self.intervals = None
-        self.tracker = None
+        self.errors = None  # the predictive distribution, once the inputs are chosen
         self._prebuilt = None  # the fused set of every candidate, built at start-up
         if self.adaptive and self.candidates:
             self._prebuilt = (bound_channels, bound_d, ExpertSet(
@@ -181,10 +183,13 @@ class LiveForecaster(InputChoice, SampleIntake, AdaptiveMixture, IntervalTrackin
                 return None
             self.learn()  # adaptive: the last tick's truths, unless the caller learnt them
             start = time.perf_counter()
-            if self.adaptive:
-                if self.assembler.restarts != self._restarts_seen:
-                    self._restarts_seen = self.assembler.restarts
+            if self.assembler.restarts != self._restarts_seen:
+                self._restarts_seen = self.assembler.restarts
+                self.errors.reset()
+                if self.adaptive:
                     self._restart_online()
+            self.errors.observe(tick, float(self.window_array[-1, self.roll_column]))
+            if self.adaptive:
                 forecast = self._adapt(tick)
             else:
                 forecast = self.experts[0](self.window_input)
@@ -198,6 +203,7 @@ class LiveForecaster(InputChoice, SampleIntake, AdaptiveMixture, IntervalTrackin
                 continue
             self.forecasts += 1
             self.tick, self.roll, self._forecast = tick, roll, forecast
+            self.errors.issue(tick, forecast)
             return tick
         return None
 

@@ -1,7 +1,7 @@
 """
 Online learning from the truths that forecasts meet p steps later (ROS-free, numpy).
 
-Three small pieces that ``roll_forecaster.forecast.live`` composes, each O(1) in the length of
+Two small pieces that ``roll_forecaster.forecast.live`` composes, each O(1) in the length of
 the run per update:
 
 - ``RecursiveLeastSquares``: an in-situ ARX expert, y[k+1..k+p] = W^T [window, 1], fitted by
@@ -14,12 +14,6 @@ the run per update:
   |truth| seen) and no discount, the mixture's cumulative squared error is at most the best
   expert's plus 8 R^2 ln(N) (Kivinen & Warmuth 1999; Cesa-Bianchi & Lugosi 2006, Thm 3.3).
   The discount lets the weights follow a change of sea or ship.
-- ``QuantileTracker``: adaptive conformal intervals per step by online quantile tracking
-  (Angelopoulos, Candes & Tibshirani 2023, "Conformal PID control", the quantile-tracking
-  variant of adaptive conformal inference, Gibbs & Candes 2021): q <- q + rate * (miss - alpha).
-  For any rate > 0 the long-run miss frequency over T scores is within (B + rate) / (rate T) of
-  alpha, B the largest score, whatever the data; the start q is the artifact's split-conformal
-  quantile.
 """
 
 import math
@@ -178,54 +172,3 @@ class ExponentialWeights:
         """Return each expert's discounted RMSE over the steps [N] (NaN before any truth)."""
         with np.errstate(invalid='ignore', divide='ignore'):
             return np.sqrt(self.loss.sum(axis=1) / self.count.sum(axis=1))
-
-
-class QuantileTracker:
-    """Per-step interval half-width scores q, adapted to the observed misses."""
-
-    def __init__(self, start, level, rate=0.05):
-        start = np.asarray(start, dtype=np.float64)
-        if not (np.isfinite(start).all() and (start >= 0).all()):
-            raise ValueError('start quantiles must be finite and non-negative')
-        self.start = start.copy()
-        self.rate_fraction = float(rate)
-        self.set_level(level)
-        self.reset()
-
-    def set_level(self, level):
-        """Target coverage in (0, 1)."""
-        if not 0.0 < level < 1.0:
-            raise ValueError(f'interval level {level} is not in (0, 1)')
-        self.alpha = 1.0 - float(level)
-
-    def reset(self):
-        """Back to the split-conformal start."""
-        self.q = self.start.copy()
-        self.misses = np.zeros(len(self.q))
-        self.scored = np.zeros(len(self.q))
-        # Step size in score units: a fraction of the start quantile (scale-free).
-        self.rate = self.rate_fraction * np.maximum(self.start, 1e-6)
-
-    def score(self, step, score, issued):
-        """
-        Take the conformity score |truth - forecast| / scale of one matured step.
-
-        ``issued`` is the q the interval of that forecast was published with: the miss is
-        counted against the interval the user saw (feedback arrives step ticks late).
-        """
-        self.score_steps(np.array([step]), np.array([score], dtype=np.float64),
-                         np.array([issued], dtype=np.float64))
-
-    def score_steps(self, steps, scores, issued):
-        """Take the scores [m] of the distinct steps ``steps`` [m] at once (as ``score``)."""
-        finite = np.isfinite(scores)
-        steps, scores, issued = steps[finite], scores[finite], issued[finite]
-        miss = (scores > issued).astype(np.float64)
-        self.misses[steps] += miss
-        self.scored[steps] += 1
-        self.q[steps] = np.maximum(0.0, self.q[steps] + self.rate[steps] * (miss - self.alpha))
-
-    def coverage(self):
-        """Return the empirical coverage per step since the last reset [p] (NaN before any)."""
-        with np.errstate(invalid='ignore', divide='ignore'):
-            return 1.0 - self.misses / self.scored

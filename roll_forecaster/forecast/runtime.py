@@ -2,11 +2,15 @@
 Batch-1 inference of a model file on the node's hot path, without torch.
 
 A model file (``artifact.save``) holds, beside the TorchScript module, the module's ONNX graph
-and probe windows with the TorchScript outputs on them (``model_file``). ``load`` runs that graph
-in an ONNX Runtime session on one thread and accepts it only if it reproduces the stored outputs
-within ``PARITY_RAD``: the same model, checked at every load, and no torch in the process (torch
-alone is 2.9 s and 224 MB to import here; ONNX Runtime about 3 times faster than the TorchScript
-interpreter at batch 1, docs/benchmarks.md).
+and probe windows with that graph's outputs on them (``model_file``): TorchScript's own for the
+plain export, or, for a graph whose large dense layers hold 8-bit weights
+(``model_file.compact_graph``, what ``save`` writes when it stays within
+``artifact.COMPACT_TOLERANCE_RAD`` of TorchScript), its ONNX Runtime outputs beside
+TorchScript's. ``load`` runs that graph in an ONNX Runtime session on one thread and accepts it
+only if it reproduces the stored outputs within ``PARITY_RAD``: the same graph, checked at every
+load, so the node and every offline reader run the same numbers, and no torch in the process
+(torch alone is 2.9 s and 224 MB to import here; ONNX Runtime about 3 times faster than the
+TorchScript interpreter at batch 1, docs/benchmarks.md).
 
 The one way to torch is ``torch_fallback``, imported inside ``_through_torch`` only when a file
 has no ONNX graph (written before the graph was stored, or a module ONNX cannot express), when
@@ -22,14 +26,12 @@ than everything else the node loads.
 """
 
 import dataclasses
-import importlib.util
-import pathlib
-import sys
+import math
 
 import numpy as np
 from roll_forecaster.forecast import model_file
 
-PARITY_RAD = 1e-5  # largest |ONNX Runtime - TorchScript| accepted on the probe windows
+PARITY_RAD = 1e-5  # largest |ONNX Runtime - stored outputs| accepted on the probe windows
 RUNTIMES = ('auto', 'onnxruntime', 'torchscript')
 
 
@@ -62,14 +64,7 @@ class OnnxRuntimeRunner:
         return self.session.run(None, {'window': np.asarray(windows, dtype=np.float32)})[0]
 
 
-def session(graph_bytes):
-    """Open an ONNX Runtime CPU session of ``graph_bytes`` on one thread, warnings off."""
-    import onnxruntime
-    options = onnxruntime.SessionOptions()
-    options.intra_op_num_threads = 1
-    options.inter_op_num_threads = 1
-    options.log_severity_level = 3
-    return onnxruntime.InferenceSession(graph_bytes, options, providers=['CPUExecutionProvider'])
+session = model_file.session  # one thread, warnings off (the reader and the writer share it)
 
 
 def probe_error(runner, probes):
@@ -105,9 +100,8 @@ def load(path, runtime='auto'):
         failure = f'ONNX Runtime cannot run its ONNX graph ({_first_line(exc)})'
     else:
         if error <= PARITY_RAD:
-            return Model(path, meta, runner, f'ONNX Runtime (the stored TorchScript outputs '
-                         f'within {error:.1e} rad)')
-        failure = f'ONNX Runtime differs from its stored TorchScript outputs by {error:.2e} rad'
+            return Model(path, meta, runner, f'ONNX Runtime ({_stored(probes, error)})')
+        failure = f'ONNX Runtime differs from its stored outputs by {error:.2e} rad'
     if runtime == 'onnxruntime':
         raise RuntimeError(failure)
     return _through_torch(path, 'torchscript', f'{path}: {failure}: run through torch')
@@ -143,26 +137,20 @@ def _through_torch(path, runtime, warning=None):
                  warning)
 
 
+def _stored(probes, error):
+    """Say what the stored outputs are that ONNX Runtime reproduced within ``error`` rad."""
+    if 'torchscript_outputs' not in probes:  # the plain export: TorchScript's own outputs
+        return f'the stored TorchScript outputs within {error:.1e} rad'
+    return (f"{probes.get('graph', 'a compacted graph')}: the stored outputs of this graph "
+            f"within {error:.1e} rad, {probes.get('torchscript_error_rad', math.nan):.1e} rad "
+            'from TorchScript')
+
+
 def _first_line(exc):
     return (str(exc).strip().splitlines() or [type(exc).__name__])[0]
 
 
-def onnx_proto():
-    """
-    Return ``onnx.onnx_ml_pb2`` (the protobuf classes of ONNX) without importing ``onnx``.
-
-    The module is loaded from the installed onnx package under its own name, so a later
-    ``import onnx`` in the same process uses this very module.
-    """
-    name = 'onnx.onnx_ml_pb2'
-    if name not in sys.modules:
-        package = importlib.util.find_spec('onnx')  # finds, does not import, the package
-        source = pathlib.Path(package.submodule_search_locations[0]) / 'onnx_ml_pb2.py'
-        spec = importlib.util.spec_from_file_location(name, source)
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[name] = module
-        spec.loader.exec_module(module)
-    return sys.modules[name]
+onnx_proto = model_file.onnx_proto  # ONNX's protobuf classes without importing ``onnx``
 
 
 def _prefixed(model, prefix):
@@ -197,9 +185,12 @@ class FusedOnnxRunner:
     def __init__(self, parts):
         pb = onnx_proto()
         models = [pb.ModelProto.FromString(runner.graph) for runner, _, _ in parts]
-        opsets = {tuple((o.domain, o.version) for o in m.opset_import) for m in models}
-        if len(opsets) != 1:
-            raise ValueError(f'the graphs use different opsets {sorted(opsets)}')
+        opsets = {}  # domain -> version: one version per domain (8-bit graphs add com.microsoft)
+        for model in models:
+            for opset in model.opset_import:
+                if opsets.setdefault(opset.domain, opset.version) != opset.version:
+                    raise ValueError(f'the graphs use {opset.domain or "ai.onnx"} opsets '
+                                     f'{opsets[opset.domain]} and {opset.version}')
         nodes, initializers, outputs = [], [], []
 
         def ints(name, values):
@@ -229,7 +220,9 @@ class FusedOnnxRunner:
         window.type.tensor_type.shape.dim.add().dim_param = 'batch'
         window.type.tensor_type.shape.dim.add()
         window.type.tensor_type.shape.dim.add()
-        fused = pb.ModelProto(ir_version=models[0].ir_version, opset_import=models[0].opset_import,
+        fused = pb.ModelProto(ir_version=max(m.ir_version for m in models), opset_import=[
+                                  pb.OperatorSetIdProto(domain=k, version=v)
+                                  for k, v in opsets.items()],
                               producer_name='roll_forecaster', graph=pb.GraphProto(
                                   name='experts', node=nodes, initializer=initializers,
                                   input=[window], output=outputs))

@@ -7,17 +7,19 @@ window exactly as the offline model does scores the offline RMSE. A forecast mad
 scored against the roll at ticks k+1..k+p; forecasts whose horizon runs past the data are not
 scored.
 
-``score_lines``, ``adaptive_table`` and ``live_summary`` render the scores as ``evaluate bag``
-and ``evaluate live`` print them.
+What a recording holds is read by ``roll_forecaster.forecast.recording``; the scores are
+rendered as ``evaluate bag`` and ``evaluate live`` print them by
+``roll_forecaster.forecast.score_report``.
 """
 
-import numpy as np
+import sys
 
+import numpy as np
 from roll_forecaster.cli import UserError
-from roll_forecaster.data import bagio, bagread, segments
-from roll_forecaster.forecast import artifact
-from rosbags.typesys import get_typestore, Stores
-import torch
+from roll_forecaster.data import bagio, segments
+from roll_forecaster.forecast import probability_score, runtime
+from roll_forecaster.forecast.recording import (publish_to_forecast_latency, read_live_exceedance,
+                                                read_live_intervals, read_recording)
 
 BATCH = 1024
 
@@ -26,28 +28,26 @@ def _ticks(times, dt):
     return np.rint(np.asarray(times) / dt).astype(np.int64)
 
 
-def _channel_of(topic):
-    """Return the input channel a recorded topic carries (namespaced too), or None."""
-    if topic.endswith(bagio.IMU_TOPIC):
-        return 'roll'
-    for gauge, gauge_topic in bagio.GAUGE_TOPICS.items():
-        if topic.endswith(gauge_topic):
-            return f'wave_{gauge}'
-    return None
+def offline_forecasts(model, meta, bag_path):
+    """
+    Run the model over every window of the bag: {tick: forecast [p] rad}.
 
-
-def offline_forecasts(module, meta, bag_path):
-    """Run the model over every window of the bag: {tick: forecast [p] rad}."""
+    ``model`` is a runner of ``runtime.load`` (``batch(windows [n, d, C]) -> [n, p]``: the
+    node's runtime, no torch) or a scripted module (``artifact.load``), run through torch.
+    """
+    if not hasattr(model, 'batch'):
+        from roll_forecaster.forecast import torch_fallback
+        model = torch_fallback.TorchScriptRunner(model)
     d, dt = meta['d'], float(meta['dt'])
     forecasts = {}
     for segment in segments.segments_from_bag(bag_path, dt, meta['channels']):
         if len(segment.time) < d:
             continue
         windows = np.lib.stride_tricks.sliding_window_view(segment.values, d, axis=0)
-        windows = torch.from_numpy(np.ascontiguousarray(windows.transpose(0, 2, 1), np.float32))
-        with torch.inference_mode():
-            out = torch.cat([module(windows[i:i + BATCH]) for i in range(0, len(windows), BATCH)])
-        for tick, forecast in zip(_ticks(segment.time[d - 1:], dt), out.double().numpy()):
+        windows = np.ascontiguousarray(windows.transpose(0, 2, 1), np.float32)
+        out = np.concatenate([np.asarray(model.batch(windows[i:i + BATCH]))
+                              for i in range(0, len(windows), BATCH)])
+        for tick, forecast in zip(_ticks(segment.time[d - 1:], dt), out.astype(np.float64)):
             forecasts[int(tick)] = forecast
     return forecasts
 
@@ -76,73 +76,23 @@ def _summary(rmse_rad, count):
             'rmse_deg_mean': float(np.mean(rmse_deg))}
 
 
+def _load(model_path):
+    """``runtime.load`` the model as the node does (no torch unless the file needs it)."""
+    model = runtime.load(model_path)
+    if model.warning:  # a file without an ONNX graph, run through torch: say so, as the node
+        print(model.warning, file=sys.stderr)
+    return model
+
+
 def score_bag_offline(model_path, bag_path):
     """Run the model over every window of a bag; return per-step RMSE in degrees and counts."""
-    module, meta = artifact.load(model_path)
-    forecasts = offline_forecasts(module, meta, bag_path)
+    model = _load(model_path)
+    meta = model.meta
+    forecasts = offline_forecasts(model.runner, meta, bag_path)
     result = {'model': str(model_path), 'bag': str(bag_path), 'windows': len(forecasts)}
     result.update(_summary(*per_step_rmse(forecasts, roll_on_grid(bag_path, meta['dt']),
                                           meta['p'])))
     return result
-
-
-def read_recording(recorded_bag, dt):
-    """
-    Read what ``replay --record`` wrote, also when the recording process was killed.
-
-    Returns ({tick: live forecast [p]}, {tick: receive time ns}, {channel: (stamps_s,
-    publish times ns)}) from the ``roll_forecast/trajectory`` and input topics.
-    """
-    typestore = get_typestore(Stores.ROS2_JAZZY)
-    forecasts, received, inputs = {}, {}, {}
-    with bagread.open_bag(recorded_bag) as reader:
-        try:
-            for connection, log_time, data in reader.messages():
-                topic, msgtype = connection.topic, connection.msgtype
-                if topic.endswith('roll_forecast/trajectory'):
-                    msg = typestore.deserialize_cdr(data, msgtype)
-                    tick = int(round((msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9)
-                                     / dt))
-                    forecasts[tick] = np.array([point.positions[0] for point in msg.points])
-                    received[tick] = log_time
-                    continue
-                channel = _channel_of(topic)
-                if channel is not None:
-                    msg = typestore.deserialize_cdr(data, msgtype)
-                    stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
-                    inputs.setdefault(channel, ([], []))
-                    inputs[channel][0].append(stamp)
-                    inputs[channel][1].append(log_time)
-        except Exception as error:
-            reason = (str(error).strip().splitlines()[0] if str(error).strip()
-                      else type(error).__name__)
-            raise UserError(f'{recorded_bag}: cannot read recording ({reason})') from None
-    if not forecasts:
-        raise UserError(f'{recorded_bag}: holds no roll_forecast/trajectory messages')
-    inputs = {c: (np.array(s), np.array(t)) for c, (s, t) in inputs.items()}
-    return forecasts, received, inputs
-
-
-def publish_to_forecast_latency(received, inputs, channels, dt):
-    """
-    Return seconds from the publish of the input that completed each tick to its forecast.
-
-    Tick k is complete once every channel has a sample stamped at or after k*dt.
-    """
-    if any(c not in inputs for c in channels):
-        return np.array([])
-    latencies = []
-    for tick, receive_ns in received.items():
-        completed = []
-        for channel in channels:
-            stamps, published = inputs[channel]
-            index = np.searchsorted(stamps, tick * dt, side='left')
-            if index == len(stamps):
-                break
-            completed.append(published[index])
-        else:
-            latencies.append((receive_ns - max(completed)) * 1e-9)
-    return np.array(latencies)
 
 
 def score_live(recorded_bag, input_bag, model_path):
@@ -154,10 +104,11 @@ def score_live(recorded_bag, input_bag, model_path):
     (windows the offline model forecasts) that got a live forecast, the largest live-offline
     difference (rad) and the median publish-to-forecast latency (ms).
     """
-    module, meta = artifact.load(model_path)
+    model = _load(model_path)
+    meta = model.meta
     dt, p = float(meta['dt']), meta['p']
     live, received, inputs = read_recording(recorded_bag, dt)
-    offline = offline_forecasts(module, meta, input_bag)
+    offline = offline_forecasts(model.runner, meta, input_bag)
     truth = roll_on_grid(input_bag, dt)
     matched = sorted(set(live) & set(offline))
     latency = publish_to_forecast_latency(received, inputs, meta['channels'], dt)
@@ -201,8 +152,11 @@ def score_adaptive(bag_path, model_paths, settings=None):
 
 
 def run_live_forecaster(bag_path, model_paths, settings=None):
-    """Drive a ``LiveForecaster`` over a bag: (forecaster, {tick: (roll, experts, bounds)})."""
-    from roll_forecaster.data import bagio
+    """
+    Drive a ``LiveForecaster`` over a bag: (forecaster, {tick: (roll, experts, bounds, table)}).
+
+    ``table`` is the ``exceedance`` output [limits, p + 1], or None before it is served.
+    """
     from roll_forecaster.forecast import feed, live
 
     forecaster = live.LiveForecaster(model_paths, settings)
@@ -211,7 +165,9 @@ def run_live_forecaster(bag_path, model_paths, settings=None):
     def keep(fc):
         bounds = fc.interval()
         experts = fc.predictions.copy() if fc.adaptive else np.array([fc.roll])
-        made[fc.tick] = (np.array(fc.roll), experts, bounds)
+        table = fc.exceedance()
+        made[fc.tick] = (np.array(fc.roll), experts, bounds, None if table is None else
+                         np.reshape(table, (len(fc.limits), fc.p + 1)))
     feed.drive(forecaster, bagio.read_bag(bag_path).channels, keep)
     if not made:
         raise UserError(f'{bag_path}: the forecaster made no forecast')
@@ -268,41 +224,29 @@ def _score_second_half(bag_path, forecaster, made, live_made=None):
               'forecasts_outside_clean_windows': len(source_ticks - set(windows)),
               'rmse_deg_per_step': {name: rmse(f).tolist() for name, f in forecasts.items()}}
     source = live_made if live_made is not None else made
+    first_forecast = next(iter(forecasts))  # the scored forecasts: live ones, or the mixture
     bounded = np.array([source[k][2] is not None for k in scored])
     if bounded.any():  # without a calibration, intervals start once enough errors matured
         lower = np.array([source[k][2][0] for k in np.array(scored)[bounded]])
         upper = np.array([source[k][2][1] for k in np.array(scored)[bounded]])
         result['interval_level'] = forecaster.settings.interval_level
         result['intervals_scored'] = int(bounded.sum())
-        result['coverage_per_step'] = (((actual[bounded] >= lower) & (actual[bounded] <= upper))
-                                       .mean(axis=0).tolist())
+        sharpness = probability_score.band_sharpness(
+            lower, upper, actual[bounded], forecasts[first_forecast][bounded],
+            forecaster.settings.interval_level)
+        result.update(sharpness)
+    tabled = np.array([len(source[k]) > 3 and source[k][3] is not None for k in scored])
+    if tabled.any():  # the probabilities come once the predictive distribution serves
+        first_half = np.array([[truth[k + j] for j in range(1, p + 1)] for k in fit])
+        result['roll_limits_rad'] = list(forecaster.limits)
+        result['probabilities_scored'] = int(tabled.sum())
+        result['exceedance'] = probability_score.score_probabilities(
+            np.stack([source[k][3] for k in np.array(scored)[tabled]]), actual[tabled],
+            forecaster.limits, first_half)
     if forecaster.adaptive:
         result['final_weights_mean_over_steps'] = dict(zip(
             expert_names, forecaster.mixture.weights.mean(axis=1).round(4).tolist()))
     return result
-
-
-def read_live_intervals(recorded_bag, forecasts, received):
-    """
-    Pair the recorded ``roll_forecast/interval`` messages with the trajectories, in order.
-
-    The node publishes a tick's interval just before its trajectory, on reliable topics; an
-    interval message carries no stamp. Intervals are published from some forecast on (from the
-    first, with a calibration; without one, once enough errors matured) for every forecast
-    after it, so the last k intervals belong to the last k trajectories. Returns {tick: (lower
-    [p], upper [p])}, or None when there are more intervals than trajectories.
-    """
-    typestore = get_typestore(Stores.ROS2_JAZZY)
-    bounds = []
-    with bagread.open_bag(recorded_bag) as reader:
-        for connection, _, data in reader.messages():
-            if connection.topic.endswith('roll_forecast/interval'):
-                values = np.array(typestore.deserialize_cdr(data, connection.msgtype).data)
-                bounds.append((values[:len(values) // 2], values[len(values) // 2:]))
-    ticks = sorted(forecasts, key=lambda tick: received[tick])
-    if not bounds or len(bounds) > len(ticks):
-        return None
-    return dict(zip(ticks[len(ticks) - len(bounds):], bounds))
 
 
 def score_live_adaptive(recorded_bag, input_bag, model_paths, settings=None):
@@ -317,7 +261,10 @@ def score_live_adaptive(recorded_bag, input_bag, model_paths, settings=None):
     forecaster, made = run_live_forecaster(input_bag, model_paths, settings)
     live, received, inputs = read_recording(recorded_bag, forecaster.dt)
     intervals = read_live_intervals(recorded_bag, live, received)
-    live_made = {k: (v, None, intervals.get(k) if intervals else None) for k, v in live.items()}
+    tables = read_live_exceedance(recorded_bag, live, received) or {}
+    live_made = {k: (v, None, intervals.get(k) if intervals else None, tables.get(k))
+                 for k, v in live.items()}
+    both = [k for k in tables if k in made and made[k][3] is not None]
     matched = sorted(set(live) & set(made))
     result = _score_second_half(input_bag, forecaster, made, live_made)
     latency = publish_to_forecast_latency(received, inputs, forecaster.channels, forecaster.dt)
@@ -327,50 +274,8 @@ def score_live_adaptive(recorded_bag, input_bag, model_paths, settings=None):
         max_abs_diff_rad=max((float(np.max(np.abs(live[k] - made[k][0]))) for k in matched),
                              default=float('nan')),
         intervals_recorded=intervals is not None,
+        exceedance_recorded=len(tables),
+        exceedance_max_abs_diff=max(
+            (float(np.max(np.abs(tables[k] - made[k][3]))) for k in both), default=float('nan')),
         latency_ms_median=float(np.median(latency) * 1e3) if len(latency) else float('nan'))
     return result
-
-
-def adaptive_table(result):
-    """Markdown rows: each forecaster's mean and per-step RMSE (deg), then the coverage."""
-    rows = ['| forecaster | mean RMSE (deg) | step 1 | step 10 | step p |',
-            '|---|---|---|---|---|']
-    for name, steps in result['rmse_deg_per_step'].items():
-        rows.append(f'| {name} | {np.mean(steps):.4f} | {steps[0]:.4f} | '
-                    f'{steps[min(9, len(steps) - 1)]:.4f} | {steps[-1]:.4f} |')
-    lines = [f"{result['bag']}: {result['forecasts_scored']} forecasts of the second half; "
-             f"channels {result['channels']}; "
-             f"{100 * result['fraction_of_clean_windows_forecast']:.1f} % of the "
-             f"{result['clean_windows_from_first_forecast']} windows without a dropout from the "
-             'first forecast on were forecast', '', *rows]
-    if 'coverage_per_step' in result:
-        coverage = result['coverage_per_step']
-        lines += ['', f"interval coverage at level {result['interval_level']:g} per step: "
-                  + ' '.join(f'{c:.3f}' for c in coverage)
-                  + f' (min {min(coverage):.3f}, max {max(coverage):.3f})']
-    if 'final_weights_mean_over_steps' in result:
-        lines += ['', 'final weights (mean over steps): ' + ', '.join(
-            f'{k} {v:.3f}' for k, v in result['final_weights_mean_over_steps'].items())]
-    return '\n'.join(lines)
-
-
-def score_lines(result, prefix=''):
-    """Return a line for every per-step RMSE (deg) found in a scoring dict, nested keys first."""
-    lines = []
-    if 'rmse_deg_per_step' in result:
-        steps = ' '.join(f'{v:.4f}' for v in result['rmse_deg_per_step'])
-        mean = np.mean(result['rmse_deg_per_step'])
-        lines.append(f'{prefix}RMSE deg per step: {steps} (mean {mean:.4f})')
-    for key, value in result.items():
-        if isinstance(value, dict):
-            lines += score_lines(value, f'{prefix}{key}: ')
-    return lines
-
-
-def live_summary(result):
-    """One line of ``score_live_adaptive``: forecasts made, live - offline, latency, intervals."""
-    return (f"live forecasts {result['live_forecasts']} of {result['eligible_ticks']} eligible "
-            f"ticks ({100 * result['fraction_forecast']:.1f} %); largest |live - offline| "
-            f"{result['max_abs_diff_rad']:.3g} rad; median publish-to-forecast latency "
-            f"{result['latency_ms_median']:.2f} ms; intervals recorded: "
-            f"{result['intervals_recorded']}")

@@ -19,6 +19,7 @@ from roll_forecaster.forecast import runtime
 # ones (files under models/, installed to share/roll_forecaster/models/).
 SHIPPED_EXPERTS = ('convlstmpnet_d20_p20.pt', 'convlstmpnet_d20_p20_h150.pt',
                    'convlstmpnet_d20_p20_h120.pt', 'convlstmpnet_d20_p20_h090.pt')
+MAX_ROLL_LIMITS = 8  # limits of the exceedance output, at most
 
 
 @dataclass
@@ -51,8 +52,11 @@ class Settings:
     mixture_eta_scale: float = 1.0
     mixture_scale_free: bool = True  # eta per step from the best expert's mean squared error
     mixture_warmup: int = 20  # matured truths per step before the weights move off the start
-    interval_adapt_rate: float = 0.2  # quantile-tracking step, a fraction of the start quantile
-    interval_warmup: int = 100  # matured errors per step that start intervals without calibration
+    # The predictive distribution (forecast.predictive): the newest error_window whole-horizon
+    # error vectors; it gives the band and the probabilities once interval_warmup have matured.
+    error_window: int = 200
+    interval_warmup: int = 100
+    roll_limits: tuple = (math.radians(5.0), math.radians(10.0))  # rad: exceedance limits
 
 
 def check_setting(name, value, meta=None):
@@ -66,8 +70,15 @@ def check_setting(name, value, meta=None):
         if unknown or len(set(value)) != len(value) or 'roll' not in value:
             return (f'channels {list(value)} must be distinct names from {list(ALL_CHANNELS)}, '
                     'roll among them')
-    if name in ('horizon', 'lookback', 'rls_warmup', 'interval_warmup') and not value >= 1:
+    if name in ('horizon', 'lookback', 'rls_warmup', 'interval_warmup',
+                'error_window') and not value >= 1:
         return f'{name} {value} must be at least 1'
+    if name == 'roll_limits':
+        values = list(value)
+        if not 1 <= len(values) <= MAX_ROLL_LIMITS or len(set(values)) != len(values) or not all(
+                math.isfinite(v) and v > 0 for v in values):
+            return (f'roll_limits {values} must be 1 to {MAX_ROLL_LIMITS} distinct positive '
+                    'angles (rad)')
     if name in ('dt', 'gap_factor') and not (math.isfinite(value) and value > 0):
         return f'{name} {value:g} must be positive'
     if name == 'input_settle' and not (math.isfinite(value) and value >= 0):
@@ -78,7 +89,7 @@ def check_setting(name, value, meta=None):
         return f'rls_forgetting {value:g} is not in (0, 1]'
     if name == 'mixture_discount' and not 0.0 < value <= 1.0:
         return f'mixture_discount {value:g} is not in (0, 1]'
-    if name in ('rls_ridge', 'mixture_eta_scale', 'interval_adapt_rate') and not value > 0:
+    if name in ('rls_ridge', 'mixture_eta_scale') and not value > 0:
         return f'{name} {value:g} must be positive'
     if name == 'interval_level' and meta is not None and meta.get('adaptive'):
         if not 0.0 < value < 1.0:

@@ -7,7 +7,8 @@ jumps, the message callbacks over the tick budget: the watchdog) and builds the
 delivers (dropped out, naming the publishers on its topic; frozen; samples rejected); the
 model's says what forecasts from which inputs, how fast, and what went wrong in the period
 (choosing the inputs, no expert that can run, warming up, clock jumps, callbacks over budget,
-non-finite forecasts). Its keys are the ones docs/faults.md and docs/node.md list.
+non-finite forecasts). Its keys are the ones docs/faults.md and docs/node.md list. The node
+reports only while it is active (a lifecycle node); ``start_period`` starts each active spell.
 """
 
 import math
@@ -27,6 +28,22 @@ class Diagnostics:
         self.over_budget_longest = 0.0
         self.jumps_reported = 0
         self.rate_since = time.monotonic()
+
+    def start_period(self, fc):
+        """
+        Start a period afresh (the node activated): nothing before it counts in the next report.
+
+        The node reports only while active; what ``fc`` counted up to its deactivation (samples,
+        rejections, latencies) is dropped, so rates are not spread over the inactive gap.
+        """
+        self.rate_since = time.monotonic()
+        self.over_budget_total += self.over_budget
+        self.over_budget = 0
+        for channel in fc.channels:
+            fc.take_period_counts(channel)
+        fc.take_latencies()
+        if fc.adaptive:
+            fc.take_learn_latencies()
 
     def count_over_budget(self, elapsed):
         """Count a message callback that took ``elapsed`` s, over ``tick_budget``."""

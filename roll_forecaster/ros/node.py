@@ -11,18 +11,26 @@ one thread, without autograd, into a preallocated input tensor, at most one mode
 message callback. Invalid samples (``roll_forecaster.input_checks``) are kept as NaN, so no
 forecast is ever made from a window that holds one; ``/diagnostics`` says what was rejected.
 
-The node is an adapter, and reads top to bottom: it declares its parameters
-(``roll_forecaster.ros.parameters``), builds the ROS-free forecaster
-(``roll_forecaster.forecast.live``) from them, subscribes to the inputs, creates the outputs
-(``roll_forecaster.ros.publishing``) and the ``/diagnostics`` timer
-(``roll_forecaster.ros.diagnostics``). Each message callback decodes its message, pushes the
-sample and publishes the forecasts it allows; a parameter set at run time reaches the piece it
-sets. ``main`` spins it between the process helpers (``roll_forecaster.ros.process``).
+A managed (lifecycle) node (the standard ``~/change_state``, ``~/get_state`` and
+``~/get_available_transitions`` services); an adapter, read top to bottom. Created, it declares
+its parameters (``roll_forecaster.ros.parameters``). ``configure`` reads and checks them, builds
+the ROS-free forecaster (``roll_forecaster.forecast.live``: the experts loaded and checked) and
+the outputs, lifecycle publishers (``roll_forecaster.ros.publishing``); a bad parameter or model
+fails it with a one-line reason, unconfigured. ``activate`` subscribes to the inputs and starts
+the ``/diagnostics`` timer (``roll_forecaster.ros.diagnostics``: only while active); the
+buffers, and any adaptive learning with them, are reset at every ``activate`` after the first,
+so no window spans an inactive gap. ``deactivate`` unsubscribes and stops the timer;
+``cleanup`` and ``shutdown`` release the forecaster and the publishers too. ``autostart``
+(default) configures and activates at start, and a failure exits 2 with its reason. Each message
+callback decodes its message, pushes the sample and publishes the forecasts it allows; a
+parameter set at run time reaches the piece it sets. ``main`` spins the node between the
+process helpers (``roll_forecaster.ros.process``).
 """
 
 import struct
 import sys
 import time
+import traceback
 
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PointStamped
@@ -30,7 +38,7 @@ from rcl_interfaces.msg import SetParametersResult
 import rclpy
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
-from rclpy.node import Node
+from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.qos_overriding_options import QoSOverridingOptions
 from rclpy.signals import SignalHandlerOptions
@@ -42,8 +50,9 @@ from roll_forecaster.forecast.feed import TICKS_PER_SAMPLE
 from roll_forecaster.ros import process
 from roll_forecaster.ros.diagnostics import Diagnostics
 from roll_forecaster.ros.executor import LeanExecutor
-from roll_forecaster.ros.parameters import (check_parameter, declare_parameters,
-                                            forecaster_arguments)
+from roll_forecaster.ros.parameters import (apply_parameter, check_parameter,
+                                            declare_parameters, forecaster_arguments,
+                                            read_parameters)
 from roll_forecaster.ros.publishing import ForecastOutputs
 from roll_forecaster.ros.signals import SignalStop
 from sensor_msgs.msg import Imu
@@ -66,54 +75,141 @@ WAKE_PERIOD = 0.5  # s
 PUBLISHER_EVENTS = PublisherEventCallbacks(use_default_callbacks=False)
 SUBSCRIPTION_EVENTS = SubscriptionEventCallbacks(use_default_callbacks=False)
 EXECUTORS = {'lean': LeanExecutor, 'rclpy': SingleThreadedExecutor}
+# What a user can fix (a parameter, a file): a failed transition with its one-line reason.
+USER_ERRORS = (cli.UserError, FileNotFoundError, PermissionError, IsADirectoryError)
+SUCCESS, FAILURE = TransitionCallbackReturn.SUCCESS, TransitionCallbackReturn.FAILURE
+REACHES = {'configure': 'inactive', 'activate': 'active', 'deactivate': 'inactive',
+           'cleanup': 'unconfigured', 'shutdown': 'finalized'}
 
 
-class RollForecaster(Node):
+class RollForecaster(LifecycleNode):
     """Forecast roll p steps ahead at every grid tick from live IMU and wave gauge topics."""
 
     def __init__(self):
         super().__init__('roll_forecaster')
-        self.forecaster = None  # until the parameters are declared and the model is loaded
+        self.forecaster = self.outputs = self.diagnostics = self.diagnostics_timer = None
+        self.refused = None  # {name: reason} of the values refused at declaration
+        self.topics, self.subscriptions_by_channel, self.publishers_made = {}, {}, []
+        self.active = self.was_active = self.autostarting = False
+        self.failed = None  # what failed the last transition that failed
         self.add_on_set_parameters_callback(self._on_set_parameters)
-        value = declare_parameters(self)
+        self.refused = declare_parameters(self)
+        self.autostart = self.get_parameter('autostart').value
+
+    def start(self):
+        """Configure and activate (``autostart``); raise what failed, as before the lifecycle."""
+        self.autostarting = True  # the caller reports a failure (one line on stderr, exit 2)
+        try:
+            for trigger in (self.trigger_configure, self.trigger_activate):
+                if trigger() != SUCCESS:
+                    raise self.failed
+        finally:
+            self.autostarting = False
+
+    def _transition(self, name, step, undo=None):
+        """Run ``step``: SUCCESS, or ``undo``, the reason logged and FAILURE (ERROR: a bug)."""
+        try:
+            step()
+        except Exception as error:  # what fails a transition; autostart raises it again
+            if undo is not None:
+                undo()
+            self.failed, user = error, isinstance(error, USER_ERRORS)
+            reason = (f'{error.strerror}: {error.filename}' if isinstance(error, OSError)
+                      else str(error)) if user else traceback.format_exc().rstrip()
+            if not self.autostarting:  # autostart: main prints it as cli.run_main does
+                self.get_logger().error(f'{name} failed: {reason}')
+            return FAILURE if user else TransitionCallbackReturn.ERROR
+        if not self.autostarting:
+            self.get_logger().info(f'{name}: {REACHES[name]}')
+        return SUCCESS
+
+    def on_configure(self, state):
+        """Read and check the parameters, load and check the experts, create the outputs."""
+        return self._transition('configure', self._configure, self._release)
+
+    def on_activate(self, state):
+        """Subscribe to the inputs and start the diagnostics: forecasting starts."""
+        result = self._transition('activate', self._activate, self._stop_forecasting)
+        return super().on_activate(state) if result == SUCCESS else result
+
+    def on_deactivate(self, state):
+        """Stop forecasting: no subscription, no diagnostics (buffers reset at activate)."""
+        result = self._transition('deactivate', self._stop_forecasting)
+        return super().on_deactivate(state) if result == SUCCESS else result
+
+    def on_cleanup(self, state):
+        """Release the forecaster, the outputs and every timer and subscription."""
+        return self._transition('cleanup', self._release)
+
+    def on_shutdown(self, state):
+        """Release everything, from whatever state (finalized: the process waits for a signal)."""
+        return self._transition('shutdown', self._release)
+
+    def on_error(self, state):
+        """Release everything after a transition raised: back to unconfigured."""
+        self._release()
+        return SUCCESS
+
+    def _configure(self):
+        value = read_parameters(self, self.refused)
         self.forecaster = live.LiveForecaster(*forecaster_arguments(value))
         fc = self.forecaster
         for expert in fc.candidates:  # a file run through torch says so, once
             if expert.load_warning:
                 self.get_logger().warning(expert.load_warning)
-        clock = self.get_clock()
         # The stamp check reads the clock for every sample: rclpy's Clock.now() without its Time
         # object (the same rcl clock, sim time included): 1.7 against 6 µs here.
-        handle = clock.handle
+        handle = self.get_clock().handle
         fc.clock = lambda: handle.get_now().nanoseconds * 1e-9
         self.meta, self.p, self.dt = fc.meta, fc.p, fc.dt
         self.diagnostics = Diagnostics(self.get_fully_qualified_name(), value['tick_budget'])
-        self.topics = {}
-        self.subscriptions_by_channel = {}
-        self._subscribe(value['imu_topic'], value['wave_height_topic'])
         self.outputs = ForecastOutputs(self._publisher, value['forecast_topic'], fc,
                                        value['publish_trajectory'])
         self.diagnostics_pub = self._publisher(DiagnosticArray, '/diagnostics')
-        self.diagnostics_timer = self.create_timer(value['diagnostics_period'], self._diagnose)
-        self.inputs_logged = False
-        if fc.chosen:
-            self._log_ready()
-        else:
-            rls = fc.settings.rls_expert or fc.settings.rls_stacked
-            self.get_logger().info(
-                f'waiting for inputs {self.topics} (the first {fc.settings.input_settle:g} s of '
-                f'IMU stamps choose those present); experts: '
-                f"{[e.name for e in fc.candidates] or 'none'}{' and in-situ RLS' if rls else ''}"
-                f'; p={self.p} dt={self.dt}')
+        self.inputs_logged = self.was_active = False
         self.left_out_logged = set()
         self._log_left_out()
+        process.release_startup_memory()
+
+    def _activate(self):
+        fc = self.forecaster
+        if self.was_active:
+            fc.restart()  # a window never spans the inactive gap
+        self.was_active = self.active = True
+        self.subscribe(self.get_parameter('imu_topic').value,
+                       self.get_parameter('wave_height_topic').value)
+        self.diagnostics.start_period(fc)
+        self.diagnostics_timer = self.create_timer(
+            self.get_parameter('diagnostics_period').value, self.diagnose)
+        self._log_ready()
+
+    def _stop_forecasting(self):
+        """Destroy the subscriptions and the diagnostics timer."""
+        self.active = False
+        for subscription in self.subscriptions_by_channel.values():
+            self.destroy_subscription(subscription)
+        self.subscriptions_by_channel = {}
+        if self.diagnostics_timer is not None:
+            self.destroy_timer(self.diagnostics_timer)
+            self.diagnostics_timer = None
+
+    def _release(self):
+        """Stop forecasting, destroy the publishers and forget the forecaster."""
+        self._stop_forecasting()
+        for publisher in self.publishers_made:
+            self.destroy_lifecycle_publisher(publisher)
+        self.publishers_made = []
+        self.forecaster = self.outputs = self.diagnostics = self.diagnostics_pub = None
+        self.topics = {}
 
     def _publisher(self, message_type, topic):
-        return self.create_publisher(
+        publisher = self.create_lifecycle_publisher(
             message_type, topic, OUTPUT_QOS, event_callbacks=PUBLISHER_EVENTS)
+        self.publishers_made.append(publisher)
+        return publisher
 
-    def _subscribe(self, imu_topic, wave_height_topic):
-        """(Re-)subscribe to the inputs; a new source never shares a window with the old one."""
+    def subscribe(self, imu_topic, wave_height_topic):
+        """(Re-)subscribe to the inputs."""
         for subscription in self.subscriptions_by_channel.values():
             self.destroy_subscription(subscription)
         qos_options = QoSOverridingOptions.with_default_policies()
@@ -132,8 +228,6 @@ class RollForecaster(Node):
                                self._gauge_callback(channel)),
                 INPUT_QOS, qos_overriding_options=qos_options,
                 event_callbacks=SUBSCRIPTION_EVENTS, raw=True)
-        if self.topics:
-            self.forecaster.restart()
         self.topics = topics
 
     def _decoding(self, channel, type_name, decode, callback):
@@ -215,6 +309,14 @@ class RollForecaster(Node):
     def _log_ready(self):
         """Say what forecasts, from which inputs (once they are chosen)."""
         fc = self.forecaster
+        if not fc.chosen:
+            rls = fc.settings.rls_expert or fc.settings.rls_stacked
+            self.get_logger().info(
+                f'waiting for inputs {self.topics} (the first {fc.settings.input_settle:g} s of '
+                f'IMU stamps choose those present); experts: '
+                f"{[e.name for e in fc.candidates] or 'none'}{' and in-situ RLS' if rls else ''}"
+                f'; p={self.p} dt={self.dt}')
+            return
         self.inputs_logged = True
         self._log_left_out()
         if fc.adaptive:
@@ -231,42 +333,21 @@ class RollForecaster(Node):
             f'intervals: {fc.interval_source()}')
 
     def _on_set_parameters(self, parameters):
-        fc = self.forecaster
+        fc = self.forecaster  # None while declaring and while unconfigured: configure reads them
         for parameter in parameters:
             reason = check_parameter(parameter.name, parameter.value,
                                      None if fc is None else fc.meta)
             if reason:
                 return SetParametersResult(successful=False, reason=reason)
         for parameter in parameters:
-            if fc is None:
-                break  # still declaring: __init__ reads the values itself
-            if parameter.name == 'max_input_staleness':
-                fc.set_max_input_staleness(parameter.value)
-            elif parameter.name == 'tick_budget':
-                self.diagnostics.tick_budget = parameter.value
-            elif parameter.name == 'publish_trajectory':
-                self.outputs.publish_trajectory = parameter.value
-            elif parameter.name == 'diagnostics_period':
-                self.diagnostics_timer.cancel()
-                self.destroy_timer(self.diagnostics_timer)
-                self.diagnostics_timer = self.create_timer(parameter.value, self._diagnose)
-            elif parameter.name == 'max_future_stamp':
-                fc.settings.max_future_stamp = parameter.value
-            elif parameter.name == 'max_wave_elevation':
-                fc.settings.max_wave_elevation = parameter.value
-            elif parameter.name == 'max_roll':
-                fc.settings.max_roll = parameter.value
-            elif parameter.name == 'gauge_frozen_after':
-                fc.set_gauge_frozen_after(parameter.value)
-            elif parameter.name == 'interval_level':
-                fc.set_interval_level(parameter.value)
-            elif parameter.name == 'imu_topic':
-                self._subscribe(parameter.value, self.get_parameter('wave_height_topic').value)
-            elif parameter.name == 'wave_height_topic':
-                self._subscribe(self.get_parameter('imu_topic').value, parameter.value)
+            if self.refused is not None:  # after the declarations: a value set takes it back
+                self.refused.pop(parameter.name, None)
+            if fc is not None:
+                apply_parameter(self, parameter.name, parameter.value)
         return SetParametersResult(successful=True)
 
-    def _diagnose(self):
+    def diagnose(self):
+        """Publish the /diagnostics of the period since the last (the timer, while active)."""
         now = self.get_clock().now().nanoseconds * 1e-9
         staleness_limit = self.get_parameter('max_input_staleness').value
         self.diagnostics_pub.publish(self.diagnostics.report(
@@ -276,7 +357,7 @@ class RollForecaster(Node):
 
 @cli.run_main
 def main(argv=None):
-    """Run the node until SIGINT/SIGTERM (exit 0); a bad model or parameter exits 2."""
+    """Run the node until SIGINT/SIGTERM (exit 0); autostart: a bad model or parameter exits 2."""
     args = sys.argv if argv is None else ['node', *argv]
     parser = cli.parser(__doc__.strip().splitlines()[0] + ' Configure it with --ros-args '
                         '(-p name:=value, --params-file config/roll_forecaster.yaml, -r remaps).')
@@ -291,7 +372,8 @@ def main(argv=None):
     executor = EXECUTORS[options.executor]()
     try:
         node = RollForecaster()
-        process.release_startup_memory()
+        if node.autostart:
+            node.start()  # configure and activate; a failure exits 2 with its reason
         stop.wake_on(node)
         executor.add_node(node)
         stop.spin(executor, WAKE_PERIOD)

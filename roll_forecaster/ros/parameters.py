@@ -3,10 +3,14 @@ The node's parameters: their declarations and descriptors, their defaults and th
 
 ``PARAMETERS`` is every parameter the node declares, name -> (default, descriptor); those named
 in ``SETTINGS`` are settings of the ROS-free forecaster (``roll_forecaster.forecast.settings``),
-with its defaults and its checks. ``declare_parameters`` declares them all on the node and
-reads their values, ``forecaster_arguments`` turns the values into the forecaster's models and
-settings, and ``check_parameter`` says why a value is refused: at declaration (a bad value
-exits 2) and at every change at run time (the node's parameter callback).
+with its defaults and its checks. ``declare_parameters`` declares them all on the node when it
+is created (a value refused there is declared at its default and its reason kept),
+``read_parameters`` reads and checks them when the node is configured (a refused value fails
+the transition with its reason; with ``autostart`` the process exits 2 with it),
+``forecaster_arguments`` turns the values into the forecaster's models and settings, and
+``check_parameter`` says why a value is refused: at declaration and at every change at run time
+(the node's parameter callback), and ``apply_parameter`` hands a configured node's pieces a
+value set at run time.
 """
 
 import math
@@ -29,8 +33,9 @@ SETTINGS = ('runtime', 'gauge_names', 'channels', 'dt', 'lookback', 'horizon', '
             'gauge_frozen_after', 'interval_level', 'max_future_stamp', 'rls_expert',
             'rls_long', 'rls_stacked', 'rls_forgetting', 'rls_ridge', 'rls_warmup',
             'mixture_discount', 'mixture_eta_scale', 'mixture_scale_free', 'mixture_warmup',
-            'interval_adapt_rate', 'interval_warmup')
+            'error_window', 'interval_warmup', 'roll_limits')
 DEFAULT_EXPERTS = list(SHIPPED_EXPERTS)
+DEFAULT_ROLL_LIMITS = [math.radians(5.0), math.radians(10.0)]
 DEFAULTS = Settings()
 
 
@@ -47,6 +52,9 @@ def _descriptor(description, read_only=True, low=None, high=None):
 
 
 PARAMETERS = {
+    'autostart': (True, _descriptor(
+        'configure and activate at start (a failure exits 2 with its reason); false: wait '
+        'unconfigured for the lifecycle transitions (~/change_state)')),
     'model_path': ('', _descriptor(
         'one TorchScript model artifact, run alone (static); empty: the adaptive mixture of '
         'expert_models')),
@@ -72,7 +80,8 @@ PARAMETERS = {
         "a spacing above this many of an input's nominal sample intervals (its running median) "
         'is a dropout, never interpolated over', low=1.0, high=100.0)),
     'interval_warmup': (DEFAULTS.interval_warmup, _descriptor(
-        'adaptive intervals without a calibration: matured errors per step that start them')),
+        'whole-horizon error vectors matured before the band and the exceedance probabilities '
+        'come from them (before: the artifact calibration band, no probabilities)')),
     'rls_expert': (True, _descriptor(
         'adaptive: add the in-situ recursive-least-squares ARX expert')),
     'rls_long': (True, _descriptor(
@@ -98,9 +107,9 @@ PARAMETERS = {
         '(false: the exp-concave rate with its regret bound at mixture_eta_scale 1)')),
     'mixture_warmup': (DEFAULTS.mixture_warmup, _descriptor(
         'matured truths per step before the weights leave the first expert')),
-    'interval_adapt_rate': (DEFAULTS.interval_adapt_rate, _descriptor(
-        'adaptive intervals: quantile-tracking step as a fraction of the start quantile',
-        low=1e-4, high=1.0)),
+    'error_window': (DEFAULTS.error_window, _descriptor(
+        'whole-horizon error vectors kept for the band and the exceedance probabilities (the '
+        'newest)')),
     'runtime': ('auto', _descriptor(
         "inference runtime: auto (ONNX Runtime on the file's ONNX graph when it reproduces "
         'the stored TorchScript outputs, else TorchScript through torch), onnxruntime or '
@@ -130,6 +139,9 @@ PARAMETERS = {
         'coverage of the interval published on <forecast_topic>/interval; static: a level '
         'the model was calibrated for; adaptive: any level', read_only=False, low=0.01,
         high=0.99)),
+    'roll_limits': (DEFAULT_ROLL_LIMITS, _descriptor(
+        'rad: the roll limits L of roll_forecast/exceedance (P(|roll| > L) per step, and '
+        'P(|roll| <= L) over the whole horizon); 1 to 8 distinct values > 0', read_only=False)),
     'max_future_stamp': (DEFAULTS.max_future_stamp, _descriptor(
         's: a header stamp further ahead of the node clock (sim time with use_sim_time) is '
         'rejected; a stamp that is not positive or not finite always is', read_only=False,
@@ -160,18 +172,35 @@ def check_parameter(name, value, meta=None):
 
 
 def declare_parameters(node):
-    """Declare every parameter on ``node``; return {name: value} (a bad value: UserError)."""
-    value = {}
+    """
+    Declare every parameter on ``node``; return {name: why its value was refused}.
+
+    A value refused at declaration (its type, its range, ``check_parameter``) leaves the
+    parameter at its default, and ``read_parameters`` fails with the reason; a value set later
+    at run time takes the refusal back (the node's parameter callback).
+    """
+    refused = {}
     for name, (default, descriptor) in PARAMETERS.items():
         try:
             node.declare_parameter(name, default, descriptor)
+        except (InvalidParameterTypeException, InvalidParameterValueException) as error:
+            refused[name] = str(error).splitlines()[0]
+            node.declare_parameter(name, default, descriptor, ignore_override=True)
+    return refused
+
+
+def read_parameters(node, refused):
+    """Return {name: value} of every parameter of ``node`` (a refused or bad one: UserError)."""
+    value = {}
+    for name, (default, _) in PARAMETERS.items():
+        if name in refused:
+            raise cli.UserError(refused[name])
+        try:
             value[name] = node.get_parameter(name).value
         except ParameterUninitializedException:  # -p name:=[] (an untyped empty list)
             if not isinstance(default, list):
                 raise cli.UserError(f'parameter {name} has no value') from None
             value[name] = []
-        except (InvalidParameterTypeException, InvalidParameterValueException) as error:
-            raise cli.UserError(str(error).splitlines()[0]) from None
     for name in ('channels', 'lookback', 'horizon', 'interval_warmup', 'rls_warmup'):
         reason = check_parameter(name, value[name])
         if reason:
@@ -184,9 +213,38 @@ def forecaster_arguments(value):
     settings = Settings(**{name: value[name] for name in SETTINGS})
     settings.gauge_names, settings.channels = tuple(settings.gauge_names), tuple(
         settings.channels)
+    settings.roll_limits = tuple(float(limit) for limit in settings.roll_limits)
     if value['model_path']:
         settings.rls_expert = settings.rls_stacked = settings.rls_long = False
         models = [value['model_path']]
     else:
         models = [install.shipped_model(name) for name in value['expert_models']]
     return models, settings
+
+
+def apply_parameter(node, name, value):
+    """Give the piece of the configured ``node`` that ``name`` sets its new ``value``."""
+    fc = node.forecaster
+    if name == 'max_input_staleness':
+        fc.set_max_input_staleness(value)
+    elif name == 'tick_budget':
+        node.diagnostics.tick_budget = value
+    elif name == 'publish_trajectory':
+        node.outputs.publish_trajectory = value
+    elif name == 'diagnostics_period' and node.diagnostics_timer is not None:  # active
+        node.destroy_timer(node.diagnostics_timer)
+        node.diagnostics_timer = node.create_timer(value, node.diagnose)
+    elif name in ('max_future_stamp', 'max_wave_elevation', 'max_roll'):
+        setattr(fc.settings, name, value)
+    elif name == 'gauge_frozen_after':
+        fc.set_gauge_frozen_after(value)
+    elif name == 'interval_level':
+        fc.set_interval_level(value)
+    elif name == 'roll_limits':
+        fc.set_roll_limits(tuple(float(limit) for limit in value))
+        node.outputs.make_messages()  # the exceedance output's layout: one row per limit
+    elif name in ('imu_topic', 'wave_height_topic') and node.active:
+        topics = {n: node.get_parameter(n).value for n in ('imu_topic', 'wave_height_topic')}
+        topics[name] = value
+        node.subscribe(topics['imu_topic'], topics['wave_height_topic'])
+        fc.restart()  # a new source never shares a window with the old one

@@ -3,7 +3,8 @@ The node's forecast outputs: their publishers, and one tick's numbers written an
 
 ``ForecastOutputs`` creates the publishers of ``<forecast_topic>`` (Float64MultiArray, the p
 forecast values), ``<forecast_topic>/trajectory`` (the stamped JointTrajectory),
-``<forecast_topic>/interval`` (2p bounds: adaptive, or a model with calibrated intervals) and
+``<forecast_topic>/interval`` (2p bounds), ``<forecast_topic>/exceedance`` (per roll limit L, the
+p probabilities P(|roll| > L) per step, then P(|roll| <= L at every step): limits x (p + 1)) and
 ``<forecast_topic>/expert_weights`` (adaptive: the mixture's weights, experts x p). Their
 messages are serialized once (``roll_forecaster.ros.outputs``, again once the inputs are chosen
 and the experts' count is known); ``publish`` writes one tick's numbers into the bytes and sends
@@ -25,9 +26,10 @@ class ForecastOutputs:
         self.publish_trajectory = publish_trajectory
         self.forecast_pub = publisher(Float64MultiArray, forecast_topic)
         self.trajectory_pub = publisher(JointTrajectory, forecast_topic + '/trajectory')
-        self.interval_pub = None
-        if fc.intervals is not None or fc.adaptive:
-            self.interval_pub = publisher(Float64MultiArray, forecast_topic + '/interval')
+        # The band and the probabilities come once enough whole-horizon errors have matured
+        # (the band from the first forecast where the model carries a calibration).
+        self.interval_pub = publisher(Float64MultiArray, forecast_topic + '/interval')
+        self.exceedance_pub = publisher(Float64MultiArray, forecast_topic + '/exceedance')
         self.weights_pub = None
         if fc.adaptive:
             self.weights_pub = publisher(Float64MultiArray, forecast_topic + '/expert_weights')
@@ -39,6 +41,9 @@ class ForecastOutputs:
         self.forecast_out = outputs.float64_array([('horizon', p, p)], p)
         self.interval_out = outputs.float64_array(
             [('bound', 2, 2 * p), ('horizon', p, p)], 2 * p)
+        limits = len(self.forecaster.settings.roll_limits)
+        self.exceedance_out = outputs.float64_array(
+            [('limit', limits, limits * (p + 1)), ('horizon', p + 1, p + 1)], limits * (p + 1))
         self.weights_out = outputs.float64_array(
             [('expert', experts, experts * p), ('horizon', p, p)], experts * p)
         self.trajectory_out = outputs.trajectory('roll', 'base_link', self.dt_ns, p)
@@ -49,11 +54,16 @@ class ForecastOutputs:
         if self.forecast_pub.get_subscription_count():
             self.forecast_out.values[:] = roll
             self.forecast_pub.publish(self.forecast_out.serialized())
-        if self.interval_pub is not None and self.interval_pub.get_subscription_count():
-            bounds = self.forecaster.interval()  # None until adaptive intervals have started
+        if self.interval_pub.get_subscription_count():
+            bounds = self.forecaster.interval()  # None before the band has a source
             if bounds is not None:
                 self.interval_out.values[:self.p], self.interval_out.values[self.p:] = bounds
                 self.interval_pub.publish(self.interval_out.serialized())
+        if self.exceedance_pub.get_subscription_count():
+            probabilities = self.forecaster.exceedance()  # None before the distribution serves
+            if probabilities is not None:
+                self.exceedance_out.values[:] = probabilities
+                self.exceedance_pub.publish(self.exceedance_out.serialized())
         if self.publish_trajectory and self.trajectory_pub.get_subscription_count():
             self.trajectory_out.set_stamp(*divmod(tick * self.dt_ns, 10**9))
             self.trajectory_out.values[:] = roll

@@ -36,7 +36,8 @@ from tqdm import tqdm
 CLOCK_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)
 CLOCK_TYPE = 'rosgraph_msgs/msg/Clock'
 RECORD_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
-DEFAULT_RECORD_TOPICS = ('roll_forecast', 'roll_forecast/trajectory', 'roll_forecast/interval')
+DEFAULT_RECORD_TOPICS = ('roll_forecast', 'roll_forecast/trajectory', 'roll_forecast/interval',
+                         'roll_forecast/exceedance', 'roll_forecast/expert_weights')
 DISCOVERY_PERIOD = 0.5  # s between looks for record topics that appeared in the graph
 DEFAULT_WAIT = 5.0  # s: the default bound of the wait for the subscribers
 

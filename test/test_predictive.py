@@ -1,0 +1,126 @@
+"""The predictive distribution of whole-horizon errors: maturity, band, probabilities."""
+
+from hypothesis import given, settings, strategies as st
+import numpy as np
+import pytest
+from roll_forecaster.forecast.predictive import HorizonErrors
+
+
+def test_a_vector_matures_whole_p_ticks_later_and_a_missing_tick_leaves_it_out():
+    errors = HorizonErrors(p=3, size=10, warmup=1)
+    truth = {k: 0.1 * k for k in range(20)}
+    for tick in range(12):
+        if tick == 7:
+            continue  # no window at tick 7: the vectors of ticks 4, 5 and 6 never mature
+        errors.observe(tick, truth[tick])
+        errors.issue(tick, np.full(3, 0.05))
+    matured = errors.vectors()
+    # Ticks 0..3 mature at 3..6, 4..6 need tick 7, 7 was not forecast, 8 matures at 11.
+    assert len(matured) == 5 == errors.count
+    expected = [[truth[k + j] - 0.05 for j in (1, 2, 3)] for k in (0, 1, 2, 3, 8)]
+    assert np.allclose(sorted(matured.tolist()), sorted(expected))
+
+
+def test_nothing_is_served_before_warmup_and_reset_forgets():
+    errors = HorizonErrors(p=2, size=5, warmup=3)
+    forecast = np.zeros(2)
+    for tick in range(4):
+        errors.observe(tick, 0.0)
+        errors.issue(tick, forecast)
+        assert errors.band(forecast, 0.9) is None and errors.exceedance(forecast, [1.0]) is None
+    errors.observe(4, 0.0)
+    assert errors.count == 3 and errors.ready
+    errors.reset()
+    assert errors.count == 0 and not errors.ready
+    with pytest.raises(ValueError):
+        HorizonErrors(p=2, size=5, warmup=6)
+
+
+def _filled(vectors):
+    p = vectors.shape[1]
+    errors = HorizonErrors(p=p, size=len(vectors), warmup=len(vectors))
+    for k, vector in enumerate(vectors):  # forecast 0 and truths = the vector, one per tick
+        base = k * (p + 1)
+        errors.issue(base, np.zeros(p))
+        for j in range(1, p + 1):
+            errors.observe(base + j, vector[j - 1])
+    assert errors.count == len(vectors)
+    return errors
+
+
+def test_band_and_probabilities_are_calibrated_on_exchangeable_correlated_errors():
+    rng = np.random.default_rng(3)
+    p, n, trials = 5, 400, 3000
+    chol = np.linalg.cholesky(0.6 ** np.abs(np.subtract.outer(np.arange(p), np.arange(p))))
+    errors = _filled(rng.standard_normal((n, p)) @ chol.T * 0.02)
+    limits = (0.02, 0.04)
+    covered, probability, outcome = np.zeros(p), [], []
+    for _ in range(trials):
+        forecast = rng.normal(0.0, 0.02, p)
+        truth = forecast + chol @ rng.standard_normal(p) * 0.02
+        lower, upper = errors.band(forecast, 0.8)
+        covered += (truth >= lower) & (truth <= upper)
+        table = errors.exceedance(forecast, limits)
+        probability.append(table[:, -1])
+        outcome.append([np.all(np.abs(truth) <= limit) for limit in limits])
+    assert np.all(np.abs(covered / trials - 0.8) < 0.03)
+    probability, outcome = np.array(probability), np.array(outcome, dtype=float)
+    for column in range(len(limits)):
+        bins = np.minimum((probability[:, column] * 5).astype(int), 4)
+        for b in range(5):
+            held = bins == b
+            if held.sum() >= 200:
+                gap = probability[held, column].mean() - outcome[held, column].mean()
+                assert abs(gap) < 0.05, (limits[column], b, gap)
+
+
+def test_the_table_is_per_step_exceedance_then_the_quiet_horizon():
+    vectors = np.array([[0.0, 0.0], [0.0, 2.0], [3.0, 0.0], [0.5, -0.5]])
+    errors = _filled(vectors)
+    table = errors.exceedance(np.zeros(2), [1.0, 2.5])
+    n = len(vectors)
+    # L = 1: step 1 exceeds in 1 of 4, step 2 in 1 of 4; quiet in 2 of 4.
+    assert np.allclose(table * (n + 1) - 0.5, [[1, 1, 2], [1, 0, 3]])
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(st.integers(-5, 200), st.floats(-1e6, 1e6), st.booleans()),
+                max_size=300))
+def test_any_tick_sequence_costs_one_bounded_step_and_stays_finite(events):
+    """Ticks that jump, repeat or go back: each call does O(p) work, counts stay bounded."""
+    errors = HorizonErrors(p=4, size=16, warmup=2)
+    for tick, value, issue in events:
+        before = errors.count
+        errors.observe(tick, value)
+        if issue:
+            errors.issue(tick, np.full(4, value))
+        assert errors.count - before in (0, 1)
+    assert errors.count <= len(events)
+    assert np.isfinite(errors.vectors()).all()
+    if errors.ready:
+        lower, upper = errors.band(np.zeros(4), 0.9)
+        assert (lower <= upper).all()
+        table = errors.exceedance(np.zeros(4), [1.0])
+        assert ((table > 0) & (table < 1)).all()
+
+
+def test_scores_of_the_probabilities_and_the_band():
+    from roll_forecaster.forecast import probability_score as ps
+    assert ps.brier([0.0, 1.0], [0, 1]) == 0.0 and ps.brier([0.5], [1]) == 0.25
+    rows = ps.reliability([0.05, 0.07, 0.95], [0, 1, 1])
+    assert np.allclose(rows, [(0.0, 0.1, 2, 0.06, 0.5), (0.9, 1.0, 1, 0.95, 1.0)])
+    assert ps.shortest_interval([0.0, 0.1, 0.2, 5.0], 0.75) == pytest.approx(0.2)
+    actual = np.array([[0.0, 0.5], [0.2, 0.0], [0.0, 0.0]])
+    exceeds, quiet = ps.outcomes(actual, [0.1, 1.0])
+    assert quiet.tolist() == [[False, True], [False, True], [True, True]]
+    assert exceeds[0, 0].tolist() == [False, True]
+    # A perfect forecaster of the quiet horizon scores 0, climatology its variance.
+    table = np.zeros((3, 2, 3))
+    table[:, :, -1] = quiet
+    table[:, :, :-1] = exceeds
+    scores = ps.score_probabilities(table, actual, [0.1, 1.0], actual)
+    assert scores[0]['brier_quiet'] == 0.0
+    assert scores[0]['brier_quiet_climatology'] == pytest.approx(2 / 9)
+    assert np.isnan(scores[1]['brier_ratio'])  # always quiet: climatology is perfect too
+    band = ps.band_sharpness(actual - 0.3, actual + 0.3, actual, actual, 0.9)
+    assert band['coverage_per_step'] == [1.0, 1.0] and band['narrowest_constant_width_deg'] == 0
