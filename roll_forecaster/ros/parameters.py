@@ -112,7 +112,7 @@ PARAMETERS = {
         'newest)')),
     'runtime': ('auto', _descriptor(
         "inference runtime: auto (ONNX Runtime on the file's ONNX graph when it reproduces "
-        'the stored TorchScript outputs, else TorchScript through torch), onnxruntime or '
+        'the outputs stored with it, else TorchScript through torch), onnxruntime or '
         'torchscript')),
     'imu_topic': ('imu', _descriptor(
         'sensor_msgs/Imu input; roll from the orientation', read_only=False)),
