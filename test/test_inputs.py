@@ -110,3 +110,11 @@ def test_a_static_model_waits_for_its_inputs_and_never_leaves_itself_out():
     forecaster, made = run(REPO_MODELS[0], samples, Settings())
     assert forecaster.chosen and not made and forecaster.forecasts == 0
     assert forecaster.channels == ('roll', 'wave_bow', 'wave_port', 'wave_starboard')
+
+
+def test_a_warmup_longer_than_the_error_window_is_refused_at_construction():
+    # Refused before any sample: the adaptive forecaster makes its distribution only when the
+    # inputs are chosen, inside a message callback, where a raise would end the node.
+    settings = dataclasses.replace(SETTINGS, interval_warmup=300, error_window=200)
+    with pytest.raises(UserError, match='interval_warmup 300 exceeds error_window 200'):
+        live.LiveForecaster([], settings)

@@ -14,7 +14,6 @@ by 10-25 % at equal coverage (docs/node.md), so the in-situ band does without it
 """
 
 import numpy as np
-from roll_forecaster.cli import UserError
 from roll_forecaster.forecast import conformal
 from roll_forecaster.forecast.predictive import HorizonErrors
 
@@ -25,9 +24,6 @@ class IntervalTracking:
     def _start_intervals(self):
         """Make the predictive distribution (empty) once p and the inputs are known."""
         s = self.settings
-        if s.interval_warmup > s.error_window:
-            raise UserError(f'interval_warmup {s.interval_warmup} exceeds error_window '
-                            f'{s.error_window}: the distribution would never serve')
         self.errors = HorizonErrors(self.p, s.error_window, s.interval_warmup)
         self.limits = tuple(float(limit) for limit in s.roll_limits)
         self.exceedance_out = np.empty((len(self.limits), self.p + 1))

@@ -82,6 +82,9 @@ class LiveForecaster(InputChoice, SampleIntake, AdaptiveMixture, IntervalTrackin
             reason = check_setting(name, getattr(settings, name))
             if reason:
                 raise UserError(reason)
+        if settings.interval_warmup > settings.error_window:  # at start, not at the input choice
+            raise UserError(f'interval_warmup {settings.interval_warmup} exceeds error_window '
+                            f'{settings.error_window}: the band would never come from the errors')
         paths = [model_paths] if isinstance(model_paths, (str, pathlib.Path)) else model_paths
         paths = [str(path) for path in paths]
         rls = settings.rls_expert or settings.rls_stacked

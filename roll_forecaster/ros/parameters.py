@@ -241,7 +241,7 @@ def apply_parameter(node, name, value):
     elif name == 'interval_level':
         fc.set_interval_level(value)
     elif name == 'roll_limits':
-        fc.set_roll_limits(tuple(float(limit) for limit in value))
+        fc.set_roll_limits(value)
         node.outputs.make_messages()  # the exceedance output's layout: one row per limit
     elif name in ('imu_topic', 'wave_height_topic') and node.active:
         topics = {n: node.get_parameter(n).value for n in ('imu_topic', 'wave_height_topic')}
