@@ -16,6 +16,7 @@ is not provided; ``write_bag`` sets it so when it gets no angular velocity).
 
 from dataclasses import dataclass, field
 import json
+import math
 import pathlib
 
 import numpy as np
@@ -54,9 +55,23 @@ def quaternion_from_roll_pitch(roll, pitch):
     return sr * cp, cr * sp, -sr * sp, cr * cp
 
 
+def roll_of(x, y, z, w):
+    """
+    Roll (rad) of one quaternion (floats): the intrinsic Z-Y-X decomposition.
+
+    ``math.atan2``, what the node computes for every IMU message, and so the bag reader too:
+    the same bits live and offline. It costs a tenth of numpy's ``arctan2`` on two floats.
+    """
+    return math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+
+
 def roll_from_quaternion(x, y, z, w):
-    """Roll (rad) of the intrinsic Z-Y-X decomposition of the quaternion."""
-    return np.arctan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+    """Roll (rad) of quaternions (floats or arrays), element by element as ``roll_of``."""
+    parts = np.broadcast_arrays(*(np.asarray(c, dtype=float) for c in (x, y, z, w)))
+    if parts[0].ndim == 0:
+        return roll_of(*map(float, parts))
+    rolls = map(roll_of, *(c.ravel().tolist() for c in parts))
+    return np.fromiter(rolls, float, parts[0].size).reshape(parts[0].shape)
 
 
 def _stamps_ns(origin_s, t):
@@ -241,7 +256,7 @@ def read_bag(path):
                 stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
                 if channel == 'roll':
                     q = msg.orientation
-                    value = float(roll_from_quaternion(q.x, q.y, q.z, q.w))
+                    value = roll_of(q.x, q.y, q.z, q.w)
                     if msg.angular_velocity_covariance[0] != -1.0:  # REP-145: -1 = not given
                         stamps.setdefault('roll_rate', []).append(stamp)
                         values.setdefault('roll_rate', []).append(msg.angular_velocity.x)

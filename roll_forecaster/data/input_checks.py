@@ -8,7 +8,7 @@ window.
 
 import math
 
-from roll_forecaster.data.bagio import roll_from_quaternion
+from roll_forecaster.data.bagio import roll_of
 
 DEFAULT_MAX_ROLL = math.radians(45.0)  # rad: beyond this the IMU is wrong, or the ship is lost
 QUATERNION_NORM_TOLERANCE = 0.01  # |q| of an orientation is 1; anything else is not a rotation
@@ -48,7 +48,7 @@ def imu_roll(x, y, z, w, max_roll=DEFAULT_MAX_ROLL):
     norm = math.sqrt(x * x + y * y + z * z + w * w)
     if abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
         return math.nan, f'quaternion norm {norm:.3g} is not 1'
-    roll = float(roll_from_quaternion(x, y, z, w))
+    roll = roll_of(x, y, z, w)
     reason = roll_fault(roll, max_roll)
     return (math.nan, reason) if reason else (roll, None)
 

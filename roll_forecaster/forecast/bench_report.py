@@ -66,8 +66,8 @@ def node_section(results):
                 f"{n['rss_mb_end']:.1f} | {ready} | {torch} |")
     runs = [('this node (LeanExecutor), one model (model_path)', 'node_100hz'),
             ('this node (LeanExecutor), one model (model_path)', 'node_1000hz'),
-            ('this node, default: adaptive mixture (4 models, 2 RLS)', 'node_100hz_adaptive'),
-            ('this node, default: adaptive mixture (4 models, 2 RLS)', 'node_1000hz_adaptive'),
+            ('this node, default: adaptive mixture (4 models, 3 RLS)', 'node_100hz_adaptive'),
+            ('this node, default: adaptive mixture (4 models, 3 RLS)', 'node_1000hz_adaptive'),
             ('this node, all three outputs subscribed', 'node_100hz_all_outputs'),
             ("this node with `--executor rclpy` (rclpy's SingleThreadedExecutor)",
              'node_100hz_rclpy_executor'),

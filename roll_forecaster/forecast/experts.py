@@ -79,7 +79,7 @@ class ExpertSet:
             try:
                 fused = runtime.FusedOnnxRunner([
                     (experts[i].runner, None if experts[i].shares_window else experts[i].rows,
-                     experts[i].columns) for i in onnx])
+                     experts[i].columns) for i in onnx], window_shape)
                 rng = np.random.default_rng(seed)
                 error = 0.0
                 for _ in range(4):

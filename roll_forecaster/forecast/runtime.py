@@ -178,11 +178,14 @@ class FusedOnnxRunner:
     of the look-back) and columns (channel indices) of the shared window [1, d, C], cut inside
     the graph (rows None: the whole window). The outputs equal the models' own sessions'
     (test_runtime.py); ONNX Runtime checks the composed graph when it builds the session.
+    ``window_shape`` (the node's [1, d, C]) fixes the input's shape, so ONNX Runtime folds what
+    the graphs compute from the batch size (the LSTMs' zero initial states: 20 of 104 nodes
+    for the four shipped experts) and plans the session for that shape.
     """
 
     name = 'onnxruntime (one session)'
 
-    def __init__(self, parts):
+    def __init__(self, parts, window_shape=None):
         pb = onnx_proto()
         models = [pb.ModelProto.FromString(runner.graph) for runner, _, _ in parts]
         opsets = {}  # domain -> version: one version per domain (8-bit graphs add com.microsoft)
@@ -217,9 +220,12 @@ class FusedOnnxRunner:
             outputs += graph.output
         window = pb.ValueInfoProto(name='window')
         window.type.tensor_type.elem_type = pb.TensorProto.FLOAT
-        window.type.tensor_type.shape.dim.add().dim_param = 'batch'
-        window.type.tensor_type.shape.dim.add()
-        window.type.tensor_type.shape.dim.add()
+        for size in window_shape or ('batch', None, None):
+            dim = window.type.tensor_type.shape.dim.add()
+            if isinstance(size, str):
+                dim.dim_param = size
+            elif size is not None:
+                dim.dim_value = int(size)
         fused = pb.ModelProto(ir_version=max(m.ir_version for m in models), opset_import=[
                                   pb.OperatorSetIdProto(domain=k, version=v)
                                   for k, v in opsets.items()],

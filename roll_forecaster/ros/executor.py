@@ -37,8 +37,14 @@ class Layout:
                      (*self.subscriptions, *self.timers, *self.services, *self.node_guards)]
         if any(inspect.iscoroutinefunction(c) for c in callbacks):
             raise ValueError('LeanExecutor runs no coroutine callbacks; use an rclpy executor')
-        self.message_only = [s._callback_type is Subscription.CallbackType.MessageOnly
-                             for s in self.subscriptions]
+        # What runs each ready entity, by its rcl pointer: a wake looks up the few ready ones
+        # instead of testing every entity of the node against the ready lists.
+        self.work = [{t.handle.pointer: (t, _run_timer) for t in self.timers}, {
+            s.handle.pointer: (s, _run_subscription if s._callback_type
+                               is Subscription.CallbackType.MessageOnly else _run_with_info)
+            for s in self.subscriptions},
+            {g.handle.pointer: (g, _run_guard) for g in self.node_guards},
+            {s.handle.pointer: (s, _run_service) for s in self.services}]
         self.guards = self.node_guards + guards
         self.handles = [e.handle for e in
                         (*self.subscriptions, *self.guards, *self.timers, *self.services)]
@@ -86,12 +92,9 @@ class Layout:
 
     def ready_work(self, timers, subscriptions, guards, services, waitables):
         """Return (entity, runner) pairs in the stock executor's order."""
-        work = [(t, _run_timer) for t in self.timers if t.handle.pointer in timers]
-        work += [(s, _run_subscription if message_only else _run_with_info)
-                 for s, message_only in zip(self.subscriptions, self.message_only)
-                 if s.handle.pointer in subscriptions]
-        work += [(g, _run_guard) for g in self.node_guards if g.handle.pointer in guards]
-        work += [(s, _run_service) for s in self.services if s.handle.pointer in services]
+        work = [entry for ready, entries in zip((timers, subscriptions, guards, services),
+                                                self.work)
+                for entry in map(entries.get, ready) if entry is not None]
         return work + [(w, _run_waitable) for w in waitables]
 
 

@@ -93,6 +93,7 @@ class RollForecaster(LifecycleNode):
         self.active = self.was_active = self.autostarting = False
         self.failed = None  # what failed the last transition that failed
         self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.add_post_set_parameters_callback(self._choose_clock)
         self.refused = declare_parameters(self)
         self.autostart = self.get_parameter('autostart').value
 
@@ -157,10 +158,7 @@ class RollForecaster(LifecycleNode):
         for expert in fc.candidates:  # a file run through torch says so, once
             if expert.load_warning:
                 self.get_logger().warning(expert.load_warning)
-        # The stamp check reads the clock for every sample: rclpy's Clock.now() without its Time
-        # object (the same rcl clock, sim time included): 1.7 against 6 µs here.
-        handle = self.get_clock().handle
-        fc.clock = lambda: handle.get_now().nanoseconds * 1e-9
+        self._choose_clock()
         self.meta, self.p, self.dt = fc.meta, fc.p, fc.dt
         self.diagnostics = Diagnostics(self.get_fully_qualified_name(), value['tick_budget'])
         self.outputs = ForecastOutputs(self._publisher, value['forecast_topic'], fc,
@@ -170,6 +168,26 @@ class RollForecaster(LifecycleNode):
         self.left_out_logged = set()
         self._log_left_out()
         process.release_startup_memory()
+
+    def _choose_clock(self, parameters=()):
+        """
+        Give the stamp check the node's clock: the system clock, or the ROS clock in sim time.
+
+        The check reads the clock for every sample. ROS time without sim time is the system
+        clock (CLOCK_REALTIME, as ``time.time_ns``), read in a tenth of the rcl call (rclpy's
+        clock handle: 10 against 1 µs here, after the 10 ms between two IMU messages); with
+        ``use_sim_time`` it is the rcl clock, which follows /clock. Set again after every
+        parameter change of ``use_sim_time`` (rclpy's time source has switched by then).
+        """
+        fc = self.forecaster
+        if fc is None or (parameters and all(p.name != 'use_sim_time' for p in parameters)):
+            return
+        clock = self.get_clock()
+        if clock.ros_time_is_active:
+            handle = clock.handle
+            fc.clock = lambda: handle.get_now().nanoseconds * 1e-9
+        else:
+            fc.clock = lambda: time.time_ns() * 1e-9
 
     def _activate(self):
         fc = self.forecaster

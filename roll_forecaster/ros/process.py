@@ -10,6 +10,7 @@ sessions run on one thread by their own options, and torch is not loaded),
 import ctypes
 import ctypes.util
 import faulthandler
+import gc
 
 import rclpy.logging
 from roll_forecaster import cli
@@ -34,12 +35,19 @@ def bound_shutdown(deadline=SHUTDOWN_DEADLINE):
 
 def release_startup_memory():
     """
-    Give the heap freed after start-up back to the OS (glibc's ``malloc_trim``).
+    Collect the start-up garbage, freeze what survives, give the freed heap back to the OS.
 
     Loading the experts builds their ONNX graphs, the fused graph and its checks in Python
     (tens of MB, freed once the sessions exist); glibc keeps freed heap mapped, so the node's
-    RSS would carry it for the life of the process (22 MB of the default set here).
+    RSS would carry it for the life of the process (22 MB of the default set here; glibc's
+    ``malloc_trim`` returns it). The objects that live on (rclpy, numpy, ONNX Runtime, the
+    forecaster: about 50,000) are moved out of the collector's generations (``gc.freeze``),
+    so a full collection while forecasting walks only what was made since, not all of them
+    inside a message callback (the collector's 26 runs took 49 ms in all over 20 s of the
+    default node here, with one full collection).
     """
+    gc.collect()
+    gc.freeze()
     try:
         ctypes.CDLL(ctypes.util.find_library('c') or 'libc.so.6').malloc_trim(0)
     except (OSError, AttributeError):  # not glibc: nothing to give back this way
