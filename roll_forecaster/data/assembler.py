@@ -12,7 +12,8 @@ work per ``push`` and per ``next_window`` call is bounded by the buffer sizes, n
 of a time jump: a refused window moves the grid straight past the dropout or rejected sample that
 refused it (computed, not walked tick by tick). Most samples complete no window (about one in
 sixteen does at 100 Hz IMU, 20 Hz gauges, 10 Hz grid), so ``next_window`` searches only once
-every channel reached the next tick's time (``_short``, kept on push: O(1) a sample).
+every channel reached the next tick's time (``short``, kept on push: O(1) a sample, and a caller
+may test it before calling).
 """
 
 import math
@@ -128,9 +129,9 @@ class WindowAssembler:
     ``assembly_attempts`` counts the windows tried: each ``next_window`` call tries at most one
     more than the dropouts and rejected samples its buffers hold, whatever the stamps.
 
-    ``_short``: exactly the channels without a sample at or after ``_due`` (the next tick's time;
+    ``short``: exactly the channels without a sample at or after ``due`` (the next tick's time;
     -inf before the grid has a tick), so no window is ready while it is non-empty. A channel
-    leaves it once a sample reaches ``_due`` (stamps only grow between restarts); it is recomputed
+    leaves it once a sample reaches ``due`` (stamps only grow between restarts); it is recomputed
     whenever the next tick moves, the buffers are cleared or the channels change.
     """
 
@@ -221,8 +222,8 @@ class WindowAssembler:
             self._unplaced.discard(channel)
             if previous is not None:  # a rejected sample between the last two: block windows
                 self._block_between(buffer, previous, stamp, value)
-        if stamp >= self._due:  # this channel now reaches the next tick's time
-            self._short.discard(channel)
+        if stamp >= self.due:  # this channel now reaches the next tick's time
+            self.short.discard(channel)
         return True
 
     @property
@@ -301,9 +302,9 @@ class WindowAssembler:
         return earliest, latest
 
     def _refresh_short(self):
-        """Recompute ``_due`` and ``_short`` for the next tick (see the class docstring)."""
-        self._due = due = -math.inf if self.next_tick is None else self.next_tick * self.dt
-        self._short = {c for c, b in self.buffers.items() if b.newest is None or b.newest < due}
+        """Recompute ``due`` and ``short`` for the next tick (see the class docstring)."""
+        self.due = due = -math.inf if self.next_tick is None else self.next_tick * self.dt
+        self.short = {c for c, b in self.buffers.items() if b.newest is None or b.newest < due}
 
     def next_window(self, out):
         """
@@ -312,7 +313,7 @@ class WindowAssembler:
         Call it until it returns None to drain the ready ticks; at most one window per call so
         a caller can bound the time it spends. Ticks whose window spans a dropout are skipped.
         """
-        while not self._short:  # else the common case: a set's truth value, O(1)
+        while not self.short:  # else the common case: a set's truth value, O(1)
             bounds = self._window_bounds()
             if bounds is None:
                 return None

@@ -43,14 +43,16 @@ def stamp_fault(stamp, now=None, max_future=DEFAULT_MAX_FUTURE):
 
 def imu_roll(x, y, z, w, max_roll=DEFAULT_MAX_ROLL):
     """Return (roll, None) for a usable orientation, else (nan, the reason it is rejected)."""
-    if not all(map(math.isfinite, (x, y, z, w))):
+    isfinite = math.isfinite
+    if not (isfinite(x) and isfinite(y) and isfinite(z) and isfinite(w)):
         return math.nan, 'non-finite orientation'
     norm = math.sqrt(x * x + y * y + z * z + w * w)
     if abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
         return math.nan, f'quaternion norm {norm:.3g} is not 1'
-    roll = roll_of(x, y, z, w)
-    reason = roll_fault(roll, max_roll)
-    return (math.nan, reason) if reason else (roll, None)
+    roll = roll_of(x, y, z, w)  # finite: atan2 of finite numbers
+    if abs(roll) <= max_roll:  # the common case in one comparison; roll_fault says why not
+        return roll, None
+    return math.nan, roll_fault(roll, max_roll)
 
 
 def _bounded_fault(value, bound, what, unit):

@@ -17,7 +17,8 @@ def drive(forecaster, samples, on_forecast=None):
     ``samples`` maps channel to (stamps s, values): roll in rad (from the IMU quaternion, as the
     node computes it), ``roll_rate`` in rad/s (from the same IMU messages), elevations in m; an
     input the forecaster may use but ``samples`` lacks is a sensor the vessel does not have.
-    They are pushed in stamp order (roll with its rate, as one IMU message), then ``forecast``
+    They are pushed in stamp order (roll with its rate, as one IMU message), those that
+    complete no window held back until one does (``hold`` / ``release``), then ``forecast``
     until it returns None (at most ``TICKS_PER_SAMPLE`` times) with ``learn`` after each
     forecast, exactly as the node's callbacks do, so the forecasts equal the live ones.
     """
@@ -33,12 +34,23 @@ def drive(forecaster, samples, on_forecast=None):
     events.sort(key=lambda event: (event[0], event[1]))
     for stamp, _, channel, value in events:
         if channel == 'roll':
-            forecaster.push_roll(stamp, value, rates.get(stamp))
+            push, args = forecaster.push_roll, (stamp, value, rates.get(stamp))
         else:
-            forecaster.push_gauge(channel, stamp, value)
-        for _ in range(TICKS_PER_SAMPLE):
-            if forecaster.forecast() is None:
-                break
-            if on_forecast is not None:
-                on_forecast(forecaster)
-            forecaster.learn()  # as the node does after publishing
+            push, args = forecaster.push_gauge, (channel, stamp, value)
+        if forecaster.hold(channel, stamp, push, *args):
+            continue  # it completes no window: pushed with the sample that does, as live
+        forecaster.release()
+        push(*args)
+        _publish_due(forecaster, on_forecast)
+    forecaster.release()
+    _publish_due(forecaster, on_forecast)
+
+
+def _publish_due(forecaster, on_forecast):
+    """Take the forecasts the samples in allow, with ``learn`` after each, as the node does."""
+    for _ in range(TICKS_PER_SAMPLE):
+        if forecaster.forecast() is None:
+            break
+        if on_forecast is not None:
+            on_forecast(forecaster)
+        forecaster.learn()  # as the node does after publishing

@@ -14,6 +14,8 @@ import math
 
 from roll_forecaster.data import input_checks
 
+HOLD_AT_MOST = 16  # samples held back at most: one grid step's worth at 100 Hz IMU, 20 Hz gauges
+
 
 class SampleIntake:
     """The sample checks, counters and grid pushes of ``LiveForecaster`` (a mixin of it)."""
@@ -31,8 +33,50 @@ class SampleIntake:
 
     def restart(self):
         """Forget every sample (a new input source never shares a window with the old one)."""
+        self.held.clear()
+        self.held_reached.clear()
         self.assembler.restart()
         self._reset_detectors()
+
+    def hold(self, channel, stamp, push, *args):
+        """
+        Hold back a sample that completes no window; return False if it must be pushed now.
+
+        ``push(*args)`` (``push_imu``, ``push_roll`` or ``push_gauge`` and their arguments) is
+        called by ``release``, in arrival order. A sample can complete the next window only if
+        it reaches the next tick's time and every other input already has (or a held sample
+        of it does); the other 15 of 16 at 100 Hz IMU and 20 Hz gauges wait for the one that
+        does, and go in with it, one after the other, while the code and data are in cache:
+        in the node a sample pushed alone after 10 ms of sleep costs several times one pushed
+        right after another. The pushes and their order are the same as pushing each at once,
+        and no window is built before the samples before it are in, so the forecasts are the
+        same; ``hold`` reads the clock for the stamp check when the sample arrives. At most
+        ``HOLD_AT_MOST`` are held.
+        """
+        assembler = self.assembler
+        reaches = stamp >= assembler.due
+        if len(self.held) >= HOLD_AT_MOST or reaches and all(
+                c == channel or c in self.held_reached for c in assembler.short):
+            return False
+        self.held.append((channel, push, args, self.clock() if self.clock is not None else None))
+        if reaches:
+            self.held_reached.add(channel)
+        return True
+
+    def release(self):
+        """Push the held samples in their order; return [(channel, reason, restarted)]."""
+        held, self.held = self.held, []
+        self.held_reached.clear()
+        assembler, pushed = self.assembler, []
+        for channel, push, args, now in held:
+            restarts = assembler.restarts
+            self.now = now
+            try:
+                reason = push(*args)
+            finally:
+                self.now = None
+            pushed.append((channel, reason, assembler.restarts != restarts))
+        return pushed
 
     def _reset_detectors(self):
         for detector in self.frozen.values():
@@ -102,7 +146,9 @@ class SampleIntake:
 
     def _refuse_stamp(self, channel, stamp):
         """Return why the stamp is refused (counted; the grid blocks its place), or None."""
-        now = self.clock() if self.clock is not None else None
+        now = self.now  # the clock when a held sample arrived (``hold``)
+        if now is None and self.clock is not None:
+            now = self.clock()
         reason = input_checks.stamp_fault(stamp, now, self.settings.max_future_stamp)
         if reason:
             self.received[channel] += 1

@@ -160,6 +160,8 @@ class LiveForecaster(InputChoice, SampleIntake, AdaptiveMixture, IntervalTrackin
         self._learn_tick = None  # adaptive: the tick whose matured truths ``learn`` takes next
         self._restarts_seen = 0
         self.clock = None  # callable giving the receiving clock (s), for the stamp check
+        self.now = None  # the clock reading of the sample being pushed, if taken when it arrived
+        self.held, self.held_reached = [], set()  # samples held back (``hold``)
         self.intervals = None
         self.errors = None  # the predictive distribution, once the inputs are chosen
         self._prebuilt = None  # the fused set of every candidate, built at start-up
@@ -178,7 +180,7 @@ class LiveForecaster(InputChoice, SampleIntake, AdaptiveMixture, IntervalTrackin
         may be published yet (``warming_up``), is worked through and not returned; one call
         works through at most ``MAX_TICKS_PER_CALL`` ticks.
         """
-        if not self.ready:
+        if not self.ready or self.assembler.short:  # no expert yet, or no window due: O(1)
             return None
         for _ in range(MAX_TICKS_PER_CALL):
             tick = self.assembler.next_window(self.window_array)

@@ -278,32 +278,50 @@ class RollForecaster(LifecycleNode):
             return  # REP-145: this IMU gives no orientation
         # REP-145: a covariance of -1 says the IMU gives no angular velocity.
         rate = None if rate_cov0 == -1.0 else rate_x
-        restarts = self.forecaster.assembler.restarts
-        reason = self.forecaster.push_imu(stamp, x, y, z, w, rate)
-        self._after_push('roll', reason, restarts)
+        fc = self.forecaster
+        if fc.hold('roll', stamp, fc.push_imu, stamp, x, y, z, w, rate):
+            return  # it completes no window: pushed with the sample that does
+        self._release_held()
+        restarts = fc.assembler.restarts
+        reason = fc.push_imu(stamp, x, y, z, w, rate)
+        self._pushed('roll', reason, fc.assembler.restarts != restarts)
+        self._publish_due()
 
     def _gauge_callback(self, channel):
-        push = self.forecaster.push_gauge
+        fc = self.forecaster
+        push = fc.push_gauge
 
         def on_gauge(stamp, elevation):
-            restarts = self.forecaster.assembler.restarts
+            if fc.hold(channel, stamp, push, channel, stamp, elevation):
+                return
+            self._release_held()
+            restarts = fc.assembler.restarts
             reason = push(channel, stamp, elevation)
-            self._after_push(channel, reason, restarts)
+            self._pushed(channel, reason, fc.assembler.restarts != restarts)
+            self._publish_due()
         return on_gauge
 
     def _warn_rejected(self, channel, reason):
         self.get_logger().warning(f'{self.topics[channel]}: sample rejected: {reason}',
                                   throttle_duration_sec=WARN_THROTTLE)
 
-    def _after_push(self, channel, reason, restarts):
-        """Log what the forecaster made of a sample, then publish the forecast it allows."""
-        fc = self.forecaster
+    def _release_held(self):
+        """Push the samples the forecaster held back (``LiveForecaster.hold``), and log them."""
+        for channel, reason, restarted in self.forecaster.release():
+            self._pushed(channel, reason, restarted)
+
+    def _pushed(self, channel, reason, restarted):
+        """Log what the forecaster made of a sample."""
         if reason:
             self._warn_rejected(channel, reason)
-        if fc.assembler.restarts != restarts:
+        if restarted:
             self.get_logger().warning(
                 f'{self.topics[channel]}: stamp went back in time; buffers reset',
                 throttle_duration_sec=WARN_THROTTLE)
+
+    def _publish_due(self):
+        """Publish the forecasts the samples in allow."""
+        fc = self.forecaster
         if fc.chosen and not self.inputs_logged:
             self._log_ready()
             self.outputs.make_messages()  # the experts' count is known now
@@ -357,6 +375,10 @@ class RollForecaster(LifecycleNode):
                                      None if fc is None else fc.meta)
             if reason:
                 return SetParametersResult(successful=False, reason=reason)
+        if fc is not None and fc.held:  # the samples that came before the change go in first
+            self._release_held()
+            if self.active:
+                self._publish_due()
         for parameter in parameters:
             if self.refused is not None:  # after the declarations: a value set takes it back
                 self.refused.pop(parameter.name, None)
@@ -366,6 +388,8 @@ class RollForecaster(LifecycleNode):
 
     def diagnose(self):
         """Publish the /diagnostics of the period since the last (the timer, while active)."""
+        self._release_held()  # every sample received is counted (and forecast from)
+        self._publish_due()
         now = self.get_clock().now().nanoseconds * 1e-9
         staleness_limit = self.get_parameter('max_input_staleness').value
         self.diagnostics_pub.publish(self.diagnostics.report(
