@@ -65,8 +65,7 @@ def run(models, config, events, hold):
             if hold and forecaster.hold(channel, stamp, push, *args):
                 most = max(most, len(forecaster.held))
                 continue
-            forecaster.release()
-            push(*args)
+            forecaster.release(channel, push, *args)
         else:
             forecaster.release()
         for _ in range(feed.TICKS_PER_SAMPLE):
@@ -111,7 +110,6 @@ def test_on_a_clean_stream_each_forecast_comes_with_the_same_sample_and_most_are
     _same_output(at_once, held)
     assert len(held[0]) > 300
     assert all(held[0][tick][0] == index for tick, (index, _, _) in at_once[0].items())
-    pushed_at_once = sum(1 for _ in events)
     forecaster = live.LiveForecaster(STATIC, Settings())
     holds = 0
     for stamp, _, channel, value in events:
@@ -119,7 +117,6 @@ def test_on_a_clean_stream_each_forecast_comes_with_the_same_sample_and_most_are
         if forecaster.hold(channel, stamp, push, *args):
             holds += 1
         else:
-            forecaster.release()
-            push(*args)
+            forecaster.release(channel, push, *args)
             feed._publish_due(forecaster, None)
-    assert holds > 0.85 * pushed_at_once  # 15 of 16 wait for the one that completes a window
+    assert holds > 0.85 * len(events)  # 15 of 16 wait for the one that completes a window

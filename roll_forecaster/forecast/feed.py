@@ -39,8 +39,7 @@ def drive(forecaster, samples, on_forecast=None):
             push, args = forecaster.push_gauge, (channel, stamp, value)
         if forecaster.hold(channel, stamp, push, *args):
             continue  # it completes no window: pushed with the sample that does, as live
-        forecaster.release()
-        push(*args)
+        forecaster.release(channel, push, *args)
         _publish_due(forecaster, on_forecast)
     forecaster.release()
     _publish_due(forecaster, on_forecast)

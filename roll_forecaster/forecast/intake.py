@@ -63,8 +63,14 @@ class SampleIntake:
             self.held_reached.add(channel)
         return True
 
-    def release(self):
-        """Push the held samples in their order; return [(channel, reason, restarted)]."""
+    def release(self, channel=None, push=None, *args):
+        """
+        Push the held samples in their order, then ``push(*args)`` if given (one not held).
+
+        Return (channel, rejection reason or None, whether the grid restarted) of each.
+        """
+        if push is not None:
+            self.held.append((channel, push, args, None))  # its clock: read as it is pushed
         held, self.held = self.held, []
         self.held_reached.clear()
         assembler, pushed = self.assembler, []

@@ -281,10 +281,7 @@ class RollForecaster(LifecycleNode):
         fc = self.forecaster
         if fc.hold('roll', stamp, fc.push_imu, stamp, x, y, z, w, rate):
             return  # it completes no window: pushed with the sample that does
-        self._release_held()
-        restarts = fc.assembler.restarts
-        reason = fc.push_imu(stamp, x, y, z, w, rate)
-        self._pushed('roll', reason, fc.assembler.restarts != restarts)
+        self._release_held('roll', fc.push_imu, stamp, x, y, z, w, rate)
         self._publish_due()
 
     def _gauge_callback(self, channel):
@@ -294,10 +291,7 @@ class RollForecaster(LifecycleNode):
         def on_gauge(stamp, elevation):
             if fc.hold(channel, stamp, push, channel, stamp, elevation):
                 return
-            self._release_held()
-            restarts = fc.assembler.restarts
-            reason = push(channel, stamp, elevation)
-            self._pushed(channel, reason, fc.assembler.restarts != restarts)
+            self._release_held(channel, push, channel, stamp, elevation)
             self._publish_due()
         return on_gauge
 
@@ -305,9 +299,9 @@ class RollForecaster(LifecycleNode):
         self.get_logger().warning(f'{self.topics[channel]}: sample rejected: {reason}',
                                   throttle_duration_sec=WARN_THROTTLE)
 
-    def _release_held(self):
-        """Push the samples the forecaster held back (``LiveForecaster.hold``), and log them."""
-        for channel, reason, restarted in self.forecaster.release():
+    def _release_held(self, *sample):
+        """Push the samples held back (``LiveForecaster.hold``), then ``sample``; log them."""
+        for channel, reason, restarted in self.forecaster.release(*sample):
             self._pushed(channel, reason, restarted)
 
     def _pushed(self, channel, reason, restarted):
