@@ -26,6 +26,7 @@ import time
 
 import rclpy
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from roll_forecaster import cli
 from roll_forecaster.data import bagread, bagwrite
@@ -317,6 +318,9 @@ def _run(argv, args, reader, connections, remaps):
             _wait(args.linger)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except _rclpy.RCLError:  # SIGINT shut the context down between a check and a publish
+        if rclpy.ok():
+            raise
     finally:
         if recorder is not None:
             recorder.close()
