@@ -1,11 +1,13 @@
 """The online pieces and the adaptive live forecaster (ROS-free): RLS, mixture, intervals."""
 import math
+import subprocess
+import sys
 
 import numpy as np
 import pytest
 from roll_forecaster import CHANNELS
 from roll_forecaster.cli import UserError
-from roll_forecaster.forecast import artifact, engine, feed, live, online, training
+from roll_forecaster.forecast import artifact, blas, engine, feed, live, online, training
 from roll_forecaster.forecast.settings import Settings
 from synthetic import oscillator_series
 
@@ -22,6 +24,73 @@ def test_rls_without_forgetting_reaches_the_least_squares_solution():
     exact = np.linalg.lstsq(design, y, rcond=None)[0]
     assert np.allclose(rls.weights, exact, atol=1e-4)
     assert np.allclose(rls.covariance, rls.covariance.T)
+
+
+class TextbookRls:
+    """The RLS update as numpy writes it: P x, the gain, P's rank-1 update and forgetting."""
+
+    def __init__(self, n, p, forgetting, ridge):
+        self.weights, self.covariance = np.zeros((n + 1, p)), np.eye(n + 1) / ridge
+        self.forgetting = forgetting
+
+    def update(self, features, target):
+        x = np.append(features, 1.0)
+        px = self.covariance @ x
+        denominator = self.forgetting + x @ px
+        self.weights += np.outer(px / denominator, target - x @ self.weights)
+        self.covariance = (self.covariance - np.outer(px, px) / denominator) / self.forgetting
+
+
+@pytest.mark.parametrize('rescale', [online.RLS_RESCALE, 1.01])
+def test_the_blas_update_is_the_textbook_rls(monkeypatch, rescale):
+    """Upper triangle, scale folded out, rescaled every update or almost never: the same RLS."""
+    monkeypatch.setattr(online, 'RLS_RESCALE', rescale)
+    rng = np.random.default_rng(3)
+    n, p = 40, 5
+    rls, textbook = online.RecursiveLeastSquares(n, p, 0.99, 1e-3), TextbookRls(n, p, 0.99, 1e-3)
+    weights = rng.normal(size=(n + 1, p))
+    for _ in range(600):
+        x = 0.1 * rng.normal(size=n)
+        y = np.append(x, 1.0) @ weights + 0.01 * rng.normal(size=p)
+        rls.update(x, y)
+        textbook.update(x, y)
+    assert rls.updates == 600 and rls.resets == 0
+    assert np.allclose(rls.weights, textbook.weights, rtol=1e-9, atol=1e-12)
+    assert np.allclose(rls.covariance, textbook.covariance, rtol=1e-8,
+                       atol=1e-10 * np.abs(textbook.covariance).max())
+    x = 0.1 * rng.normal(size=n)
+    assert np.allclose(rls.predict(x), np.append(x, 1.0) @ textbook.weights, atol=1e-12)
+
+
+def test_the_blas_routines_load_without_scipy_linalg():
+    """A fresh interpreter: the node's modules and an RLS update leave scipy.linalg out."""
+    code = (
+        'import sys\n'
+        'import numpy as np\n'
+        'import roll_forecaster.ros.node\n'
+        'from roll_forecaster.forecast import blas, online\n'
+        'rls = online.RecursiveLeastSquares(3, 2)\n'
+        'rls.update(np.ones(3), np.ones(2))\n'
+        "assert 'scipy.linalg' not in sys.modules, 'scipy.linalg imported'\n"
+        'assert rls.updates == 1 and np.isfinite(rls.weights).all()\n'
+        'dsymv, dsyr = blas.routines()\n'
+        'from scipy.linalg import blas as scipy_blas\n'
+        'assert scipy_blas.dsyr is dsyr and scipy_blas.dsymv is dsymv\n'
+        'print("ok")\n')
+    done = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 0 and done.stdout.startswith('ok'), done.stderr[-2000:]
+
+
+def test_without_the_extension_file_the_routines_come_from_scipy_linalg(monkeypatch):
+    from scipy.linalg import blas as scipy_blas
+    monkeypatch.setattr(blas, '_load_by_path', lambda: None)
+    monkeypatch.delitem(sys.modules, blas.MODULE, raising=False)
+    blas.routines.cache_clear()
+    try:
+        assert blas.routines() == (scipy_blas.dsymv, scipy_blas.dsyr)
+    finally:
+        blas.routines.cache_clear()
 
 
 def test_rls_resets_on_a_non_finite_sample():

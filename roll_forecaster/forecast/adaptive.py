@@ -110,7 +110,10 @@ class AdaptiveMixture:
         truth = roll[-1]
         slots = (tick - self.steps) % size
         matured = self.ring_valid[slots] & (self.ring_tick[slots] == tick - self.steps)
-        if matured.any():
+        if matured.all():  # every step (the ring is full): the mixture's fast path
+            self.mixture.score_steps(None, self.ring_predictions[slots, :, self.steps - 1].T,
+                                     truth)
+        elif matured.any():
             slots, columns = slots[matured], self.steps[matured] - 1
             self.mixture.score_steps(columns, self.ring_predictions[slots, :, columns].T, truth)
         slot = (tick - self.p) % size

@@ -6,8 +6,9 @@ the run per update:
 
 - ``RecursiveLeastSquares``: an in-situ ARX expert, y[k+1..k+p] = W^T [window, 1], fitted by
   exponentially weighted recursive least squares (forgetting factor ``forgetting``), started
-  from a ridge prior ``P = I / ridge``; the covariance is kept symmetric, and a non-finite value
-  or a covariance that blows up resets it to the prior.
+  from a ridge prior ``P = I / ridge``; the covariance is one symmetric matrix (its upper
+  triangle, updated by BLAS), and a non-finite value or a covariance that blows up resets it to
+  the prior.
 - ``ExponentialWeights``: per horizon step, the exponentially weighted average forecaster on
   discounted squared errors. With losses (forecast - truth)^2 for |forecast|, |truth| <= R the
   loss is exp-concave for eta <= 1 / (8 R^2); at that eta (``eta_scale`` = 1, R the largest
@@ -19,8 +20,10 @@ the run per update:
 import math
 
 import numpy as np
+from roll_forecaster.forecast import blas
 
 RLS_RESET_TRACE = 1e8  # trace(P) beyond this (times the prior's) is divergence: reset
+RLS_RESCALE = 1e6  # P's scale beyond this is multiplied into its matrix (every 138,000 updates)
 
 
 class RecursiveLeastSquares:
@@ -35,14 +38,22 @@ class RecursiveLeastSquares:
         self.forgetting, self.ridge = float(forgetting), float(ridge)
         self.x = np.empty(self.n)
         self.resets = 0
+        blas.routines()  # loaded now, at start-up, not at the first update
         self.reset()
 
     def reset(self):
         """Back to the prior: zero weights, covariance I / ridge."""
         self.weights = np.zeros((self.n, self.p))
-        self.covariance = np.eye(self.n) / self.ridge
-        self._outer = np.empty((self.n, self.n))
+        # P = scale * Q, Q's upper triangle held (Fortran order: the BLAS routines' own)
+        self._q = np.asfortranarray(np.eye(self.n) / self.ridge)
+        self._scale = 1.0
         self.updates = 0
+
+    @property
+    def covariance(self):
+        """Return P [n, n] (a symmetric copy)."""
+        upper = np.triu(self._q)
+        return self._scale * (upper + np.triu(upper, 1).T)
 
     def _features(self, window_features):
         self.x[:-1] = window_features
@@ -57,25 +68,29 @@ class RecursiveLeastSquares:
         """
         Take one matured (window, truth [p]) pair.
 
-        P <- (P - P x x^T P / (f + x^T P x)) / f, in place; P x x^T P is formed as the outer
-        product of P x with itself, which is symmetric in floating point, so P stays exactly
-        symmetric. A non-finite sample or state, or trace(P) beyond ``RLS_RESET_TRACE`` times
-        the prior's, resets to the prior.
+        P <- (P - P x x^T P / (f + x^T P x)) / f. P is held as ``scale`` times Q, of which
+        BLAS reads and updates the upper triangle in one pass each (``blas``): P x by
+        ``dsymv``, Q <- Q - (P x)(P x)^T / (scale (f + x^T P x)) by ``dsyr``, and the forgetting
+        divides ``scale`` alone (Q is multiplied back in when ``scale`` passes ``RLS_RESCALE``).
+        A non-finite sample or state, or trace(P) beyond ``RLS_RESET_TRACE`` times the prior's,
+        resets to the prior.
         """
+        dsymv, dsyr = blas.routines()
         x = self._features(window_features)
-        px = self.covariance @ x
+        px = dsymv(self._scale, self._q, x)
         denominator = self.forgetting + float(x @ px)
         error = target - x @ self.weights
         if not (math.isfinite(denominator) and denominator > 0.0 and np.isfinite(error).all()):
             self._reset_counted()
             return
         self.weights += np.outer(px / denominator, error)
-        outer = np.outer(px, px, out=self._outer)
-        outer *= 1.0 / denominator
-        self.covariance -= outer
-        self.covariance *= 1.0 / self.forgetting
+        self._q = dsyr(-1.0 / (denominator * self._scale), px, a=self._q, overwrite_a=1)
+        self._scale /= self.forgetting
+        if self._scale > RLS_RESCALE:
+            self._q *= self._scale
+            self._scale = 1.0
         self.updates += 1
-        trace = float(np.trace(self.covariance))
+        trace = self._scale * float(np.trace(self._q))
         if not (math.isfinite(trace) and trace < RLS_RESET_TRACE * self.n / self.ridge):
             self._reset_counted()
 
@@ -121,27 +136,37 @@ class ExponentialWeights:
         Take one truth for the distinct horizon steps ``steps`` [m] (0-based) at once.
 
         ``predictions`` [N, m]: what each expert forecast for it at each of those steps (the
-        step-j forecasts of the tick j ticks ago all meet the same roll). An expert with a
-        non-finite forecast at any of them is out until a reset.
+        step-j forecasts of the tick j ticks ago all meet the same roll); ``steps`` None: all p
+        steps in order (every tick once the ring is full: slices instead of gathers, the same
+        arithmetic). An expert with a non-finite forecast at any of them is out until a reset.
         """
+        columns = slice(None) if steps is None else steps
         errors = (predictions - truth) ** 2
         self.active &= np.isfinite(errors).all(axis=1)
-        errors = np.where(self.active[:, None], errors, 0.0)  # a held-out expert is not scored
-        self.loss[:, steps] = self.discount * self.loss[:, steps] + errors
-        self.count[:, steps] = self.discount * self.count[:, steps] + self.active[:, None]
-        self.scored[steps] += 1
+        everyone = self.active.all()
+        if not everyone:
+            errors = np.where(self.active[:, None], errors, 0.0)  # held out: not scored
+        self.loss[:, columns] = self.discount * self.loss[:, columns] + errors
+        self.count[:, columns] = self.discount * self.count[:, columns] + self.active[:, None]
+        self.scored[columns] += 1
         self.range = max(self.range, abs(float(truth)))
-        if self.range <= 0.0 or not self.active.any():  # no expert to weigh (all warming up)
+        if self.range <= 0.0 or not (everyone or self.active.any()):  # all warming up
             return
-        ready = steps[self.scored[steps] >= self.warmup]
-        if not len(ready):
-            return
-        loss = np.where(self.active[:, None], self.loss[:, ready], np.inf)
+        warm = self.scored[columns] >= self.warmup
+        if steps is None and warm.all():
+            ready = columns
+        else:
+            ready = (np.arange(self.p) if steps is None else steps)[warm]
+            if not len(ready):
+                return
+        loss = self.loss[:, ready]
+        if not everyone:
+            loss = np.where(self.active[:, None], loss, np.inf)
         if self.scale_free:
             best = np.argmin(loss, axis=0)
-            columns = np.arange(len(ready))
-            scale = loss[best, columns] / np.maximum(self.count[best, ready], 1e-12)  # its MSE
-            eta = self.eta_scale / (8.0 * np.maximum(scale, 1e-30))
+            index = np.arange(loss.shape[1])
+            scale = loss[best, index] / np.maximum(self.count[:, ready][best, index], 1e-12)
+            eta = self.eta_scale / (8.0 * np.maximum(scale, 1e-30))  # per step: the best's MSE
         else:
             eta = self.eta_scale / (8.0 * self.range ** 2)
         weights = np.exp(-eta * (loss - loss.min(axis=0)))
