@@ -45,6 +45,9 @@ def main(argv=None):
     parser.add_argument('--calls', type=int, default=10000, help='model calls per variant')
     parser.add_argument('--node-seconds', type=float, default=30.0,
                         help='publishing time per node rate')
+    parser.add_argument('--node-rounds', type=int, default=1,
+                        help='node: times the lean floor, one model and the default take turns '
+                        '(pooled)')
     parser.add_argument('--soak-minutes', type=float, default=10.0)
     parser.add_argument('--install', default=str(REPO / 'install'),
                         help='colcon install base holding the node')
@@ -81,8 +84,10 @@ def main(argv=None):
     unknown = sorted(set(args.parts) - set(PARTS))
     if unknown:
         raise cli.UserError(f"unknown part(s) {unknown}; choose from {', '.join(PARTS)}")
-    if args.calls < 100 or args.node_seconds < 5 or args.train_repeats < 1:
-        raise cli.UserError('need --calls >= 100, --node-seconds >= 5 and --train-repeats >= 1')
+    if (args.calls < 100 or args.node_seconds < 5 or args.train_repeats < 1
+            or args.node_rounds < 1):
+        raise cli.UserError('need --calls >= 100, --node-seconds >= 5, --train-repeats >= 1 '
+                            'and --node-rounds >= 1')
     if args.baseline_install and 'train' in args.parts:
         benchmarks.site_packages(args.baseline_install)  # a wrong prefix must not cost a run
     previous = pathlib.Path(args.out) / 'benchmarks.json'
@@ -105,7 +110,8 @@ def main(argv=None):
         for key in [key for key in results if key.startswith('node_')]:
             del results[key]  # a baseline of an earlier run must not stand beside this one
         results.update(rig.bench_nodes(args.install, args.model, args.node_seconds,
-                                       args.baseline_install, args.baseline_label))
+                                       args.baseline_install, args.baseline_label,
+                                       args.node_rounds))
     if 'soak' in args.parts:
         results['soak'] = rig.bench_node(args.install, args.model, 100.0, 60 * args.soak_minutes)
     if 'replay' in args.parts:

@@ -57,7 +57,7 @@ def test_bad_arguments_give_one_line(capsys):
 
 
 def test_node_benchmark_runs_every_variant_against_the_installed_node(colcon_install, tmp_path):
-    assert bench.main(['node', '--node-seconds', '5', '--install',
+    assert bench.main(['node', '--node-seconds', '5', '--node-rounds', '2', '--install',
                        str(colcon_install['install']), '--out', str(tmp_path)]) == 0
     results = json.loads((tmp_path / 'benchmarks.json').read_text())
     for key in ('node_100hz', 'node_1000hz', 'node_100hz_all_outputs',
@@ -73,6 +73,11 @@ def test_node_benchmark_runs_every_variant_against_the_installed_node(colcon_ins
     text = (tmp_path / 'benchmarks.md').read_text()
     assert 'floor: no-op rclpy node' in text and 'all three outputs subscribed' in text
     assert 'default CPU / lean floor' in text and 'ready s' in text
+    for key in ('node_100hz', 'node_100hz_adaptive'):  # two runs each, pooled
+        assert len(results[key]['rounds']) == 2 and 'latencies_ns' not in results[key]
+        assert results[key]['latency_ms']['n'] > 20
+    assert len(results['floor']['lean']['rounds']) == 2
+    assert 'per run (2): default p99 / one model p99' in text
 
 
 def test_train_part_alternates_the_baseline_and_this_checkout(colcon_install, tmp_path):
@@ -113,3 +118,31 @@ def test_train_section_shows_both_sides_and_the_ratio():
     old = {'train': {'arch': 'convlstmpnet', 'data': ['a.npz'], 'epochs': 5,
                      'train_windows': 474, 'wall_s': 1.5, 'windows_per_s': 1564.0}}
     assert bench_report.train_section(old)[2].endswith('= 1564 windows/s (one thread).')
+
+
+def _run(cpu, latencies_ms, ready=None):
+    return {'cpu_percent_of_one_core': cpu, 'rss_mb_start': 100.0 + cpu, 'rss_mb_end': 101.0 + cpu,
+            'ready_s': ready, 'libtorch_mapped': False, 'eligible_ticks': len(latencies_ms),
+            'missed_ticks': 1, 'imu_rate_hz': 100.0, 'gauge_rate_hz': 20.0, 'duration_s': 30.0,
+            'latencies_ns': [int(v * 1e6) for v in latencies_ms],
+            **({'latency_ms': {'p99': max(latencies_ms)}} if latencies_ms else {})}
+
+
+def test_runs_that_took_turns_are_pooled_and_each_ratio_is_shown():
+    floor = bench_report.pool_runs([_run(6.0, []), _run(8.0, [])])
+    one = bench_report.pool_runs([_run(7.0, [2.0] * 99 + [3.0], 0.8),
+                                  _run(9.0, [2.0] * 99 + [5.0], 0.9)])
+    default = bench_report.pool_runs([_run(8.4, [3.0] * 100, 1.1), _run(9.6, [3.0] * 100, 1.0)])
+    assert 'latencies_ns' not in one and one['latency_ms']['n'] == 200
+    assert one['cpu_percent_of_one_core'] == 8.0 and one['ready_s'] == 0.9
+    assert one['missed_ticks'] == 2 and one['eligible_ticks'] == 200
+    assert one['rss_mb_start'] == 107.0 and one['rss_mb_end'] == 110.0
+    assert one['rounds'] == [{'cpu_percent_of_one_core': 7.0, 'p99_ms': 3.0},
+                             {'cpu_percent_of_one_core': 9.0, 'p99_ms': 5.0}]
+    table = '\n'.join(bench_report.lean_goals(
+        {'node_100hz': one, 'node_100hz_adaptive': default, 'floor': {'lean': floor}}))
+    assert '| default CPU / lean floor | 1.29 | ≤ 1.35 |' in table  # 9.0 / 7.0
+    assert '| per run (2): default CPU / lean floor | 1.40, 1.20 |  |' in table
+    assert '| per run (2): default p99 / one model p99 | 1.00, 0.60 |  |' in table
+    alone = bench_report.pool_runs([_run(7.0, [2.0, 3.0])])
+    assert 'latencies_ns' not in alone and 'rounds' not in alone

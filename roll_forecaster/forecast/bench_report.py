@@ -39,9 +39,40 @@ def percentiles_us(samples_ns):
             'max': float(samples.max()), 'n': int(samples.size)}
 
 
+def pool_runs(runs):
+    """
+    One result of several runs of the same node that took turns with others (``bench node``).
+
+    Latencies pooled (p50 / p99 / max of them all), missed and eligible ticks summed, CPU the
+    mean, RSS its lowest start and highest end, ready the slowest; each run's CPU and p99 kept
+    (``rounds``). One run: its own result, without the latencies.
+    """
+    latencies = [v for run in runs for v in run.pop('latencies_ns', [])]
+    pooled = dict(runs[0])
+    if len(runs) == 1:
+        return pooled
+    cpu = [run['cpu_percent_of_one_core'] for run in runs]
+    ready = [run['ready_s'] for run in runs if run.get('ready_s') is not None]
+    pooled.update(cpu_percent_of_one_core=float(np.mean(cpu)),
+                  rss_mb_start=min(run['rss_mb_start'] for run in runs),
+                  rss_mb_end=max(run['rss_mb_end'] for run in runs),
+                  ready_s=max(ready) if ready else None,
+                  libtorch_mapped=any(run.get('libtorch_mapped') for run in runs),
+                  rounds=[{'cpu_percent_of_one_core': run['cpu_percent_of_one_core'],
+                           'p99_ms': run['latency_ms']['p99'] if 'latency_ms' in run else None}
+                          for run in runs])
+    if latencies:
+        pooled.update(latency_ms={k: v / 1e3 if k != 'n' else v
+                                  for k, v in percentiles_us(latencies).items()},
+                      eligible_ticks=sum(run['eligible_ticks'] for run in runs),
+                      missed_ticks=sum(run['missed_ticks'] for run in runs))
+    return pooled
+
+
 def node_section(results):
     """Markdown of the node runs: this node, its variants, the baseline and the floors."""
     first = results['node_100hz']
+    turns = len(first.get('rounds', ())) or 1
     lines = [f"## Node end to end (gauges {first['gauge_rate_hz']:g} Hz, "
              f"{first['duration_s']:g} s per run)", '',
              'The installed node in its own process; the sensors and a raw (undecoded) '
@@ -52,7 +83,10 @@ def node_section(results):
              "that window's trajectory. CPU: the node process's user + system time over the "
              'run, in % of one core. Ready: from the start of the process to the line it logs '
              'once built (the experts loaded and checked; one model: `model ...`, adaptive: '
-             '`waiting for inputs ...`). torch: libtorch in the memory maps of the process.', '',
+             '`waiting for inputs ...`). torch: libtorch in the memory maps of the process.'
+             + (f' The lean floor, one model and the default at 100 Hz ran {turns} times each, '
+                'taking turns; their rows pool the runs (latencies of all, missed ticks summed, '
+                'CPU the mean, RSS the extremes, ready the slowest).' if turns > 1 else ''), '',
              '| run | IMU Hz | publish → forecast p50 / p99 / max ms | missed ticks | CPU % | '
              'CPU / lean floor | RSS start → end MB | ready s | torch |',
              '|---|---|---|---|---|---|---|---|---|']
@@ -126,12 +160,24 @@ def lean_goals(results):
              ('default p99 / one model p99',
               f"{default['latency_ms']['p99'] / one['latency_ms']['p99']:.2f}",
               f"≤ {GOALS['default_p99_over_one_model_p99']}")]
+    if 'rounds' in default and 'rounds' in one and 'rounds' in floor:
+        rows = list(zip(floor['rounds'], one['rounds'], default['rounds']))
+        items += [(f'per run ({len(rows)}): default CPU / lean floor',
+                   ', '.join(f"{d['cpu_percent_of_one_core'] / f['cpu_percent_of_one_core']:.2f}"
+                             for f, _, d in rows), ''),
+                  (f'per run ({len(rows)}): one model CPU / lean floor',
+                   ', '.join(f"{o['cpu_percent_of_one_core'] / f['cpu_percent_of_one_core']:.2f}"
+                             for f, o, _ in rows), ''),
+                  (f'per run ({len(rows)}): default p99 / one model p99',
+                   ', '.join(f"{d['p99_ms'] / o['p99_ms']:.2f}" for _, o, d in rows), '')]
     if before:
         items.insert(2, ('default RSS / baseline default RSS',
                          f"{default['rss_mb_end'] / before['rss_mb_end']:.2f} "
                          f"({default['rss_mb_end']:.0f} / {before['rss_mb_end']:.0f} MB)",
                          f"≤ {GOALS['default_rss_over_baseline_default']}"))
-    return (['The lean node (this run, IMU 100 Hz):', '', '| | measured | goal |',
+    title = ('The lean node (this run, IMU 100 Hz' + (', the pooled runs and each run'
+                                                      if 'rounds' in default else '') + '):')
+    return ([title, '', '| | measured | goal |',
              '|---|---|---|'] + [f'| {name} | {value} | {goal} |' for name, value, goal in items]
             + [''])
 

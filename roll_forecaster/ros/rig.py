@@ -24,7 +24,7 @@ import numpy as np
 from roll_forecaster import cli
 from roll_forecaster.data.ticks import first_tick
 from roll_forecaster.forecast import live, model_file
-from roll_forecaster.forecast.bench_report import percentiles_us
+from roll_forecaster.forecast.bench_report import percentiles_us, pool_runs
 from roll_forecaster.ros.executor import LeanExecutor
 from roll_forecaster.ros.install import installed_environment
 from roll_forecaster.ros.signals import SignalStop
@@ -225,11 +225,13 @@ def drive(command, env, imu_rate, duration, all_outputs=False):
                  'stderr_tail': ''.join(line for _, line in lines)[-500:]}
 
 
-def bench_node(prefix, model_path, imu_rate, duration, node_args=(), all_outputs=False):
+def bench_node(prefix, model_path, imu_rate, duration, node_args=(), all_outputs=False,
+               keep_latencies=False):
     """
     Run the installed node against the sensor rig; latency, missed ticks, CPU, RSS.
 
     The rig subscribes to the trajectory, and with ``all_outputs`` to the other two outputs too.
+    ``keep_latencies``: the result keeps every latency [ns] too (``latencies_ns``, to pool).
     """
     env, node_exe = installed_node(prefix)
     model_args = ['-p', f'model_path:={model_path}'] if model_path else []  # None: the mixture
@@ -243,6 +245,8 @@ def bench_node(prefix, model_path, imu_rate, duration, node_args=(), all_outputs
                               for k, v in percentiles_us(latencies).items()},
                   eligible_ticks=eligible, missed_ticks=missed, node_args=list(node_args),
                   all_outputs_subscribed=all_outputs)
+    if keep_latencies:
+        result['latencies_ns'] = [int(v) for v in latencies]
     return result
 
 
@@ -251,19 +255,28 @@ def shipped_model(name, prefix):
     return pathlib.Path(prefix) / 'roll_forecaster' / 'share' / 'roll_forecaster' / 'models' / name
 
 
-def bench_nodes(prefix, model_path, duration, baseline_install=None, baseline_label='baseline'):
+def bench_nodes(prefix, model_path, duration, baseline_install=None, baseline_label='baseline',
+                rounds=1):
     """
     Run the ``node`` part: this node's variants, the baseline install's node and the floors.
 
     This node with one model and adaptive at 100 Hz and 1 kHz, with all outputs subscribed and
     with ``--executor rclpy``; the node of ``baseline_install`` (an earlier commit) at 100 Hz
-    with one model and with its default; the rclpy and lean floors. Keys as in benchmarks.json.
+    with one model and with its default; the rclpy and lean floors. The three runs the lean
+    node's ratios compare (the lean floor, one model and the default at 100 Hz) take turns
+    ``rounds`` times and are pooled (``bench_report.pool_runs``): a 30 s run has about 280
+    ticks, so its p99 is its third-longest latency. Keys as in benchmarks.json.
     """
-    results = {}
-    for rate in (100.0, 1000.0):
-        results[f'node_{rate:g}hz'] = bench_node(prefix, model_path, rate, duration)
-    for rate in (100.0, 1000.0):
-        results[f'node_{rate:g}hz_adaptive'] = bench_node(prefix, None, rate, duration)
+    paired = {'floor_lean': [], 'node_100hz': [], 'node_100hz_adaptive': []}
+    for _ in range(rounds):
+        paired['floor_lean'].append(bench_floor(prefix, 'lean', 100.0, duration))
+        paired['node_100hz'].append(bench_node(prefix, model_path, 100.0, duration,
+                                               keep_latencies=True))
+        paired['node_100hz_adaptive'].append(bench_node(prefix, None, 100.0, duration,
+                                                        keep_latencies=True))
+    results = {key: pool_runs(runs) for key, runs in paired.items()}
+    results['node_1000hz'] = bench_node(prefix, model_path, 1000.0, duration)
+    results['node_1000hz_adaptive'] = bench_node(prefix, None, 1000.0, duration)
     results['node_100hz_all_outputs'] = bench_node(prefix, model_path, 100.0, duration,
                                                    all_outputs=True)
     results['node_100hz_rclpy_executor'] = bench_node(prefix, model_path, 100.0, duration,
@@ -273,8 +286,8 @@ def bench_nodes(prefix, model_path, duration, baseline_install=None, baseline_la
             bench_node(baseline_install, model_path, 100.0, duration), label=baseline_label)
         results['node_100hz_baseline_adaptive'] = dict(
             bench_node(baseline_install, None, 100.0, duration), label=baseline_label)
-    results['floor'] = {executor: bench_floor(prefix, executor, 100.0, duration)
-                        for executor in ('rclpy', 'lean')}
+    results['floor'] = {'rclpy': bench_floor(prefix, 'rclpy', 100.0, duration),
+                        'lean': results.pop('floor_lean')}
     return results
 
 
