@@ -92,7 +92,11 @@ def main(argv=None):
         benchmarks.site_packages(args.baseline_install)  # a wrong prefix must not cost a run
     previous = pathlib.Path(args.out) / 'benchmarks.json'
     results = json.loads(previous.read_text()) if previous.is_file() else {}
-    results.update(machine=f'{platform.machine()}, {os.cpu_count()} cores, '
+    if 'command' in results:  # the sections this run does not measure stay: say whose they are
+        results['earlier_runs'] = ([{k: results.get(k) for k in ('command', 'started', 'parts')}]
+                                   + results.get('earlier_runs', []))[:4]
+    results.update(parts=list(args.parts),
+                   machine=f'{platform.machine()}, {os.cpu_count()} cores, '
                    f'torch {torch.__version__}, Python {platform.python_version()}',
                    command='python -m roll_forecaster.bench ' + shlex.join(
                        argv if argv is not None else sys.argv[1:]),

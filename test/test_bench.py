@@ -146,3 +146,14 @@ def test_runs_that_took_turns_are_pooled_and_each_ratio_is_shown():
     assert '| per run (2): default p99 / one model p99 | 1.00, 0.60 |  |' in table
     alone = bench_report.pool_runs([_run(7.0, [2.0, 3.0])])
     assert 'latencies_ns' not in alone and 'rounds' not in alone
+
+
+def test_the_report_says_which_earlier_runs_its_kept_sections_come_from(tmp_path):
+    results = {'machine': 'x86_64', 'command': 'python -m roll_forecaster.bench node',
+               'parts': ['node'], 'earlier_runs': [
+                   {'command': 'python -m roll_forecaster.bench train', 'started': 'day 1',
+                    'parts': ['train']}]}
+    bench_report.write_report(results, tmp_path)
+    assert ('This run measured node; the other sections were kept from earlier runs (newest '
+            'first): train: `python -m roll_forecaster.bench train` (day 1).'
+            in (tmp_path / 'benchmarks.md').read_text())

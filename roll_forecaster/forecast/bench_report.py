@@ -303,6 +303,12 @@ def write_report(results, out_dir):
         lines += [f"This run began {results['started']}; load average (1, 5, 15 min) "
                   f'{start} at its start and {end} at its end, on {os.cpu_count()} cores: '
                   'other work shared the machine; compare figures within one run.', '']
+    if results.get('earlier_runs'):
+        lines += ['This run measured ' + (', '.join(results.get('parts') or ['every part']))
+                  + '; the other sections were kept from earlier runs (newest first): '
+                  + '; '.join(f"{', '.join(run.get('parts') or ['its parts'])}: "
+                              f"`{run['command']}` ({run['started']})"
+                              for run in results['earlier_runs']) + '.', '']
     if 'model' in results:
         model = results['model']
         lines += ['## Model only (batch 1, one thread, d = p = 20, 4 channels)', '',

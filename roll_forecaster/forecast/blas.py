@@ -1,11 +1,11 @@
 """
 The two BLAS routines of the in-situ RLS update, ``dsymv`` and ``dsyr``, from scipy's wrapper.
 
-The update of an RLS covariance P (n = 161, 241 and 321 for the default node's learners) is a
-symmetric matrix-vector product and a symmetric rank-1 update. numpy has neither: with its ``@``,
-``outer`` and in-place arithmetic the update makes five passes over the whole n x n matrix;
-``dsymv`` and ``dsyr`` make one each over its upper triangle (n = 321: 491 against 139 µs per
-update, warm, on this 2-core machine).
+The update of an RLS covariance P (n = 81, 161 and 161 for the default node's three learners)
+is a symmetric matrix-vector product and a symmetric rank-1 update. numpy has neither: with its
+``@``, ``outer`` and in-place arithmetic the update makes five passes over the whole n x n
+matrix; ``dsymv`` and ``dsyr`` make one each over its upper triangle (n = 161: 134 against 67 µs
+per update, warm, on this 2-core machine).
 
 ``scipy.linalg.blas`` is where scipy offers them, but importing it imports all of
 ``scipy.linalg`` first: 0.53 s here, half of the node's start-up. What it re-exports is the
