@@ -1,6 +1,5 @@
 """The online pieces and the adaptive live forecaster (ROS-free): RLS, mixture, intervals."""
 import math
-import subprocess
 import sys
 
 import numpy as np
@@ -60,26 +59,6 @@ def test_the_blas_update_is_the_textbook_rls(monkeypatch, rescale):
                        atol=1e-10 * np.abs(textbook.covariance).max())
     x = 0.1 * rng.normal(size=n)
     assert np.allclose(rls.predict(x), np.append(x, 1.0) @ textbook.weights, atol=1e-12)
-
-
-def test_the_blas_routines_load_without_scipy_linalg():
-    """A fresh interpreter: the node's modules and an RLS update leave scipy.linalg out."""
-    code = (
-        'import sys\n'
-        'import numpy as np\n'
-        'import roll_forecaster.ros.node\n'
-        'from roll_forecaster.forecast import blas, online\n'
-        'rls = online.RecursiveLeastSquares(3, 2)\n'
-        'rls.update(np.ones(3), np.ones(2))\n'
-        "assert 'scipy.linalg' not in sys.modules, 'scipy.linalg imported'\n"
-        'assert rls.updates == 1 and np.isfinite(rls.weights).all()\n'
-        'dsymv, dsyr = blas.routines()\n'
-        'from scipy.linalg import blas as scipy_blas\n'
-        'assert scipy_blas.dsyr is dsyr and scipy_blas.dsymv is dsymv\n'
-        'print("ok")\n')
-    done = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
-                          timeout=120)
-    assert done.returncode == 0 and done.stdout.startswith('ok'), done.stderr[-2000:]
 
 
 def test_without_the_extension_file_the_routines_come_from_scipy_linalg(monkeypatch):

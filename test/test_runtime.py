@@ -139,17 +139,28 @@ def test_a_model_onnx_cannot_express_has_no_graph_and_runs_as_torchscript(tmp_pa
 
 
 def test_loading_a_model_file_and_the_node_module_import_no_torch(model_path):
-    """A fresh interpreter: the node's modules, a file with ONNX loaded and run, no torch."""
+    """
+    A fresh interpreter: the node's modules, a file with ONNX loaded and run, no torch.
+
+    An RLS update too, and still no scipy.linalg (its BLAS routines loaded alone, ``blas``):
+    the same routines a later import of scipy.linalg.blas gives.
+    """
     code = (
         'import sys\n'
         'import roll_forecaster.ros.node, roll_forecaster.ros.rig\n'
-        'from roll_forecaster.forecast import runtime\n'
+        'from roll_forecaster.forecast import blas, online, runtime\n'
         f'model = runtime.load({model_path!r})\n'
         'import numpy as np\n'
         'model.runner(np.zeros((1, 20, 4), np.float32))\n'
         'assert model.warning is None, model.warning\n'
-        "leaked = sorted(m for m in sys.modules if m.split('.')[0] in ('torch', 'onnx'))\n"
+        'rls = online.RecursiveLeastSquares(3, 2)\n'
+        'rls.update(np.ones(3), np.ones(2))\n'
+        'assert rls.updates == 1 and np.isfinite(rls.weights).all()\n'
+        "leaked = sorted(m for m in sys.modules if m.split('.')[0] in ('torch', 'onnx')\n"
+        "                or m.startswith('scipy.linalg') and m != blas.MODULE)\n"
         'assert not leaked, leaked\n'
+        'from scipy.linalg import blas as scipy_blas\n'
+        'assert blas.routines() == (scipy_blas.dsymv, scipy_blas.dsyr)\n'
         'print("ok", model.note)\n')
     done = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
                           timeout=120)
