@@ -16,6 +16,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import textwrap
 import time
 
 import numpy as np
@@ -118,7 +119,8 @@ def plot(path, recording, bag, score, dt, p, title, names=None, limits=DEMO_LIMI
         top.plot((made + step) * dt - origin, np.degrees([live[t][step - 1] for t in made]),
                  color=style, lw=0.9, label=f'live forecast {step * dt:g} s ahead')
     top.set_xlim(0, (ticks[-1] - ticks[0]) * dt)
-    top.set(xlabel='bag time [s]', ylabel='roll [deg]', title=title)
+    top.set(xlabel='bag time [s]', ylabel='roll [deg]')
+    top.set_title(textwrap.fill(title, 110), fontsize=10)  # the mixture names its 7 experts
     top.legend(loc='upper right', fontsize=8)
     if tables:
         quiet = axes['quiet']
