@@ -13,8 +13,9 @@ extension module ``scipy.linalg._fblas`` (f2py, linked against scipy's own BLAS)
 alone in 10 ms; so ``routines`` loads that file by its path, registered under its own name (a
 later ``import scipy.linalg`` in the same process takes the same module), and falls back to
 ``scipy.linalg.blas`` where the file is not where scipy 1.17 puts it. test_online.py checks
-the update against the textbook one, that the routines are ``scipy.linalg.blas``'s own (both
-ways), and that the node's imports and an update leave ``scipy.linalg`` out.
+the update against the textbook one and the fallback; test_runtime.py, in a fresh interpreter,
+that the node's imports and an update leave ``scipy.linalg`` out and that the routines are
+``scipy.linalg.blas``'s own.
 """
 
 import functools

@@ -38,7 +38,7 @@ class RecursiveLeastSquares:
         self.forgetting, self.ridge = float(forgetting), float(ridge)
         self.x = np.empty(self.n)
         self.resets = 0
-        blas.routines()  # loaded now, at start-up, not at the first update
+        self._dsymv, self._dsyr = blas.routines()  # loaded at start-up, not at an update
         self.reset()
 
     def reset(self):
@@ -75,16 +75,16 @@ class RecursiveLeastSquares:
         A non-finite sample or state, or trace(P) beyond ``RLS_RESET_TRACE`` times the prior's,
         resets to the prior.
         """
-        dsymv, dsyr = blas.routines()
         x = self._features(window_features)
-        px = dsymv(self._scale, self._q, x)
+        px = self._dsymv(self._scale, self._q, x)
         denominator = self.forgetting + float(x @ px)
         error = target - x @ self.weights
         if not (math.isfinite(denominator) and denominator > 0.0 and np.isfinite(error).all()):
             self._reset_counted()
             return
         self.weights += np.outer(px / denominator, error)
-        self._q = dsyr(-1.0 / (denominator * self._scale), px, a=self._q, overwrite_a=1)
+        self._q = self._dsyr(-1.0 / (denominator * self._scale), px, a=self._q,
+                             overwrite_a=1)
         self._scale /= self.forgetting
         if self._scale > RLS_RESCALE:
             self._q *= self._scale
