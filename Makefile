@@ -7,7 +7,6 @@ STAMP := $(VENV)/.requirements-installed
 # Keep all DDS traffic on this machine; logs out of $HOME.
 export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
 export ROS_LOG_DIR ?= $(CURDIR)/log/ros
-export OPENBLAS_NUM_THREADS ?= 1
 
 .PHONY: setup build test demo clean
 setup: $(STAMP) build

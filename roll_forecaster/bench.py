@@ -48,11 +48,15 @@ def main(argv=None):
     parser.add_argument('--node-rounds', type=int, default=1,
                         help='node: times the lean floor, one model and the default take turns '
                         '(pooled)')
+    parser.add_argument('--user-seconds', type=float, default=15.0,
+                        help='node: CPU measured over this many seconds of `replay --bag` at rate '
+                        '1, the installed node in a clean environment beside the naive floor')
     parser.add_argument('--soak-minutes', type=float, default=10.0)
     parser.add_argument('--install', default=str(REPO / 'install'),
                         help='colcon install base holding the node')
     parser.add_argument('--model', default=str(REPO / 'models' / 'convlstmpnet_d20_p20.pt'))
-    parser.add_argument('--bag', default=str(REPO / 'bags' / 'paper_090'))
+    parser.add_argument('--bag', default=str(REPO / 'bags' / 'paper_090'),
+                        help='replay and node: the bag played')
     parser.add_argument('--data', nargs='+',
                         default=[str(REPO / 'datasets' / 'paper' / 'paper_090.npz')])
     parser.add_argument('--epochs', type=int, default=5)
@@ -115,7 +119,7 @@ def main(argv=None):
             del results[key]  # a baseline of an earlier run must not stand beside this one
         results.update(rig.bench_nodes(args.install, args.model, args.node_seconds,
                                        args.baseline_install, args.baseline_label,
-                                       args.node_rounds))
+                                       args.node_rounds, args.bag, args.user_seconds))
     if 'soak' in args.parts:
         results['soak'] = rig.bench_node(args.install, args.model, 100.0, 60 * args.soak_minutes)
     if 'replay' in args.parts:

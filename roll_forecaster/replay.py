@@ -2,7 +2,11 @@
 
 import sys
 
-from roll_forecaster.ros.replay import main
+from roll_forecaster import threads
+
+threads.limit()  # one BLAS/OpenMP thread (ROLL_FORECASTER_THREADS), before numpy loads
+
+from roll_forecaster.ros.replay import main  # noqa: E402 (after the limit)
 
 if __name__ == '__main__':
     sys.exit(main())

@@ -33,6 +33,12 @@ import time
 import pytest
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
+# Live = offline: the largest |difference| [rad] accepted between two code paths' forecasts of
+# one window (the node's one-window call and a batch, one session or fused, ONNX Runtime or
+# TorchScript). Their float32 results may differ in the last bits with the CPU's kernels
+# (issue 30: 1.1e-8 rad on an AMD EPYC where another CPU gave 0); a real mismatch (another
+# window, another model, a missed sample) is orders of magnitude larger.
+PARITY_RAD = 1e-5
 # Domains whose DDS ports stay out of Linux's ephemeral port range (32768-60999): 0-101 and
 # 215-232. 0 is every ROS user's default and 101 is in the demo's range (ros/install.py): left out.
 DOMAINS = [*range(1, 101), *range(215, 233)]

@@ -20,7 +20,7 @@ def test_import_contracts_are_kept():
 
 
 def test_every_module_lives_in_a_room():
-    """Only the contract, cli and the tools sit in the package root."""
+    """Only the contract, cli, the thread limit and the tools sit in the package root."""
     root = {p.stem for p in (REPO / 'roll_forecaster').glob('*.py')}
-    assert root == {'__init__', 'cli', 'node', 'replay', 'simulate', 'train', 'evaluate',
-                    'export', 'intervals', 'bench', 'demo', 'view'}
+    assert root == {'__init__', 'cli', 'threads', 'node', 'replay', 'simulate', 'train',
+                    'evaluate', 'export', 'intervals', 'bench', 'demo', 'view'}

@@ -57,8 +57,8 @@ def test_bad_arguments_give_one_line(capsys):
 
 
 def test_node_benchmark_runs_every_variant_against_the_installed_node(colcon_install, tmp_path):
-    assert bench.main(['node', '--node-seconds', '5', '--node-rounds', '2', '--install',
-                       str(colcon_install['install']), '--out', str(tmp_path)]) == 0
+    assert bench.main(['node', '--node-seconds', '5', '--node-rounds', '2', '--user-seconds', '5',
+                       '--install', str(colcon_install['install']), '--out', str(tmp_path)]) == 0
     results = json.loads((tmp_path / 'benchmarks.json').read_text())
     for key in ('node_100hz', 'node_1000hz', 'node_100hz_all_outputs',
                 'node_100hz_rclpy_executor'):
@@ -68,7 +68,7 @@ def test_node_benchmark_runs_every_variant_against_the_installed_node(colcon_ins
         assert run['ready_s'] > 0 and isinstance(run['libtorch_mapped'], bool)
     assert results['node_100hz_rclpy_executor']['node_args'] == ['--executor', 'rclpy']
     assert set(results['floor']) == {'rclpy', 'lean'}
-    assert all(f['exit_code'] == 0 and f['ready_s'] is None and not f['libtorch_mapped']
+    assert all(f['exit_code'] == 0 and f['ready_s'] > 0 and not f['libtorch_mapped']
                for f in results['floor'].values())  # the floors are no-op nodes without torch
     text = (tmp_path / 'benchmarks.md').read_text()
     assert 'floor: no-op rclpy node' in text and 'all three outputs subscribed' in text
@@ -78,6 +78,13 @@ def test_node_benchmark_runs_every_variant_against_the_installed_node(colcon_ins
         assert results[key]['latency_ms']['n'] > 20
     assert len(results['floor']['lean']['rounds']) == 2
     assert 'per run (2): default p99 / one model p99' in text
+    user = results['user']['this']  # the installed entry points while replay plays the bag
+    assert list(user) == ['floor_rclpy', 'default', 'rls_only']
+    for run in user.values():
+        assert run['exit_code'] == 0 and 0 < run['cpu_percent_of_one_core'] < 200, run
+        assert run['threads'] > 1 and run['busiest_threads'] and run['seconds'] == 5
+    assert user['default']['command'] == ['node', '--ros-args']
+    assert '## The node as a user starts it' in text and 'naive rclpy floor' in text
 
 
 def test_train_part_alternates_the_baseline_and_this_checkout(colcon_install, tmp_path):

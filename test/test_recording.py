@@ -7,6 +7,7 @@ with SIGKILL mid-run, its recording read by the project's readers, scored as ``e
 does, and reindexed.
 Every wait is on a condition (metadata.yaml counts, subscriptions), never a fixed sleep.
 """
+import math
 import os
 import pathlib
 import shutil
@@ -16,7 +17,7 @@ import sys
 import time
 
 from builtin_interfaces.msg import Duration
-from conftest import REPO
+from conftest import PARITY_RAD, REPO
 import numpy as np
 import pytest
 from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -305,9 +306,14 @@ def test_replay_record_killed_with_sigkill_mid_run_is_read_scored_and_reindexed(
     np.testing.assert_array_equal(roll_stamps, played[:len(roll_stamps)])  # a prefix, in order
 
     score = scoring.score_live(out, voyage['bag'], voyage['model'])  # evaluate live's numbers
-    assert score['live_forecasts'] == len(live) and score['max_abs_diff_rad'] == 0.0
+    # live = offline to the node's parity tolerance in radians: the live forecast and evaluate's
+    # recomputation run the network by different calls (one window, a batch), whose float32
+    # results may differ in the last bit on another CPU's kernels (issue 30).
+    assert score['live_forecasts'] == len(live)
+    assert score['max_abs_diff_rad'] <= PARITY_RAD
     live_rmse = score['live']['rmse_deg_per_step']
-    assert live_rmse == score['offline_on_live_ticks']['rmse_deg_per_step']
+    np.testing.assert_allclose(live_rmse, score['offline_on_live_ticks']['rmse_deg_per_step'],
+                               rtol=0, atol=math.degrees(PARITY_RAD))
     result = subprocess.run(
         [str(colcon_install['lib'] / 'evaluate'), 'live', str(out), str(voyage['bag']),
          '--model', str(voyage['model'])],

@@ -4,6 +4,7 @@ import subprocess
 import sys
 import zipfile
 
+from conftest import PARITY_RAD
 import numpy as np
 import pytest
 from roll_forecaster import CHANNELS
@@ -50,11 +51,12 @@ def test_the_file_holds_its_onnx_graph_and_torchscript_probe_outputs(model_path,
     assert graph and np.shape(probes['windows']) == (8, 20, 4)
     with torch.no_grad():
         expected = module(torch.tensor(probes['windows'], dtype=torch.float32)).numpy()
-    np.testing.assert_array_equal(np.float32(probes['outputs']), expected)
+    np.testing.assert_allclose(np.float32(probes['outputs']), expected, rtol=0, atol=PARITY_RAD)
     # The 8-bit graph stores its own outputs, TorchScript's beside them, on the same windows.
     _, small, compact = model_file.read(model_path)
     assert len(small) < len(graph) / 2 and compact['windows'] == probes['windows']
-    np.testing.assert_array_equal(np.float32(compact['torchscript_outputs']), expected)
+    np.testing.assert_allclose(np.float32(compact['torchscript_outputs']), expected, rtol=0,
+                               atol=PARITY_RAD)
     error = np.max(np.abs(np.float32(compact['outputs']) - expected))
     assert 0 < error <= artifact.COMPACT_TOLERANCE_RAD
     assert compact['torchscript_error_rad'] == pytest.approx(error, abs=1e-12)
@@ -189,7 +191,7 @@ def test_one_session_runs_every_onnx_expert_as_its_own_session_does(tmp_path):
     for _ in range(5):
         window = rng.normal(0, 0.3, (1, d, len(channels))).astype(np.float32)
         experts_set(window, out)
-        for i, one in enumerate(experts):
-            assert np.array_equal(out[i], one(window).astype(np.float64))
+        for i, one in enumerate(experts):  # fused or alone: another call, float32 rounding
+            np.testing.assert_allclose(out[i], one(window), rtol=0, atol=PARITY_RAD)
     assert isinstance(experts[0].runner, runtime.OnnxRuntimeRunner)
     assert experts[1].runner.name == 'torchscript' and experts[1].load_warning

@@ -27,6 +27,7 @@ GOALS = {
     'default_ready_s': 1.5,
     'default_cpu_over_lean_floor': 1.35,
     'one_model_cpu_over_lean_floor': 1.2,
+    'user_cpu_over_naive_floor': 1.5,
     'default_p99_over_one_model_p99': 1.25,
 }
 FLEET_GOALS = {'rss_ratio_band': 0.10, 'process_efficiency': 0.8}
@@ -137,6 +138,44 @@ def node_section(results):
               f"{first['cpu_percent_of_one_core']:.1f}){soak_note}; no "
               f"missed tick at 1 kHz (missed {at_1khz.get('missed_ticks', '–')}).", '']
     return lines + lean_goals(results)
+
+
+USER_RUN_NAMES = {'floor_rclpy': 'naive rclpy floor: SingleThreadedExecutor, rclpy messages, '
+                  'no-op callbacks, the same four topics',
+                  'default': 'node, defaults (4 models, 3 RLS)',
+                  'rls_only': 'node, RLS only (`expert_models:=[]`)'}
+
+
+def user_section(results):
+    """Markdown of ``rig.bench_user``: the installed node in a plain shell beside the floor."""
+    user = results.get('user')
+    if not user:
+        return []
+    this, before = user['this'], user.get('baseline') or {}
+    first = next(iter(this.values()))
+    floor = this.get('floor_rclpy', {}).get('cpu_percent_of_one_core')
+    lines = ['## The node as a user starts it', '',
+             'The installed entry points in a clean environment (no BLAS or OpenMP thread '
+             'variable set by the bench: what a plain shell gives), while the installed '
+             f"`replay {pathlib.Path(first['bag']).name} --rate 1` plays it (IMU 100 Hz, three "
+             f"gauges 20 Hz); CPU of the process over {first['seconds']:g} s after "
+             f"{user.get('warmup_s', 3):g} s of warm-up, in % of one core, beside the naive "
+             "floor of the same run; threads: the process's count; busiest: its thread that "
+             'used the most CPU.', '',
+             '| run | CPU % | CPU / naive floor | threads | busiest thread, CPU % |',
+             '|---|---|---|---|---|']
+    for label, runs in (('this install', this), (user.get('baseline_label', 'before'), before)):
+        for run, r in runs.items():
+            ratio = f"{r['cpu_percent_of_one_core'] / floor:.2f}x" if floor else '–'
+            name, percent = (r['busiest_threads'] or [['–', 0.0]])[0]
+            lines.append(f"| {label}: {USER_RUN_NAMES[run]} | {r['cpu_percent_of_one_core']:.1f} "
+                         f"| {ratio} | {r['threads']} | {name.split()[0]} {percent:.1f} |")
+    goal = GOALS['user_cpu_over_naive_floor']
+    met = [r['cpu_percent_of_one_core'] / floor <= goal for run, r in this.items()
+           if run != 'floor_rclpy'] if floor else []
+    lines += ['', f'Goal: the installed default and RLS-only nodes ≤ {goal}x the naive floor '
+              f"(issue 30): {'met' if met and all(met) else 'not met'}.", '']
+    return lines
 
 
 def lean_goals(results):
@@ -353,6 +392,7 @@ def write_report(results, out_dir):
         lines += experts_rmse_lines(experts.get('rmse'))
     if 'node_100hz' in results:
         lines += node_section(results)
+        lines += user_section(results)
     if 'soak' in results:
         s = results['soak']
         lines += [f"## Soak, IMU 100 Hz for {s['duration_s'] / 60:g} min", '',

@@ -15,6 +15,7 @@ import math
 import time
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from roll_forecaster import threads
 
 
 class Diagnostics:
@@ -28,6 +29,11 @@ class Diagnostics:
         self.over_budget_longest = 0.0
         self.jumps_reported = 0
         self.rate_since = time.monotonic()
+        # The BLAS/OpenMP pools loaded and their threads (``threads.describe``: 9 ms, so read
+        # at the first report and again once the inputs are chosen, when the learners load
+        # scipy's BLAS, not every period).
+        self.thread_pools = None
+        self.pools_after_choice = False
 
     def start_period(self, fc):
         """
@@ -74,6 +80,8 @@ class Diagnostics:
                 staleness_s=stale, buffer_fill=fc.assembler.fill(channel),
                 rejected_samples=fc.rejected_total[channel], rejected_last_period=rejected)
             array.status.append(status)
+        if self.thread_pools is None or (fc.chosen and not self.pools_after_choice):
+            self.thread_pools, self.pools_after_choice = threads.describe(), fc.chosen
         array.status.append(self._model_status(fc, topics))
         return array
 
@@ -96,7 +104,7 @@ class Diagnostics:
             inputs_present=','.join(fc.inputs_present) if fc.chosen else 'choosing',
             experts_left_out='; '.join(f'{n} {why}' for n, why in fc.left_out.items()) or 'none',
             samples_of_inputs_left_out=sum(fc.ignored.values()),
-            warming_up_ticks=fc.warming_up)
+            warming_up_ticks=fc.warming_up, blas_threads=self.thread_pools)
         if not fc.chosen:
             watched, settle = fc.settle_progress()
             model.message = (f'choosing the inputs: {watched:.3g} of {settle:g} s of IMU stamps '
@@ -149,7 +157,8 @@ class Diagnostics:
 
 def input_status(fc, channel, topic, stale, staleness_limit, rejected, count_publishers):
     """Return (level, message) for one input over the last diagnostics period."""
-    source = 'IMU' if channel == 'roll' else f"gauge {channel[len('wave_'):]}"
+    source = ('IMU' if channel == 'roll' else 'IMU angular velocity' if channel == 'roll_rate'
+              else f"gauge {channel[len('wave_'):]}")
     if stale > staleness_limit:
         age = 'no message yet' if math.isinf(stale) else f'no message for {stale:.3g} s'
         publishers = count_publishers(topic)
@@ -157,10 +166,10 @@ def input_status(fc, channel, topic, stale, staleness_limit, rejected, count_pub
                  'and stamps against this node (ros2 topic info -v)' if publishers
                  else f'nothing publishes {topic}')
         return DiagnosticStatus.ERROR, f'{source} dropped out ({age}): no forecasts; {cause}'
-    if channel != 'roll' and fc.frozen_since[channel] is not None:
+    if fc.frozen_since.get(channel) is not None:  # gauges only
         return DiagnosticStatus.ERROR, f'{source} frozen: {fc.rejected_reason[channel]}'
     if rejected:
-        level = DiagnosticStatus.WARN if channel == 'roll' else DiagnosticStatus.ERROR
+        level = DiagnosticStatus.ERROR if channel.startswith('wave_') else DiagnosticStatus.WARN
         return level, (f'{source}: {rejected} samples rejected '
                        f'({fc.rejected_reason[channel]}); no forecast over them')
     return DiagnosticStatus.OK, 'ok'

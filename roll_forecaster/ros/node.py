@@ -43,7 +43,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rclpy.qos_overriding_options import QoSOverridingOptions
 from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
-from roll_forecaster import cli
+from roll_forecaster import cli, threads
 from roll_forecaster.data import bagio, cdr
 from roll_forecaster.forecast import live
 from roll_forecaster.forecast.feed import TICKS_PER_SAMPLE
@@ -232,7 +232,7 @@ class RollForecaster(LifecycleNode):
             self.destroy_subscription(subscription)
         qos_options = QoSOverridingOptions.with_default_policies()
         gauges = self.forecaster.gauges
-        topics = {'roll': imu_topic}
+        topics = {'roll': imu_topic, 'roll_rate': imu_topic}  # the gyro rides on the IMU
         topics.update({f'wave_{g}': f'{wave_height_topic}/{g}' for g in gauges})
         self.subscriptions_by_channel = {'roll': self.create_subscription(
             Imu, imu_topic, self._decoding('roll', bagio.IMU_TYPE, cdr.imu, self._on_imu),
@@ -401,6 +401,7 @@ def main(argv=None):
                         help='lean: roll_forecaster.ros.executor.LeanExecutor (less CPU); '
                         "rclpy: rclpy's SingleThreadedExecutor (default: %(default)s)")
     options = parser.parse_args(remove_ros_args(args)[1:])
+    threads.limit()  # one BLAS/OpenMP thread, also when main is called without the entry module
     process.prepare()  # every thread's stack on a fatal signal
     stop = SignalStop()  # before rclpy.init: the signals end the spin in order (ros/signals.py)
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)

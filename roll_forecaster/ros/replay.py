@@ -28,7 +28,7 @@ import rclpy
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from roll_forecaster import cli
+from roll_forecaster import cli, threads
 from roll_forecaster.data import bagread, bagwrite
 from roll_forecaster.ros.matching import GRAPH_WINDOW, wait_for_subscribers
 from rosbags.typesys import get_typestore, Stores
@@ -242,6 +242,7 @@ def main(argv=None):
     # FROM:=TO outside --ros-args would be taken by rcl as a (deprecated) remap: split by hand.
     ros_start = argv.index('--ros-args') if '--ros-args' in argv else len(argv)
     args = parser.parse_args(argv[1:ros_start])
+    threads.limit()  # one BLAS/OpenMP thread, also without the entry module
     if args.reindex is not None:
         if args.bag is not None:
             parser.error('--reindex DIR takes no bag to play')

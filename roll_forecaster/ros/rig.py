@@ -21,7 +21,7 @@ import threading
 import time
 
 import numpy as np
-from roll_forecaster import cli
+from roll_forecaster import cli, threads
 from roll_forecaster.data.ticks import first_tick
 from roll_forecaster.forecast import live, model_file
 from roll_forecaster.forecast.bench_report import percentiles_us, pool_runs
@@ -47,9 +47,21 @@ def proc_rss_mb(pid):
     raise RuntimeError(f'no VmRSS for process {pid}')
 
 
+def clean_environment(env):
+    """
+    ``env`` less every thread variable (BLAS, OpenMP, ``ROLL_FORECASTER_THREADS``).
+
+    What a user's plain shell gives the entry points: the bench sets no thread count of its
+    own, so what it measures is what the installed node does by itself (issue 30: the bench had
+    ``OPENBLAS_NUM_THREADS=1`` from the Makefile and never saw the node's spinning BLAS workers).
+    """
+    return {k: v for k, v in env.items() if k not in (*threads.VARIABLES, threads.ENV)}
+
+
 def installed_node(prefix):
-    """Return (environment, node executable) of the colcon install at ``prefix``."""
+    """Return (clean environment, node executable) of the colcon install at ``prefix``."""
     env, lib = installed_environment(prefix)
+    env = clean_environment(env)
     for name in ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE'):
         os.environ[name] = env[name]  # this process's rclpy joins the node's graph
     return env, lib / 'node'
@@ -177,8 +189,9 @@ class SensorRig:
 
 
 # The line a node logs once it is built (experts loaded and checked, subscribed, publishing):
-# the static node's "model ..." line, the adaptive node's "waiting for inputs ...".
-READY_LINE = re.compile(r'\]: (model |waiting for inputs )')
+# the static node's "model ..." line, the adaptive node's "waiting for inputs ...", the floor's
+# "floor ready".
+READY_LINE = re.compile(r'\]: (model |waiting for inputs |floor ready)')
 
 
 def holds_torch(pid):
@@ -256,7 +269,7 @@ def shipped_model(name, prefix):
 
 
 def bench_nodes(prefix, model_path, duration, baseline_install=None, baseline_label='baseline',
-                rounds=1):
+                rounds=1, bag=None, user_seconds=15.0):
     """
     Run the ``node`` part: this node's variants, the baseline install's node and the floors.
 
@@ -265,7 +278,8 @@ def bench_nodes(prefix, model_path, duration, baseline_install=None, baseline_la
     with one model and with its default; the rclpy and lean floors. The three runs the lean
     node's ratios compare (the lean floor, one model and the default at 100 Hz) take turns
     ``rounds`` times and are pooled (``bench_report.pool_runs``): a 30 s run has about 280
-    ticks, so its p99 is its third-longest latency. Keys as in benchmarks.json.
+    ticks, so its p99 is its third-longest latency. With ``bag``, also ``bench_user`` of this
+    install and of the baseline's (key ``user``). Keys as in benchmarks.json.
     """
     paired = {'floor_lean': [], 'node_100hz': [], 'node_100hz_adaptive': []}
     for _ in range(rounds):
@@ -288,7 +302,113 @@ def bench_nodes(prefix, model_path, duration, baseline_install=None, baseline_la
             bench_node(baseline_install, None, 100.0, duration), label=baseline_label)
     results['floor'] = {'rclpy': bench_floor(prefix, 'rclpy', 100.0, duration),
                         'lean': results.pop('floor_lean')}
+    if bag:
+        results['user'] = {'this': bench_user(prefix, bag, user_seconds), 'warmup_s': 3.0}
+        if baseline_install:
+            results['user'].update(baseline=bench_user(baseline_install, bag, user_seconds,
+                                                       runs=('default', 'rls_only')),
+                                   baseline_label=baseline_label)
     return results
+
+
+def proc_threads(pid):
+    """Return the number of threads of process ``pid`` now."""
+    for line in pathlib.Path(f'/proc/{pid}/status').read_text().splitlines():
+        if line.startswith('Threads:'):
+            return int(line.split()[1])
+    raise RuntimeError(f'no Threads for process {pid}')
+
+
+def thread_cpu_seconds(pid):
+    """Return {thread name and id: user + system CPU seconds} of every thread of ``pid``."""
+    found = {}
+    for task in pathlib.Path(f'/proc/{pid}/task').iterdir():
+        try:
+            stat = (task / 'stat').read_text()
+        except OSError:  # the thread ended meanwhile
+            continue
+        name = stat[stat.index('(') + 1:stat.rindex(')')]
+        fields = stat.rsplit(')', 1)[1].split()
+        found[f'{name} {task.name}'] = ((int(fields[11]) + int(fields[12]))
+                                        / os.sysconf('SC_CLK_TCK'))
+    return found
+
+
+# The runs of ``bench_user``: what a user starts, in a plain shell, beside the naive floor.
+USER_RUNS = {'floor_rclpy': None, 'default': (), 'rls_only': ('-p', 'expert_models:=[]')}
+
+
+def bench_user(prefix, bag, seconds, runs=tuple(USER_RUNS), warmup=3.0):
+    """
+    Measure the installed entry points as a user starts them: ``node`` while ``replay`` plays.
+
+    Each run starts one process in the clean environment (``clean_environment``), waits until
+    it is built (its ready line; the floor: its subscriptions), starts the installed ``replay
+    BAG --rate 1`` beside it, skips ``warmup`` s and measures the process's CPU (user + system,
+    % of one core), its thread count and its busiest threads over ``seconds`` s. Runs: the
+    naive rclpy floor (``serve_null_node('rclpy')``: SingleThreadedExecutor, rclpy messages,
+    no-op callbacks on the same four topics), the default node and the RLS-only node
+    (``expert_models:=[]``); ``runs`` names those to make. Returns {run: figures}.
+    """
+    env, node_exe = installed_node(prefix)
+    results = {}
+    for run in runs:
+        node_args = USER_RUNS[run]
+        command = ([sys.executable, '-m', 'roll_forecaster.ros.rig', 'rclpy'] if node_args is None
+                   else [str(node_exe), '--ros-args', *node_args])
+        results[run] = _user_run(command, env, node_exe.parent / 'replay', bag, seconds, warmup)
+    return results
+
+
+def _user_run(command, env, replay_exe, bag, seconds, warmup):
+    """One run of ``bench_user``: ``command`` beside ``replay BAG --rate 1``; its figures."""
+    started = time.monotonic()
+    process = subprocess.Popen(command, env=dict(env, RCUTILS_LOGGING_BUFFERED_STREAM='0'),
+                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    lines = []
+    reader = threading.Thread(target=lambda: lines.extend(
+        (time.monotonic() - started, line) for line in process.stderr), daemon=True)
+    reader.start()
+    replay = None
+    try:
+        end = time.monotonic() + 60.0
+        while not any(READY_LINE.search(line) for _, line in lines):
+            if process.poll() is not None or time.monotonic() > end:
+                tail = ''.join(line for _, line in lines)[-500:]
+                raise cli.UserError(f'{command[0]} did not get ready: {tail}')
+            time.sleep(0.05)
+        replay = subprocess.Popen([str(replay_exe), str(bag), '--rate', '1',
+                                   '--wait-for-subscribers', '30'], env=env,
+                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        time.sleep(warmup)  # start-up of the replay, discovery, the first windows
+        cpu_start, wall_start = proc_cpu_seconds(process.pid), time.monotonic()
+        per_thread_start = thread_cpu_seconds(process.pid)
+        time.sleep(seconds)
+        wall = time.monotonic() - wall_start
+        cpu = (proc_cpu_seconds(process.pid) - cpu_start) / wall
+        per_thread = thread_cpu_seconds(process.pid)
+        count = proc_threads(process.pid)
+        if replay.poll() is not None:
+            raise cli.UserError(f'replay ended before the {seconds:g} s were measured: '
+                                f'{bag} is too short')
+    finally:
+        for child in (replay, process):
+            if child is not None and child.poll() is None:
+                child.send_signal(signal.SIGINT)
+        for child in (replay, process):
+            if child is not None:
+                try:
+                    child.wait(timeout=20)
+                except subprocess.TimeoutExpired:
+                    child.kill()
+                    child.wait()
+        reader.join(timeout=5)
+    busiest = sorted(((100 * (v - per_thread_start.get(k, 0.0)) / wall, k)
+                      for k, v in per_thread.items()), reverse=True)[:4]
+    return {'command': [pathlib.Path(command[0]).name, *command[1:]], 'bag': str(bag),
+            'seconds': seconds, 'cpu_percent_of_one_core': 100 * cpu, 'threads': count,
+            'busiest_threads': [[name, round(percent, 2)] for percent, name in busiest],
+            'exit_code': process.returncode}
 
 
 def serve_null_node(executor):
@@ -324,6 +444,7 @@ def serve_null_node(executor):
     spinner = LeanExecutor() if raw else SingleThreadedExecutor()
     stop.wake_on(node)
     spinner.add_node(node)
+    node.get_logger().info('floor ready')  # READY_LINE: subscribed
     try:
         stop.spin(spinner, 0.5)
     except ExternalShutdownException:

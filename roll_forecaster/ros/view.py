@@ -37,7 +37,7 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
-from roll_forecaster import cli
+from roll_forecaster import cli, threads
 from roll_forecaster.data.bagio import roll_from_quaternion
 from roll_forecaster.ros import process
 from roll_forecaster.ros.parameters import check_parameter, PARAMETERS
@@ -247,6 +247,7 @@ def main(argv=None):
     parser.add_argument('--port', type=int, default=DEFAULT_PORT,
                         help='port of the WebSocket server; 0: a free port (printed)')
     options = parser.parse_args(remove_ros_args(args)[1:])
+    threads.limit()  # one BLAS/OpenMP thread, also without the entry module
     if not 0 <= options.port <= 65535:
         raise cli.UserError(f'--port {options.port} is not a port (0-65535)')
     process.prepare()  # every thread's stack on a fatal signal
