@@ -27,7 +27,7 @@ GRID_DT = 0.1
 PAPER_HEADINGS = (150.0, 120.0, 90.0)
 PAPER_SEEDS = {150.0: 1, 120.0: 2, 90.0: 3}  # dataset #1, #2, #3
 INTERVAL_RUNS = 3  # calibration and check runs per heading (intervals preset)
-DEFAULTS = {'hs': 0.2215, 'tp': 2.16, 'speed': KCS_MODEL.speed, 'kg': 0.25, 'duration': 80.0,
+DEFAULTS = {'hs': 0.2215, 'tp': 2.16, 'speed': KCS_MODEL.speed, 'kg': 0.217, 'duration': 80.0,
             'seed': 1, 'components': 240, 'dt': 0.01, 'imu_rate': 100.0, 'gauge_rate': 20.0}
 GAUGE_NAMES = ('bow', 'port', 'starboard')
 

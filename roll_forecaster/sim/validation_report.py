@@ -269,7 +269,7 @@ def write_figures(data, directory):
     return paths
 
 
-def main_report(done, figures=None, report=None, kg=0.25, quiet=False, n_spread_seeds=10):
+def main_report(done, figures=None, report=None, kg=0.217, quiet=False, n_spread_seeds=10):
     """Print the validation report; optionally write it (markdown) and the figures."""
     text, data = build_report(done, kg, n_spread_seeds=n_spread_seeds, quiet=quiet)
     print(text)
