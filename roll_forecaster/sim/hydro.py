@@ -40,7 +40,7 @@ KYY_OVER_LPP = 0.25  # pitch radius of gyration (not in the paper; the usual 0.2
 # (BEM excitation, Ikeda damping, nonlinear restoring with parametric excitation) leaves the 80 s
 # roll range at 150 deg at about 0.6 of the paper's Fig. 7 while 90 and 120 deg match; this gain
 # closes that residual. Printed by the validation report; docs/simulator.md, "Calibration".
-ROLL_EXCITATION_GAIN = ((90.0, 1.0), (120.0, 1.0), (150.0, 1.7), (180.0, 1.7))
+ROLL_EXCITATION_GAIN = ((90.0, 1.0), (120.0, 1.0), (150.0, 1.45), (180.0, 1.45))
 
 
 @lru_cache(maxsize=4)

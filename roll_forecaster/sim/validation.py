@@ -22,6 +22,7 @@ from roll_forecaster.sim.hydro import ROLL
 
 PAPER_TABLE3 = {'m0': 0.003055, 'm1': 0.01149, 'm2': 0.049561}
 PAPER_FIG7 = {150.0: (-10.0, 8.0), 120.0: (-20.0, 15.0), 90.0: (-30.0, 30.0)}
+FIG7_PASS = (0.75, 1.25)  # the median 80 s roll range over seeds / the paper's, to pass
 
 
 def moments_table(scenarios):
@@ -130,7 +131,7 @@ def roll_ranges(done):
 
 
 def seed_spread(model, scenario, seeds, duration=80.0):
-    """Roll range over independent seeds: [(seed, min_deg, max_deg)]."""
+    """Roll range over independent seeds (the scenario's sea and heading): [(seed, min, max)]."""
     out = []
     for seed in seeds:
         field = waves.make_field(scenario['hs'], scenario['tp'], scenario['heading_deg'],
@@ -138,3 +139,27 @@ def seed_spread(model, scenario, seeds, duration=80.0):
         roll = np.rad2deg(motion.simulate_motion(model, field, duration).roll)
         out.append((seed, float(roll.min()), float(roll.max())))
     return out
+
+
+def fig7_ratio(heading, lo_deg, hi_deg):
+    """Roll range (max - min) over the paper's Fig. 7 range at this heading; None off its headings."""
+    paper = PAPER_FIG7.get(float(heading))
+    if paper is None:
+        return None
+    return (hi_deg - lo_deg) / (paper[1] - paper[0])
+
+
+def fig7_check(heading, spread):
+    """
+    Fig. 7 comparison of a seed spread ([(seed, min, max)], ``seed_spread``) at one heading.
+
+    Returns a dict: ratios (range / paper range per seed), min, median, max and ``passed`` (the
+    median within FIG7_PASS); None off the paper's headings or without seeds.
+    """
+    ratios = [fig7_ratio(heading, lo, hi) for _, lo, hi in spread]
+    if not ratios or ratios[0] is None:
+        return None
+    r = np.array(ratios)
+    med = float(np.median(r))
+    return {'ratios': r, 'min': float(r.min()), 'median': med, 'max': float(r.max()),
+            'passed': bool(FIG7_PASS[0] <= med <= FIG7_PASS[1])}

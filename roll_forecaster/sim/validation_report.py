@@ -16,7 +16,7 @@ from roll_forecaster.sim import scenarios as presets
 from roll_forecaster.sim.hydro import ROLL
 from roll_forecaster.sim.validation import (
     dt_convergence, linear_roll_spectrum, moments_table, PAPER_FIG7, PAPER_TABLE3, roll_decay,
-    roll_ranges, seed_spread, welch)
+    FIG7_PASS, fig7_check, fig7_ratio, roll_ranges, seed_spread, welch)
 
 FIGURE_PREFIX = 'sim_'
 
@@ -123,30 +123,47 @@ def build_report(done, kg, n_spread_seeds=10, quiet=False):
               '| dt [s] | RMS difference to dt = 0.0025 s / roll std | wall [s] |',
               '|---|---|---|']
     lines += [f'| {dt:g} | {rel:.2e} | {wall:.1f} |' for dt, rel, wall in conv]
-    # ---- roll ranges
+    # ---- roll ranges against the paper's Fig. 7
     say('roll ranges and their spread over seeds')
+    gain_txt = ', '.join(f'{h:g} deg x{g:g}' for h, g in hydro.ROLL_EXCITATION_GAIN)
     lines += ['', "## Roll per heading vs the paper's Fig. 7", '',
+              'Range = max - min of the roll over the 80 s record, over the range of the '
+              "paper's Fig. 7 at that heading (90 deg: +-30 deg; 120 deg: [-20, 15]; 150 deg: "
+              f'[-10, 8]). Pass: the median over seeds within {FIG7_PASS[0]:g}..'
+              f'{FIG7_PASS[1]:g}.', '',
+              f"- Calibration (labelled, not physics): roll excitation gain "
+              f"{'on' if model.calibrated else 'OFF'}, by heading {gain_txt} (linear in "
+              'between, 1 below 90 deg); see docs/simulator.md.', '',
               '| dataset | heading | roll min [deg] | roll max [deg] | roll std [deg] | '
-              'paper Fig. 7 | seeds: median range | seeds: widest range |',
-              '|---|---|---|---|---|---|---|---|']
-    spreads = {}
+              'paper Fig. 7 [deg] | range / paper | seeds: min / median / max range / paper | '
+              'median in band |',
+              '|---|---|---|---|---|---|---|---|---|']
+    spreads, fig7 = {}, {}
+    seeds = range(100, 100 + n_spread_seeds)
     for name, heading, lo, hi, std in roll_ranges(done):
         scenario = next(s for s in scenarios if s['name'] == name)
-        spread = seed_spread(model, scenario, range(100, 100 + n_spread_seeds),
+        spread = seed_spread(model, scenario, seeds,
                              duration=scenario['duration']) if n_spread_seeds else []
         spreads[name] = spread
         paper = PAPER_FIG7.get(float(heading))
         paper_txt = f'[{paper[0]:g}, {paper[1]:g}]' if paper else '-'
-        if spread:
-            widths = [hi_ - lo_ for _, lo_, hi_ in spread]
-            med = spread[int(np.argsort(widths)[len(widths) // 2])]
-            wide = spread[int(np.argmax(widths))]
-            seed_txt = f'[{med[1]:.1f}, {med[2]:.1f}] | [{wide[1]:.1f}, {wide[2]:.1f}]'
+        ratio = fig7_ratio(heading, lo, hi)
+        ratio_txt = f'{ratio:.2f}' if ratio is not None else '-'
+        check = fig7_check(heading, spread)
+        fig7[name] = check
+        if check is not None:
+            seed_txt = f"{check['min']:.2f} / {check['median']:.2f} / {check['max']:.2f}"
+            pass_txt = 'pass' if check['passed'] else '**FAIL**'
         else:
-            seed_txt = '- | -'
+            seed_txt, pass_txt = '-', '- (no seeds)' if paper else '-'
         lines.append(f'| {name} | {heading:g} | {lo:.1f} | {hi:.1f} | {std:.2f} | {paper_txt} | '
-                     f'{seed_txt} |')
-    lines += ['', f'Seeds: {n_spread_seeds} further independent seeds per heading, same length.']
+                     f'{ratio_txt} | {seed_txt} | {pass_txt} |')
+    if n_spread_seeds:
+        lines += ['', f'Seeds: {n_spread_seeds} further independent seeds per heading '
+                  f'({seeds.start}..{seeds.stop - 1}), same length and sea.']
+    else:
+        lines += ['', 'Seeds: none (`--spread-seeds 0`): the Fig. 7 pass/fail needs the spread; '
+                  'run with `--spread-seeds 10` (the default) for it.']
     # ---- speed
     total_sim = sum(s['duration'] + 30.0 for s, _ in done)
     total_wall = sum(run['wall_seconds'] for _, run in done)
@@ -155,7 +172,7 @@ def build_report(done, kg, n_spread_seeds=10, quiet=False):
               f'{total_wall:.1f} s wall (simulation, gauges and sensors; bag writing not '
               f'included): {total_sim / total_wall:.0f} simulated s per wall s on this machine.']
     data = {'done': done, 'model': model, 'rows': rows, 'decays': decays, 'conv': conv,
-            'spreads': spreads}
+            'spreads': spreads, 'fig7': fig7}
     return '\n'.join(lines) + '\n', data
 
 
@@ -196,6 +213,35 @@ def write_figures(data, directory):
     np.atleast_1d(axes)[-1].set_xlabel('t [s] (model scale)')
     fig.legend(loc='upper right', fontsize=7, ncol=4)
     paths.append(_save(fig, directory / f'{FIGURE_PREFIX}datasets.png'))
+
+    # one 80 s run per heading against the paper's Fig. 7 ranges
+    fig, axes = plt.subplots(len(done), 1, figsize=(10, 2.3 * len(done)), sharex=True)
+    for ax, (s, run) in zip(np.atleast_1d(axes), done):
+        roll = np.rad2deg(run['roll'])
+        paper = PAPER_FIG7.get(float(s['heading_deg']))
+        if paper is not None:
+            ax.axhspan(paper[0], paper[1], color='tab:orange', alpha=0.18, lw=0,
+                       label="paper Fig. 7 range")
+            for level in paper:
+                ax.axhline(level, color='tab:orange', lw=1.0, ls='--')
+        ax.axhline(roll.min(), color='tab:blue', lw=0.8, ls=':')
+        ax.axhline(roll.max(), color='tab:blue', lw=0.8, ls=':', label='this run: min / max')
+        ax.plot(run['imu_t'], roll, 'k', lw=0.7, label='roll (simulated)')
+        ratio = fig7_ratio(s['heading_deg'], roll.min(), roll.max())
+        check = data.get('fig7', {}).get(s['name'])
+        title = f"{s['name']} (seed {s['seed']}): heading {s['heading_deg']:g} deg"
+        if ratio is not None:
+            title += f'; range / paper {ratio:.2f}'
+        if check is not None:
+            title += (f"; {len(check['ratios'])} seeds: median {check['median']:.2f} "
+                      f"[{check['min']:.2f}, {check['max']:.2f}]")
+        ax.set_title(title, fontsize=9)
+        ax.set_ylabel('roll [deg]')
+        lim = max(abs(roll).max(), max(abs(p) for p in paper) if paper else 0) * 1.4
+        ax.set_ylim(-lim, lim)
+        ax.legend(loc='upper right', fontsize=7, ncol=3)
+    np.atleast_1d(axes)[-1].set_xlabel('t [s] (model scale)')
+    paths.append(_save(fig, directory / f'{FIGURE_PREFIX}fig7_ranges.png'))
 
     # wave spectrum (paper Fig. 8)
     s0 = done[0][0]
