@@ -17,7 +17,7 @@ rosbag2_bagfile_information:
     heading_deg: '90.0'
     hs: '0.2215'
     imu_rate: '100.0'
-    kg: '0.25'
+    kg: '0.217'
     kxx_over_beam: '0.4'
     lpp: '7.2786'
     name: '"paper_090"'
@@ -30,7 +30,7 @@ rosbag2_bagfile_information:
       Ikeda viscous roll damping, nonlinear wave-dependent roll restoring; not CFD\"\
       , \"ship\": \"KCS model scale 1:31.599 (paper Table 1), parametric KCS-like
       hull\", \"lpp\": 7.2786, \"beam\": 1.019, \"draft\": 0.3418, \"displacement\"\
-      : 1.649, \"kxx_over_beam\": 0.4, \"kg\": 0.25, \"speed\": 2.196, \"hs\": 0.2215,
+      : 1.649, \"kxx_over_beam\": 0.4, \"kg\": 0.217, \"speed\": 2.196, \"hs\": 0.2215,
       \"tp\": 2.16, \"spectrum\": \"Pierson-Moskowitz (paper eq. 15)\", \"heading_deg\"\
       : 90.0, \"heading_convention\": \"180 = head seas, 90 = waves from port\", \"\
       seed\": 3, \"components\": 240, \"duration\": 80.0, \"short_crested\": false,
