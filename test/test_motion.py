@@ -83,3 +83,29 @@ def test_roll_spectrum_peaks_where_the_transfer_function_says(model):
     assert measured == pytest.approx(predicted, abs=0.12)
     # and the variance agrees with the linear prediction within 30 %
     assert np.var(result.roll) == pytest.approx(np.sum(linear * np.gradient(grid)), rel=0.3)
+
+
+def test_roll_excitation_calibration_is_labelled_and_only_in_bow_seas(model):
+    # the labelled calibration: 1 up to 120 deg, the table's gain at 150 deg, the BEM bare without
+    w = np.array([2.2, 3.0])
+    for heading, gain in ((90.0, 1.0), (120.0, 1.0), (150.0, hydro.ROLL_EXCITATION_GAIN[2][1]),
+                          (210.0, hydro.ROLL_EXCITATION_GAIN[2][1]), (30.0, 1.0)):
+        mu = np.full(2, np.deg2rad(heading))
+        bare = model.excitation_transfer(w, mu, calibrated=False)
+        calibrated = model.excitation_transfer(w, mu)
+        np.testing.assert_allclose(calibrated[:, ROLL], gain * bare[:, ROLL])
+        np.testing.assert_allclose(np.delete(calibrated, ROLL, 1), np.delete(bare, ROLL, 1))
+
+
+def test_default_loading_gives_the_papers_roll_period():
+    # paper: roll period "around 11 s" at full scale (1.96 s at 1:31.599)
+    period = hydro.HullModel().linear_roll_period()
+    assert period * np.sqrt(31.599) == pytest.approx(11.0, abs=0.4)
+
+
+def test_fig7_check_passes_on_the_median():
+    spread = [(s, -0.5 * w, 0.5 * w) for s, w in enumerate((10.0, 18.0, 30.0))]
+    check = validation.fig7_check(150.0, spread)
+    assert check['median'] == pytest.approx(1.0) and check['passed']
+    assert not validation.fig7_check(150.0, spread[:1])['passed']
+    assert validation.fig7_check(135.0, spread) is None

@@ -2,9 +2,10 @@
 Hydrodynamic model of the KCS-like hull: BEM coefficients, memory kernels, damping and restoring.
 
 Everything here is derived from the shipped BEM file (``data/kcs_bem.npz``, see ``bem``) and the
-hull geometry (``hull``); nothing is scaled by a tuning factor. Degrees of freedom, in this order,
-at the centre of gravity G = (x_G, 0, KG - T) in base_link: sway (m, +y to port), heave (m, +z up),
-roll (rad, starboard down +), pitch (rad, bow down +).
+hull geometry (``hull``); nothing is scaled by a tuning factor except one labelled calibration,
+``ROLL_EXCITATION_GAIN`` (the roll excitation in bow-quartering seas, see its comment).
+Degrees of freedom, in this order, at the centre of gravity G = (x_G, 0, KG - T) in base_link:
+sway (m, +y to port), heave (m, +z up), roll (rad, starboard down +), pitch (rad, bow down +).
 
 - Re-referencing: the BEM ran about (x_G, 0, 0); for a rotation centre d = z_G below/above it the
   sway-roll block transforms with T = [[1, d], [0, 1]]: A' = T^T A T, F' = T^T F (heave-pitch are

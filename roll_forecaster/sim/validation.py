@@ -142,7 +142,7 @@ def seed_spread(model, scenario, seeds, duration=80.0):
 
 
 def fig7_ratio(heading, lo_deg, hi_deg):
-    """Roll range (max - min) over the paper's Fig. 7 range at this heading; None off its headings."""
+    """Roll range (max - min) over the paper's Fig. 7 range at this heading (None off them)."""
     paper = PAPER_FIG7.get(float(heading))
     if paper is None:
         return None

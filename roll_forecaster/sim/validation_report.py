@@ -15,8 +15,8 @@ from roll_forecaster.sim import hydro, waves
 from roll_forecaster.sim import scenarios as presets
 from roll_forecaster.sim.hydro import ROLL
 from roll_forecaster.sim.validation import (
-    dt_convergence, linear_roll_spectrum, moments_table, PAPER_FIG7, PAPER_TABLE3, roll_decay,
-    FIG7_PASS, fig7_check, fig7_ratio, roll_ranges, seed_spread, welch)
+    dt_convergence, fig7_check, FIG7_PASS, fig7_ratio, linear_roll_spectrum, moments_table,
+    PAPER_FIG7, PAPER_TABLE3, roll_decay, roll_ranges, seed_spread, welch)
 
 FIGURE_PREFIX = 'sim_'
 
@@ -131,7 +131,7 @@ def build_report(done, kg, n_spread_seeds=10, quiet=False):
               "paper's Fig. 7 at that heading (90 deg: +-30 deg; 120 deg: [-20, 15]; 150 deg: "
               f'[-10, 8]). Pass: the median over seeds within {FIG7_PASS[0]:g}..'
               f'{FIG7_PASS[1]:g}.', '',
-              f"- Calibration (labelled, not physics): roll excitation gain "
+              '- Calibration (labelled, not physics): roll excitation gain '
               f"{'on' if model.calibrated else 'OFF'}, by heading {gain_txt} (linear in "
               'between, 1 below 90 deg); see docs/simulator.md.', '',
               '| dataset | heading | roll min [deg] | roll max [deg] | roll std [deg] | '
@@ -221,7 +221,7 @@ def write_figures(data, directory):
         paper = PAPER_FIG7.get(float(s['heading_deg']))
         if paper is not None:
             ax.axhspan(paper[0], paper[1], color='tab:orange', alpha=0.18, lw=0,
-                       label="paper Fig. 7 range")
+                       label='paper Fig. 7 range')
             for level in paper:
                 ax.axhline(level, color='tab:orange', lw=1.0, ls='--')
         ax.axhline(roll.min(), color='tab:blue', lw=0.8, ls=':')
