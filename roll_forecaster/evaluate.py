@@ -18,7 +18,7 @@ import sys
 
 from roll_forecaster import CHANNELS, cli
 from roll_forecaster.data import gaps
-from roll_forecaster.forecast import report, study_figures, study_run
+from roll_forecaster.forecast import report, study_change, study_figures, study_run
 from roll_forecaster.forecast.settings import Settings
 from roll_forecaster.ros import install
 import torch
@@ -32,14 +32,21 @@ def studies_command(args):
     out = pathlib.Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     study_figures.write_figures(out, figures, results, dt)
-    report.write(out, results)
+    if args.before:
+        study_change.attach(results, args.before, args.before_label)
+    report.write(out, results, study_change.section(results))
     for line in report.closing_lines(results):
         print(line)
 
 
 def report_command(args):
     """Write results.md again from results.json (no training)."""
-    for line in report.closing_lines(report.rewrite(args.results, args.out)):
+    if args.before:  # keep the earlier run in results.json, then write results.md from it
+        results = study_change.attach(json.loads(pathlib.Path(args.results).read_text()),
+                                      args.before, args.before_label)
+        pathlib.Path(args.results).write_text(json.dumps(results, indent=1))
+    for line in report.closing_lines(report.rewrite(args.results, args.out,
+                                                    study_change.section)):
         print(line)
 
 
@@ -111,6 +118,12 @@ def main(argv=None):
                                 formatter_class=parser.formatter_class)
     again.add_argument('--results', default='docs/results.json')
     again.add_argument('--out', default='docs/results.md')
+    for sub in (run, again):
+        sub.add_argument('--before', metavar='JSON',
+                         help="an earlier run's results.json: results.md gets a before/after "
+                         "section with the paper's claims counted on both (kept in results.json)")
+        sub.add_argument('--before-label', default='an earlier run',
+                         help='what the earlier run was, for the section title')
     bag = commands.add_parser(
         'bag', help="run the live forecaster over a bag (the node's adaptive mixture by "
         'default) and score its second half beside each expert, ARX fitted on the first half '

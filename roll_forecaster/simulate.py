@@ -95,6 +95,8 @@ def build_parser():
                    help='write the validation report (markdown) to this file')
     p.add_argument('--spread-seeds', type=int, default=10,
                    help='validation: further seeds per heading for the roll-range spread')
+    p.add_argument('--spread-first-seed', type=int, default=100,
+                   help='validation: the first of those seeds (fresh seeds: one nobody tuned to)')
     p.add_argument('--quiet', action='store_true', help='no progress output')
     timing.add_arguments(p)
     return p
@@ -146,7 +148,8 @@ def main(argv=None):
     if args.validate or args.figures or args.report:
         from roll_forecaster.sim import validation_report
         validation_report.main_report(done, figures=args.figures, report=args.report, kg=args.kg,
-                                      quiet=args.quiet, n_spread_seeds=max(0, args.spread_seeds))
+                                      quiet=args.quiet, n_spread_seeds=max(0, args.spread_seeds),
+                                      first_spread_seed=args.spread_first_seed)
     return 0
 
 

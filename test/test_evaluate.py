@@ -40,7 +40,8 @@ def study_run(tmp_path_factory):
                                       amplitude=amplitude))
     result = run_tool('studies', '--quick', '--paper-dir', str(root / 'paper'),
                       '--benchmark-dir', str(root / 'bench'), '--out-dir', str(root / 'docs'),
-                      '--models-dir', str(root / 'models'))
+                      '--models-dir', str(root / 'models'),
+                      '--intervals-dir', str(root / 'intervals'))  # none: not the checkout's
     return root, result
 
 
@@ -81,6 +82,38 @@ def test_report_rewrites_the_same_markdown_from_the_json(study_run, tmp_path):
                       str(tmp_path / 'again.md'))
     assert result.returncode == 0, result.stderr
     assert (tmp_path / 'again.md').read_text() == (root / 'docs' / 'results.md').read_text()
+
+
+def test_report_before_after_counts_the_papers_claims_on_both_runs(study_run, tmp_path):
+    """A data change (issue 32): results.md gets the before/after tables and the claims."""
+    from roll_forecaster.forecast import study_change
+    root, _ = study_run
+    after = json.loads((root / 'docs' / 'results.json').read_text())
+    before = json.loads(json.dumps(after))
+    for heading in HEADINGS:  # an earlier run in which the LSTM won every heading
+        row = before['study2']['benchmark'][heading]
+        row['lstm']['mean'] = min(row['cnn']['mean'], row['convlstmpnet']['mean']) / 2
+        row['lstm']['std'] = 0.0
+    (tmp_path / 'before.json').write_text(json.dumps(before))
+    (tmp_path / 'results.json').write_text(json.dumps(after))
+    result = run_tool('report', '--results', str(tmp_path / 'results.json'), '--out',
+                      str(tmp_path / 'results.md'), '--before', str(tmp_path / 'before.json'),
+                      '--before-label', 'the old sea')
+    assert result.returncode == 0, result.stderr
+    text = (tmp_path / 'results.md').read_text()
+    assert '## Before and after: the old sea' in text
+    assert 'Table 6 (benchmark data), roll + waves, p = 20: before → after' in text
+    kept = json.loads((tmp_path / 'results.json').read_text())
+    assert kept['before']['label'] == 'the old sea' and 'before' not in kept['before']['results']
+    counted = {c[0]: c[1:] for c in study_change.claims(after, 'benchmark')}
+    best = counted['ConvLSTMPNet is the best of CNN / LSTM / ConvLSTMPNet']
+    assert f'| ConvLSTMPNet is the best of CNN / LSTM / ConvLSTMPNet | 0 of 3 | ' \
+        f'{best[0]} of 3 | 2 of 2 |' in text
+    # rewriting from the kept json gives the same page without --before
+    result = run_tool('report', '--results', str(tmp_path / 'results.json'), '--out',
+                      str(tmp_path / 'again.md'))
+    assert result.returncode == 0, result.stderr
+    assert (tmp_path / 'again.md').read_text() == text
 
 
 def test_evaluate_bag_scores_every_window(tmp_path):

@@ -244,21 +244,26 @@ def closing_lines(results):
     return rows
 
 
-def write_markdown(path, results, intervals_json):
-    """Write results.md: ``markdown`` and the coverage section of ``intervals_json`` if any."""
-    pathlib.Path(path).write_text(
-        markdown(results) + interval_report.results_section(intervals_json))
+def write_markdown(path, results, intervals_json, extra=()):
+    """Write results.md: ``markdown``, the ``extra`` lines, intervals_json's coverage section."""
+    text = markdown(results) + ('\n'.join(extra) + '\n' if extra else '')
+    pathlib.Path(path).write_text(text + interval_report.results_section(intervals_json))
 
 
-def write(out_dir, results):
+def write(out_dir, results, extra=()):
     """Write results.json and results.md (with intervals.json's section) to ``out_dir``."""
     out = pathlib.Path(out_dir)
     (out / 'results.json').write_text(json.dumps(results, indent=1))
-    write_markdown(out / 'results.md', results, out / 'intervals.json')
+    write_markdown(out / 'results.md', results, out / 'intervals.json', extra)
 
 
-def rewrite(results_json, out):
-    """Write results.md to ``out`` again from results.json (no training); return the results."""
+def rewrite(results_json, out, sections=lambda results: ()):
+    """
+    Write results.md to ``out`` again from results.json (no training); return the results.
+
+    ``sections(results)`` gives the extra lines (the before/after section, ``study_change``).
+    """
     results = json.loads(pathlib.Path(results_json).read_text())
-    write_markdown(out, results, pathlib.Path(results_json).with_name('intervals.json'))
+    write_markdown(out, results, pathlib.Path(results_json).with_name('intervals.json'),
+                   sections(results))
     return results

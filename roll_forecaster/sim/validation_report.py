@@ -25,7 +25,7 @@ def _fmt_e(gen, theory):
     return f'{gen:.6g} | {100 * (gen / theory - 1):+.3f} %'
 
 
-def build_report(done, kg, n_spread_seeds=10, quiet=False):
+def build_report(done, kg, n_spread_seeds=10, quiet=False, first_spread_seed=100):
     """Compute every validation quantity; returns (markdown text, data for the figures)."""
 
     def say(msg):
@@ -139,7 +139,7 @@ def build_report(done, kg, n_spread_seeds=10, quiet=False):
               'median in band |',
               '|---|---|---|---|---|---|---|---|---|']
     spreads, fig7 = {}, {}
-    seeds = range(100, 100 + n_spread_seeds)
+    seeds = range(first_spread_seed, first_spread_seed + n_spread_seeds)
     for name, heading, lo, hi, std in roll_ranges(done):
         scenario = next(s for s in scenarios if s['name'] == name)
         spread = seed_spread(model, scenario, seeds,
@@ -315,9 +315,11 @@ def write_figures(data, directory):
     return paths
 
 
-def main_report(done, figures=None, report=None, kg=0.217, quiet=False, n_spread_seeds=10):
+def main_report(done, figures=None, report=None, kg=0.217, quiet=False, n_spread_seeds=10,
+                first_spread_seed=100):
     """Print the validation report; optionally write it (markdown) and the figures."""
-    text, data = build_report(done, kg, n_spread_seeds=n_spread_seeds, quiet=quiet)
+    text, data = build_report(done, kg, n_spread_seeds=n_spread_seeds, quiet=quiet,
+                              first_spread_seed=first_spread_seed)
     print(text)
     if report is not None:
         pathlib.Path(report).parent.mkdir(parents=True, exist_ok=True)
