@@ -17,6 +17,7 @@
     mixture_warmup: 20
     error_window: 200               # whole-horizon error vectors kept for the band and probabilities
     interval_warmup: 100            # of them matured before the band and probabilities use them
+    interval_tracking: 0.0025       # gain of the band's tracked tails per step (0: plain window quantiles)
     max_future_stamp: 1.0           # s: stamps further ahead of the node clock are rejected
     runtime: auto                   # auto | onnxruntime | torchscript (auto: ONNX Runtime if it matches)
     imu_topic: imu                  # sensor_msgs/Imu, roll from the orientation quaternion

@@ -76,7 +76,7 @@ def adaptive_setup(args):
         interval_level=args.interval_level, channels=tuple(args.channels.split(',')),
         dt=args.dt, lookback=args.lookback, horizon=args.horizon, gap_factor=args.gap_factor,
         max_input_staleness=args.max_gap, error_window=args.error_window,
-        interval_warmup=args.interval_warmup,
+        interval_warmup=args.interval_warmup, interval_tracking=args.interval_tracking,
         roll_limits=tuple(float(v) for v in args.roll_limits.split(',')))
     return experts, settings
 
@@ -159,6 +159,8 @@ def main(argv=None):
                          help='whole-horizon errors of the predictive distribution')
         sub.add_argument('--interval-warmup', type=int, default=Settings.interval_warmup,
                          help='matured whole-horizon errors before it serves')
+        sub.add_argument('--interval-tracking', type=float, default=Settings.interval_tracking,
+                         help="the node's interval_tracking: gain of the band's tracked tails")
         sub.add_argument('--json', help='also write the scores here')
     args = parser.parse_args(argv)
     torch.set_num_threads(1)

@@ -157,13 +157,18 @@ def test_evaluate_bag_scores_through_the_node_runtime_without_torch():
     assert done.returncode == 0, done.stderr
     rmse, torch_loaded = json.loads(done.stdout.splitlines()[-1])
     assert not torch_loaded
-    # The same forecasts as the TorchScript module (the old path) within the parity bound.
+    # The node's numbers: the stored graph's forecasts, run here in this process, to the parity
+    # bound; the TorchScript module (the old path) within what save accepted for the graph's
+    # 8-bit dense layers (artifact.COMPACT_TOLERANCE_RAD), its RMSE within 1 %.
     from roll_forecaster.forecast import runtime, scoring
     module, meta = artifact.load(root / model)
     through_torch = scoring.offline_forecasts(module, meta, root / bag)
     through_onnx = scoring.offline_forecasts(runtime.load(root / model).runner, meta, root / bag)
     assert through_torch.keys() == through_onnx.keys()
-    assert max(np.max(np.abs(through_torch[k] - through_onnx[k])) for k in through_torch) <= 1e-5
+    assert max(np.max(np.abs(through_torch[k] - through_onnx[k]))
+               for k in through_torch) <= artifact.COMPACT_TOLERANCE_RAD
     truth = scoring.roll_on_grid(root / bag, meta['dt'])
+    onnx = np.degrees(scoring.per_step_rmse(through_onnx, truth, meta['p'])[0])
+    np.testing.assert_allclose(rmse, onnx, atol=np.degrees(runtime.PARITY_RAD))
     old = np.degrees(scoring.per_step_rmse(through_torch, truth, meta['p'])[0])
-    np.testing.assert_allclose(rmse, old, atol=1e-6)
+    np.testing.assert_allclose(rmse, old, rtol=0.01)

@@ -77,7 +77,8 @@ def test_no_model_runs_the_rls_experts_alone_with_the_dt_lookback_and_horizon_gi
     bounded = [tick for tick in sorted(made) if made[tick] is not None]
     assert bounded and bounded == sorted(made)[len(made) - len(bounded):]
     assert bounded[0] == first + SETTINGS.interval_warmup - 1 + forecaster.p
-    assert forecaster.interval_source() == 'the last 200 whole-horizon errors, level=0.9'
+    assert forecaster.interval_source() == ('the last 200 whole-horizon errors, level=0.9, tails '
+                                            'tracked (gain 0.0025)')
 
 
 def test_without_a_model_or_an_rls_expert_there_is_nothing_to_forecast_with():

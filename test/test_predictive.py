@@ -124,3 +124,54 @@ def test_scores_of_the_probabilities_and_the_band():
     assert np.isnan(scores[1]['brier_ratio'])  # always quiet: climatology is perfect too
     band = ps.band_sharpness(actual - 0.3, actual + 0.3, actual, actual, 0.9)
     assert band['coverage_per_step'] == [1.0, 1.0] and band['narrowest_constant_width_deg'] == 0
+
+
+def _coverage_under_drifting_volatility(tracking, ticks=6000, p=3, seed=5):
+    """Band coverage per step when the error scale wanders (volatility clusters, a growing sea)."""
+    rng = np.random.default_rng(seed)
+    log_scale = np.zeros(ticks)
+    for k in range(1, ticks):  # AR(1) log-volatility plus a slow build-up: not exchangeable
+        log_scale[k] = 0.995 * log_scale[k - 1] + 0.1 * rng.standard_normal()
+    truth = np.exp(log_scale + np.linspace(0.0, 1.5, ticks)) * rng.standard_normal(ticks)
+    errors = HorizonErrors(p=p, size=200, warmup=100, tracking=tracking, level=0.9)
+    forecast, bands = np.zeros(p), {}
+    for tick in range(ticks):
+        errors.observe(tick, truth[tick])
+        errors.issue(tick, forecast)
+        band = errors.band(forecast, 0.9)
+        if band is not None:
+            bands[tick] = band
+    hits = [[band[0][j] <= truth[tick + 1 + j] <= band[1][j] for j in range(p)]
+            for tick, band in bands.items() if tick + p < ticks]
+    return np.mean(hits, axis=0), errors
+
+
+def test_tracked_tails_keep_the_level_where_the_windows_errors_drift():
+    """Adaptive conformal (issue 33): the plain window under-covers a building sea; tracked not."""
+    plain, _ = _coverage_under_drifting_volatility(0.0)
+    tracked, errors = _coverage_under_drifting_volatility(0.01)
+    assert plain.mean() < 0.89  # the 200 newest errors lag a sea that builds
+    assert np.all(np.abs(tracked - 0.9) <= 0.01), tracked
+    assert np.abs(tracked - 0.9).max() < np.abs(plain - 0.9).max()
+    assert np.all((errors.tails >= 0) & (errors.tails <= 0.5))
+
+
+def test_tracking_off_is_the_plain_band_and_a_new_level_starts_the_tails_again():
+    rng = np.random.default_rng(1)
+    truth = rng.standard_normal(400)
+    plain = HorizonErrors(p=2, size=50, warmup=10)
+    tracked = HorizonErrors(p=2, size=50, warmup=10, tracking=0.02, level=0.9)
+    for tick, value in enumerate(truth):
+        for errors in (plain, tracked):
+            errors.observe(tick, value)
+            errors.issue(tick, np.zeros(2))
+    # another level than the tracked one: the window's plain conformal band
+    for lower, upper in zip(plain.band(np.zeros(2), 0.8), tracked.band(np.zeros(2), 0.8)):
+        np.testing.assert_allclose(lower, upper)
+    assert not np.allclose(tracked.tails, 0.05)  # it moved off the start
+    tracked.set_level(0.8)
+    assert np.allclose(tracked.tails, 0.1)
+    tracked.reset()
+    assert np.allclose(tracked.tails, 0.1) and not tracked.banded.any()
+    with pytest.raises(ValueError):
+        HorizonErrors(p=2, size=5, warmup=1, tracking=1.5)

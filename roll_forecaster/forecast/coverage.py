@@ -24,7 +24,8 @@ class IntervalTracking:
     def _start_intervals(self):
         """Make the predictive distribution (empty) once p and the inputs are known."""
         s = self.settings
-        self.errors = HorizonErrors(self.p, s.error_window, s.interval_warmup)
+        self.errors = HorizonErrors(self.p, s.error_window, s.interval_warmup,
+                                    s.interval_tracking, s.interval_level)
         self.limits = tuple(float(limit) for limit in s.roll_limits)
         self.exceedance_out = np.empty((len(self.limits), self.p + 1))
 
@@ -74,7 +75,9 @@ class IntervalTracking:
         if not self.ready:
             return 'none: nothing forecasts on these inputs'
         distribution = (f'the last {min(self.errors.count, s.error_window)} whole-horizon '
-                        f'errors, level={s.interval_level:g}')
+                        f'errors, level={s.interval_level:g}'
+                        + (f', tails tracked (gain {s.interval_tracking:g})'
+                           if s.interval_tracking else ''))
         if self.errors.ready:
             return distribution
         waiting = (f'{self.errors.count}/{s.interval_warmup} whole-horizon errors so far, then '
@@ -87,5 +90,7 @@ class IntervalTracking:
         return f'none until {waiting}'
 
     def set_interval_level(self, level):
-        """Coverage of the published band."""
+        """Coverage of the published band (tracked tails start again from it)."""
         self.settings.interval_level = level
+        if getattr(self, 'errors', None) is not None:
+            self.errors.set_level(level)

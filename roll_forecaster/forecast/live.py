@@ -78,7 +78,7 @@ class LiveForecaster(InputChoice, SampleIntake, AdaptiveMixture, IntervalTrackin
         for name in ('runtime', 'gauge_names', 'channels', 'rls_forgetting', 'rls_ridge',
                      'mixture_discount', 'mixture_eta_scale', 'dt', 'horizon', 'lookback',
                      'gap_factor', 'input_settle', 'rls_warmup', 'interval_warmup',
-                     'error_window', 'roll_limits'):
+                     'error_window', 'interval_tracking', 'roll_limits'):
             reason = check_setting(name, getattr(settings, name))
             if reason:
                 raise UserError(reason)

@@ -9,6 +9,15 @@ t+1..t+p, with the correlation between the steps' errors kept. From them:
 
 - ``band``: per step, the equal-tailed interval of the signed errors at ``level``, with the
   finite-sample conformal ranks floor((n + 1)(1 - level)/2) and ceil((n + 1)(1 + level)/2);
+  with ``tracking`` > 0 each tail's miscoverage per step is tracked instead (adaptive conformal
+  inference, Gibbs and Candes 2021): each issued forecast keeps the band it was issued with (the
+  kept errors' order statistics at each step's tracked tails); when its vector matures, each
+  tail moves by ``tracking`` x (its target
+  (1 - level)/2 minus 1 if the error fell beyond that tail, else 0), kept within [0, 1/2] (the
+  kept errors' whole range .. their median). While a tail stays inside those limits, its miss
+  frequency over any T matured vectors is within (1/2 + tracking) / (tracking T) of its target,
+  whatever the errors do (their bound): the band keeps its level when the window's errors are
+  not exchangeable with the next ones (errors correlated in time, a sea that changes);
 - ``exceedance``: for each limit L, P(|roll| > L) at each step and P(|roll| <= L at every step
   of the horizon), each the midpoint (c + 1/2)/(n + 1) of the conformal bounds
   [c/(n + 1), (c + 1)/(n + 1)] on the count c of the n trajectories with the event.
@@ -28,10 +37,15 @@ NO_TICK = np.iinfo(np.int64).min  # an empty slot of the rings: no grid tick is 
 class HorizonErrors:
     """The last ``size`` whole-horizon error vectors of a forecaster; their band, probabilities."""
 
-    def __init__(self, p, size=500, warmup=100):
+    def __init__(self, p, size=500, warmup=100, tracking=0.0, level=0.9):
         if not 1 <= warmup <= size:
             raise ValueError(f'warmup {warmup} must be in 1..size ({size})')
+        if not 0.0 <= tracking < 1.0:
+            raise ValueError(f'tracking {tracking} must be in [0, 1)')
         self.p, self.size, self.warmup = int(p), int(size), int(warmup)
+        self.tracking = float(tracking)
+        self.tails = np.empty((2, self.p))  # tracked miscoverage of the lower and upper tail
+        self.level = float(level)
         self.errors = np.zeros((self.p, self.size))  # a column per vector: rows are steps
         self.scratch = np.empty((self.p, self.size))
         self.peaks = np.empty(self.size)
@@ -39,6 +53,9 @@ class HorizonErrors:
         self.forecasts = np.zeros((ring, self.p))
         self.forecast_tick = np.full(ring, NO_TICK, dtype=np.int64)
         self.truths = np.zeros(ring)
+        self.issued = np.zeros((ring, 2, self.p))  # tracked: the band offsets each was issued with
+        self.banded = np.zeros(ring, dtype=bool)  # ... if the band served when it was issued
+        self.last_slot = 0
         self.truth_tick = np.full(ring, NO_TICK, dtype=np.int64)
         self.offsets = np.arange(1, self.p + 1)
         self.reset()
@@ -46,8 +63,15 @@ class HorizonErrors:
     def reset(self):
         """Forget every error and every forecast waiting for its truths (a restarted grid)."""
         self.count = 0  # vectors matured since the reset (the newest ``size`` are kept)
+        self.tails[:] = (1.0 - self.level) / 2.0
         self.forecast_tick[:] = NO_TICK
         self.truth_tick[:] = NO_TICK
+        self.banded[:] = False
+
+    def set_level(self, level):
+        """Set the band's level; the tracked tails start again from its (1 - level) / 2."""
+        self.level = float(level)
+        self.tails[:] = (1.0 - self.level) / 2.0
 
     @property
     def ready(self):
@@ -69,7 +93,10 @@ class HorizonErrors:
         ticks = start + self.offsets
         slots = ticks % ring
         if (self.truth_tick[slots] == ticks).all():
-            self.errors[:, self.count % self.size] = self.truths[slots] - self.forecasts[slot]
+            error = self.truths[slots] - self.forecasts[slot]
+            if self.tracking and self.banded[slot]:
+                self._track(error, self.issued[slot])
+            self.errors[:, self.count % self.size] = error
             self.count += 1
         self.forecast_tick[slot] = NO_TICK
 
@@ -78,16 +105,45 @@ class HorizonErrors:
         slot = tick % len(self.forecasts)
         self.forecasts[slot] = forecast
         self.forecast_tick[slot] = tick
+        self.last_slot = slot
+        self.banded[slot] = bool(self.tracking) and self.ready
+        if self.banded[slot]:  # the band this forecast is issued with, at the tracked tails
+            self.issued[slot] = self._offsets(None)
+
+    def _ranks(self, n, level=None):
+        """Return the band's order statistics (1-based), [p] each: tracked, or at ``level``."""
+        if level is None:
+            low = np.floor((n + 1) * self.tails[0])
+            high = np.ceil((n + 1) * (1.0 - self.tails[1]))
+        else:
+            low = np.full(self.p, np.floor((n + 1) * (1.0 - level) / 2.0))
+            high = np.full(self.p, np.ceil((n + 1) * (1.0 + level) / 2.0))
+        return np.clip(low, 1, n).astype(np.int64), np.clip(high, 1, n).astype(np.int64)
+
+    def _offsets(self, level):
+        """Return [2, p]: the band's lower and upper error offsets (tracked, or at ``level``)."""
+        n = min(self.count, self.size)
+        low, high = self._ranks(n, level)
+        ordered = np.sort(self.errors[:, :n], axis=1)  # here faster than a partition
+        steps = np.arange(self.p)
+        return np.stack((ordered[steps, low - 1], ordered[steps, high - 1]))
+
+    def _track(self, error, issued):
+        """Move each step's tracked tails by whether the band ``issued`` held ``error``."""
+        target = (1.0 - self.level) / 2.0
+        self.tails[0] += self.tracking * (target - (error < issued[0]))
+        self.tails[1] += self.tracking * (target - (error > issued[1]))
+        np.clip(self.tails, 0.0, 0.5, out=self.tails)  # the kept errors' range .. the median
 
     def band(self, forecast, level):
         """Return (lower, upper), [p] each, around ``forecast`` at ``level``; None before ready."""
         if not self.ready:
             return None
-        n = min(self.count, self.size)
-        low = min(max(int(np.floor((n + 1) * (1.0 - level) / 2.0)), 1), n)
-        high = min(max(int(np.ceil((n + 1) * (1.0 + level) / 2.0)), 1), n)
-        ordered = np.sort(self.errors[:, :n], axis=1)  # here faster than a partition
-        return forecast + ordered[:, low - 1], forecast + ordered[:, high - 1]
+        if self.tracking and level == self.level and self.banded[self.last_slot]:
+            offsets = self.issued[self.last_slot]  # the last issued forecast's tracked band
+        else:
+            offsets = self._offsets(level)
+        return forecast + offsets[0], forecast + offsets[1]
 
     def exceedance(self, forecast, limits, out=None):
         """

@@ -56,6 +56,9 @@ class Settings:
     # error vectors; it gives the band and the probabilities once interval_warmup have matured.
     error_window: int = 200
     interval_warmup: int = 100
+    # Each tail of the band tracks its miscoverage per step with this gain (0: the window's
+    # plain conformal quantiles; forecast.predictive, docs/node.md).
+    interval_tracking: float = 0.0025
     roll_limits: tuple = (math.radians(5.0), math.radians(10.0))  # rad: exceedance limits
 
 
@@ -73,6 +76,8 @@ def check_setting(name, value, meta=None):
     if name in ('horizon', 'lookback', 'rls_warmup', 'interval_warmup',
                 'error_window') and not value >= 1:
         return f'{name} {value} must be at least 1'
+    if name == 'interval_tracking' and not 0.0 <= value < 1.0:
+        return f'interval_tracking {value} must be in [0, 1)'
     if name == 'roll_limits':
         values = list(value)
         if not 1 <= len(values) <= MAX_ROLL_LIMITS or len(set(values)) != len(values) or not all(

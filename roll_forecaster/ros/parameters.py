@@ -33,7 +33,7 @@ SETTINGS = ('runtime', 'gauge_names', 'channels', 'dt', 'lookback', 'horizon', '
             'gauge_frozen_after', 'interval_level', 'max_future_stamp', 'rls_expert',
             'rls_long', 'rls_stacked', 'rls_forgetting', 'rls_ridge', 'rls_warmup',
             'mixture_discount', 'mixture_eta_scale', 'mixture_scale_free', 'mixture_warmup',
-            'error_window', 'interval_warmup', 'roll_limits')
+            'error_window', 'interval_warmup', 'interval_tracking', 'roll_limits')
 DEFAULT_EXPERTS = list(SHIPPED_EXPERTS)
 DEFAULT_ROLL_LIMITS = [math.radians(5.0), math.radians(10.0)]
 DEFAULTS = Settings()
@@ -110,6 +110,10 @@ PARAMETERS = {
     'error_window': (DEFAULTS.error_window, _descriptor(
         'whole-horizon error vectors kept for the band and the exceedance probabilities (the '
         'newest)')),
+    'interval_tracking': (DEFAULTS.interval_tracking, _descriptor(
+        'gain with which each tail of the band tracks its miscoverage per step (adaptive '
+        "conformal: the band keeps interval_level where the window's errors drift); 0: the "
+        "window's plain conformal quantiles", low=0.0, high=0.5)),
     'runtime': ('auto', _descriptor(
         "inference runtime: auto (ONNX Runtime on the file's ONNX graph when it reproduces "
         'the outputs stored with it, else TorchScript through torch), onnxruntime or '
