@@ -25,19 +25,14 @@ def claims(results, name):
     """
     Count the paper's claims on one data set (``name``: 'paper' or 'benchmark') of a run.
 
-    Returns [(claim, count, cases, paper's count or None)]: how many (heading, p) cases or
-    headings bear the claim out.
+    Returns [(claim, count, cases, paper's count or None, failing)]: how many (heading, p)
+    cases or headings bear the claim out, and the names of those that do not.
     """
     study1, study2 = results['study1'][name], results['study2'][name]
     cases = [(h, p) for h in study1 for p in study1[h]]
     lstm = {(h, p): {f: study1[h][p][f]['lstm'] for f in FEATURES} for h, p in cases}
     paper5 = {(h, p): PAPER_TABLE5[h][p] for h, p in cases}
-    both = sum(_best(lstm[c], FEATURES, lambda s: s['mean']) == 'roll+waves' for c in cases)
-    roll_over_waves = sum(lstm[c]['roll']['mean'] < lstm[c]['waves']['mean'] for c in cases)
-    paper_roll_over_waves = sum(paper5[c]['roll'] < paper5[c]['waves'] for c in cases)
     headings = list(study2)
-    conv_best = sum(_best(study2[h], PAPER_ARCHS, lambda s: s['mean']) == 'convlstmpnet'
-                    for h in headings)
     paper6 = [h for h in headings if h in PAPER_TABLE6]
     paper_conv_best = sum(min(PAPER_ARCHS, key=lambda a: PAPER_TABLE6[h][a]) == 'convlstmpnet'
                           for h in paper6)
@@ -46,21 +41,34 @@ def claims(results, name):
         conv, rival = study2[h]['convlstmpnet'], study2[h][other]
         return conv['mean'] + conv['std'] < rival['mean'] - rival['std']
 
-    beats_arx = sum(min(study2[h][a]['mean'] for a in PAPER_ARCHS) < study2[h]['arx']['mean']
-                    for h in headings)
-    return [
-        ('LSTM: roll + waves is the best feature space', both, len(cases), len(cases)),
-        ('LSTM: roll alone beats waves alone', roll_over_waves, len(cases),
-         paper_roll_over_waves),
-        ('ConvLSTMPNet is the best of CNN / LSTM / ConvLSTMPNet', conv_best, len(headings),
+    by_case = [
+        ('LSTM: roll + waves is the best feature space', cases, lambda c: _best(
+            lstm[c], FEATURES, lambda s: s['mean']) == 'roll+waves', len(cases)),
+        ('LSTM: roll alone beats waves alone', cases,
+         lambda c: lstm[c]['roll']['mean'] < lstm[c]['waves']['mean'],
+         sum(paper5[c]['roll'] < paper5[c]['waves'] for c in cases)),
+        ('ConvLSTMPNet is the best of CNN / LSTM / ConvLSTMPNet', headings,
+         lambda h: _best(study2[h], PAPER_ARCHS, lambda s: s['mean']) == 'convlstmpnet',
          f'{paper_conv_best} of {len(paper6)}'),
-        ('ConvLSTMPNet beats the LSTM by more than one seed std each', sum(
-            clear_win(h, 'lstm') for h in headings), len(headings), None),
-        ('ConvLSTMPNet beats the CNN by more than one seed std each', sum(
-            clear_win(h, 'cnn') for h in headings), len(headings), None),
-        ('the best of the paper networks beats ARX (same windows)', beats_arx, len(headings),
+        ('ConvLSTMPNet beats the LSTM by more than one seed std each', headings,
+         lambda h: clear_win(h, 'lstm'), None),
+        ('ConvLSTMPNet beats the CNN by more than one seed std each', headings,
+         lambda h: clear_win(h, 'cnn'), None),
+        ('the best of the paper networks beats ARX (same windows)', headings,
+         lambda h: min(study2[h][a]['mean'] for a in PAPER_ARCHS) < study2[h]['arx']['mean'],
          None),
     ]
+    out = []
+    for claim, over, holds, paper in by_case:
+        failing = [_case_name(c) for c in over if not holds(c)]
+        out.append((claim, len(over) - len(failing), len(over), paper, failing))
+    return out
+
+
+def _case_name(case):
+    if isinstance(case, tuple):
+        return f'{DATASET_NAMES[case[0]]} p = {case[1]}'
+    return DATASET_NAMES[case]
 
 
 def _arrow(before, after):
@@ -100,12 +108,16 @@ def markdown(before, after, before_label):
                          + ' | '.join(_arrow(old[k], row[k]) for k in keys) + ' |')
         lines += ['', f"### The paper's claims ({name} data): cases that bear them out", '',
                   '| claim | before | after | paper |', '| --- | --- | --- | --- |']
-        for (claim, was, cases, paper), (_, now, _, _) in zip(claims(before, name),
-                                                              claims(after, name)):
+        now_claims = claims(after, name)
+        for (claim, was, cases, paper, _), (_, now, _, _, _) in zip(claims(before, name),
+                                                                    now_claims):
             paper_text = '-' if paper is None else (
                 paper if isinstance(paper, str) else f'{paper} of {cases}')
             lines.append(f'| {claim} | {was} of {cases} | {now} of {cases} | {paper_text} |')
-        lines.append('')
+        failing = [(claim, where) for claim, _, _, _, where in now_claims if where]
+        lines += ['', f'Where they do not hold ({name} data, after): '
+                  + ('; '.join(f"{claim.split(': ')[-1]}: not at {', '.join(where)}"
+                               for claim, where in failing) if failing else 'nowhere') + '.', '']
     return lines
 
 
