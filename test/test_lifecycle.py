@@ -50,6 +50,26 @@ def wait_for(condition, process, timeout=TIMEOUT):
         time.sleep(0.005)
 
 
+def answered(send, process, tries=12):
+    """
+    Return the result of ``send()``'s future, sending again if no answer came in 5 s.
+
+    ``wait_for_service`` can return while the reply path is not matched yet (a discovery race):
+    the first request is then lost and its future never completes. Only for requests that
+    change nothing when repeated (queries, setting a parameter to a value); a lifecycle
+    transition (``Lifecycle.change_to``) is sent once.
+    """
+    for _ in range(tries):
+        future = send()
+        try:
+            wait_for(future.done, process, timeout=TIMEOUT / tries)
+            return future.result()
+        except AssertionError:
+            if process.poll() is not None:
+                raise
+    raise AssertionError(f'no answer to {tries} requests')
+
+
 def stop(process):
     process.send_signal(signal.SIGINT)
     _, err = process.communicate(timeout=TIMEOUT)
@@ -68,17 +88,21 @@ class Lifecycle:
                                                f'{node}/get_available_transitions')
         for client in (self.change, self.get, self.transitions):
             assert client.wait_for_service(timeout_sec=TIMEOUT), client.srv_name
+        self.state()  # a round trip before the first transition: discovery has settled
 
     def _call(self, client, request):
         future = client.call_async(request)
         wait_for(future.done, self.process)
         return future.result()
 
+    def _query(self, client, request):
+        return answered(lambda: client.call_async(request), self.process)
+
     def state(self):
-        return self._call(self.get, GetState.Request()).current_state.label
+        return self._query(self.get, GetState.Request()).current_state.label
 
     def available(self):
-        answer = self._call(self.transitions, GetAvailableTransitions.Request())
+        answer = self._query(self.transitions, GetAvailableTransitions.Request())
         return {t.transition.label for t in answer.available_transitions}
 
     def change_to(self, transition):
@@ -204,9 +228,9 @@ def test_a_bad_parameter_or_model_fails_configure_with_one_line(colcon_install, 
             assert lifecycle.state() == 'unconfigured'
             client = AsyncParameterClient(probe, 'managed')
             assert client.wait_for_services(timeout_sec=TIMEOUT)
-            future = client.set_parameters([Parameter('max_input_staleness', value=0.3)])
-            wait_for(future.done, node)
-            assert future.result().results[0].successful
+            result = answered(lambda: client.set_parameters(
+                [Parameter('max_input_staleness', value=0.3)]), node)
+            assert result.results[0].successful
             assert not lifecycle.change_to(Transition.TRANSITION_CONFIGURE)[0]  # now the model
             assert lifecycle.state() == 'unconfigured'
             assert lifecycle.available() == {'configure', 'shutdown'}
@@ -229,18 +253,16 @@ def test_autostart_activates_and_roll_limits_are_checked(colcon_install, tmp_pat
             assert client.wait_for_services(timeout_sec=TIMEOUT)
 
             def set_limits(limits):
-                future = client.set_parameters([Parameter('roll_limits', value=limits)])
-                wait_for(future.done, node)
-                return future.result().results[0]
+                return answered(lambda: client.set_parameters(
+                    [Parameter('roll_limits', value=limits)]), node).results[0]
 
             assert set_limits([0.05, 0.1, 0.2]).successful
             refused = set_limits([0.1, 0.1])
             assert not refused.successful and 'distinct' in refused.reason
             assert not set_limits([-0.1]).successful
             assert not set_limits([0.01 * (i + 1) for i in range(9)]).successful
-            future = client.get_parameters(['roll_limits', 'autostart'])
-            wait_for(future.done, node)
-            limits, autostart = future.result().values
+            limits, autostart = answered(
+                lambda: client.get_parameters(['roll_limits', 'autostart']), node).values
             assert list(limits.double_array_value) == [0.05, 0.1, 0.2] and autostart.bool_value
         finally:
             err = stop(node)
