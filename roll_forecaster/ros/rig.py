@@ -67,6 +67,20 @@ def installed_node(prefix):
     return env, lib / 'node'
 
 
+def interrupt(*children):
+    """SIGINT each running child process (None: none), then wait 20 s for each, else kill it."""
+    children = [child for child in children if child is not None]
+    for child in children:
+        if child.poll() is None:
+            child.send_signal(signal.SIGINT)
+    for child in children:
+        try:
+            child.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            child.kill()
+            child.wait()
+
+
 class SensorRig:
     """
     Publish IMU and gauge messages on a schedule and time the forecasts that come back.
@@ -223,12 +237,7 @@ def drive(command, env, imu_rate, duration, all_outputs=False):
         rss_end = proc_rss_mb(process.pid)
     finally:
         rig.close()
-        process.send_signal(signal.SIGINT)
-        try:
-            process.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait()
+        interrupt(process)
         reader.join(timeout=5)
     ready = [t for t, line in lines if READY_LINE.search(line)]
     return rig, {'imu_rate_hz': imu_rate, 'gauge_rate_hz': GAUGE_RATE, 'duration_s': duration,
@@ -392,16 +401,7 @@ def _user_run(command, env, replay_exe, bag, seconds, warmup):
             raise cli.UserError(f'replay ended before the {seconds:g} s were measured: '
                                 f'{bag} is too short')
     finally:
-        for child in (replay, process):
-            if child is not None and child.poll() is None:
-                child.send_signal(signal.SIGINT)
-        for child in (replay, process):
-            if child is not None:
-                try:
-                    child.wait(timeout=20)
-                except subprocess.TimeoutExpired:
-                    child.kill()
-                    child.wait()
+        interrupt(replay, process)
         reader.join(timeout=5)
     busiest = sorted(((100 * (v - per_thread_start.get(k, 0.0)) / wall, k)
                       for k, v in per_thread.items()), reverse=True)[:4]
