@@ -13,10 +13,11 @@ t+1..t+p, with the correlation between the steps' errors kept. From them:
   inference, Gibbs and Candes 2021): each issued forecast keeps the band it was issued with (the
   kept errors' order statistics at each step's tracked tails); when its vector matures, each
   tail moves by ``tracking`` x (its target (1 - level)/2 minus 1 if the error fell beyond that
-  tail, else 0), kept within [0, 1/2] (the kept errors' whole range .. their median). While a tail stays inside those limits, its miss
-  frequency over any T matured vectors is within (1/2 + tracking) / (tracking T) of its target,
-  whatever the errors do (their bound): the band keeps its level when the window's errors are
-  not exchangeable with the next ones (errors correlated in time, a sea that changes);
+  tail, else 0), kept within [0, 1/2] (the kept errors' whole range .. their median). While a
+  tail stays inside those limits, its miss frequency over any T matured vectors is within
+  (1/2 + tracking) / (tracking T) of its target, whatever the errors do (their bound): the band
+  keeps its level when the window's errors are not exchangeable with the next ones (errors
+  correlated in time, a sea that changes);
 - ``exceedance``: for each limit L, P(|roll| > L) at each step and P(|roll| <= L at every step
   of the horizon), each the midpoint (c + 1/2)/(n + 1) of the conformal bounds
   [c/(n + 1), (c + 1)/(n + 1)] on the count c of the n trajectories with the event.
