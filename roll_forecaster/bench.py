@@ -13,9 +13,9 @@ windows/s for 1..cores processes under ``torchrun``, on a GPU when there is one,
 the number of bags, the epoch of a fleet-year extrapolated; docs/fleet.md) and, as a separate
 longer mode, ``soak`` (RSS growth of the node over 10 minutes at 100 Hz).
 
-This module is the command line only: the measurements live in ``forecast.benchmarks`` (model,
-experts, one-process training), ``forecast.train_runs`` (``train`` child processes, the fleet)
-and ``ros.rig`` (the node, replay, the floors); the report in ``forecast.bench_report``.
+This module is the command line only: the measurements live in ``evaluation.benchmarks`` (model,
+experts, one-process training), ``training.train_runs`` (``train`` child processes, the fleet)
+and ``ros.rig`` (the node, replay, the floors); the report in ``evaluation.bench_report``.
 """
 
 import json
@@ -27,8 +27,10 @@ import sys
 import time
 
 from roll_forecaster import cli
-from roll_forecaster.forecast import bench_report, benchmarks, live, train_runs
+from roll_forecaster.evaluation import bench_report, benchmarks
+from roll_forecaster.forecast.settings import SHIPPED_EXPERTS
 from roll_forecaster.ros import install, rig
+from roll_forecaster.training import train_runs
 import torch
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
@@ -110,7 +112,7 @@ def main(argv=None):
         results['model'] = benchmarks.bench_model(args.calls)
     if 'model' in args.parts or 'experts' in args.parts:
         results['experts'] = benchmarks.bench_experts(
-            [install.shipped_model(name) for name in live.SHIPPED_EXPERTS], args.calls,
+            [install.shipped_model(name) for name in SHIPPED_EXPERTS], args.calls,
             idle_calls=min(50, max(10, args.calls // 20)),
             bags=[bag for bag in sorted((REPO / 'bags').glob('paper_*')) if bag.is_dir()]
             if 'experts' in args.parts else ())

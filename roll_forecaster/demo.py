@@ -23,10 +23,11 @@ import numpy as np
 
 from roll_forecaster import cli
 from roll_forecaster.cli import UserError
-from roll_forecaster.forecast import artifact, score_report, scoring
-from roll_forecaster.forecast import recording as recording_io
+from roll_forecaster.evaluation import recording as recording_io
+from roll_forecaster.evaluation import score_report, scoring
 from roll_forecaster.forecast.settings import Settings, SHIPPED_EXPERTS
 from roll_forecaster.ros import install
+from roll_forecaster.training import artifact
 import torch
 
 REPO = pathlib.Path(__file__).resolve().parents[1]

@@ -8,8 +8,8 @@ band's coverage and sharpness, the exceedance probabilities' Brier scores and re
 climatology; ``evaluate live`` compares a node's recorded forecasts with that offline run.
 
 This module is the command line only. The runs of the studies and the shipped models are
-``forecast.study_run``, their report (results.md, results.json) ``forecast.report`` and their
-figures ``forecast.study_figures``; the scores of bags and recordings are ``forecast.scoring``.
+``evaluation.study_run``, their report (results.md, results.json) ``evaluation.report`` and their
+figures ``evaluation.study_figures``; the scores of bags and recordings are ``evaluation.scoring``.
 """
 
 import json
@@ -18,8 +18,8 @@ import sys
 
 from roll_forecaster import CHANNELS, cli
 from roll_forecaster.data import gaps
-from roll_forecaster.forecast import report, study_change, study_figures, study_run
-from roll_forecaster.forecast.settings import Settings
+from roll_forecaster.evaluation import report, study_change, study_figures, study_run
+from roll_forecaster.forecast.settings import Settings, SHIPPED_EXPERTS
 from roll_forecaster.ros import install
 import torch
 
@@ -52,7 +52,7 @@ def report_command(args):
 
 def bag_command(args):
     """Score the live forecaster over a bag: the adaptive mixture, or one model (--model)."""
-    from roll_forecaster.forecast import score_report, scoring
+    from roll_forecaster.evaluation import score_report, scoring
     if args.model:
         for line in score_report.score_lines(scoring.score_bag_offline(args.model, args.bag)):
             print(line)
@@ -65,13 +65,12 @@ def bag_command(args):
 
 
 def adaptive_setup(args):
-    """Return (expert paths, live.Settings) of the node's adaptive forecaster from the options."""
-    from roll_forecaster.forecast import live
+    """Return (expert paths, Settings) of the node's adaptive forecaster from the options."""
     if args.no_experts:
         experts = []
     else:
-        experts = args.experts or [install.shipped_model(name) for name in live.SHIPPED_EXPERTS]
-    settings = live.Settings(
+        experts = args.experts or [install.shipped_model(name) for name in SHIPPED_EXPERTS]
+    settings = Settings(
         rls_expert=not args.no_rls, rls_stacked=not args.no_rls, rls_long=not args.no_rls,
         interval_level=args.interval_level, channels=tuple(args.channels.split(',')),
         dt=args.dt, lookback=args.lookback, horizon=args.horizon, gap_factor=args.gap_factor,
@@ -83,7 +82,7 @@ def adaptive_setup(args):
 
 def live_command(args):
     """Compare a node's recorded forecasts with the offline run over the same inputs."""
-    from roll_forecaster.forecast import score_report, scoring
+    from roll_forecaster.evaluation import score_report, scoring
     if args.model:
         score = scoring.score_live(args.recorded, args.inputs, args.model)
         for line in score_report.score_lines(score):

@@ -9,10 +9,8 @@ A checkpoint (``train --checkpoint``) holds the eager weights and the metadata; 
 import sys
 
 from roll_forecaster import cli
-from roll_forecaster.forecast import artifact
-# Importable from here too (the README's roll_forecaster.export.model_for_heading).
-from roll_forecaster.forecast.artifact import (  # noqa: F401
-    load_checkpoint, model_for_heading, PER_HEADING_MODELS, save_checkpoint)
+from roll_forecaster.training import artifact
+from roll_forecaster.training.artifact import load_checkpoint
 import torch
 
 

@@ -14,15 +14,16 @@ The calibration set is a separate recording rather than the validation slice of 
 runs because a narrow-banded roll needs long records for stable tail quantiles: 20 % of 80 % of
 a 20-minute run is about three minutes per heading.
 
-This module is the command line only: the calibration is ``forecast.calibration``, the check
-and its report ``forecast.interval_report``.
+This module is the command line only: the calibration is ``training.calibration``, the check
+and its report ``evaluation.interval_report``.
 """
 
 import pathlib
 import sys
 
 from roll_forecaster import cli
-from roll_forecaster.forecast import calibration, interval_report
+from roll_forecaster.evaluation import interval_report
+from roll_forecaster.training import calibration
 
 REPO = calibration.REPO
 

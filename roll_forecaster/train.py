@@ -5,14 +5,14 @@ Data come from the simulator's grid arrays (``--data``) or from rosbag2 bags of 
 (``--bag``: bags, directories of bags, globs), placed on the model grid by the node's own grid
 code; each contiguous bag segment is split chronologically like a simulated run.
 
-One engine (``forecast.engine``) trains everything: it forms windows on the fly from a first
+One engine (``training.engine``) trains everything: it forms windows on the fly from a first
 pass's cache, so memory stays flat in the data size, and runs PyTorch DDP when started by
 ``torchrun --nproc-per-node N -m roll_forecaster.train ...`` (docs/fleet.md). The artifact is
 always the CPU TorchScript file the node loads, written by rank 0.
 
 Every artifact carries a split-conformal interval calibration (meta ``intervals``, the format and
 scale rule of ``intervals calibrate``) on the chronological validation slice that early stopping
-uses (all its windows, or every k-th above ``training.CALIBRATION_WINDOWS``); under torchrun rank 0
+uses (all its windows, or every k-th above ``recipe.CALIBRATION_WINDOWS``); under torchrun rank 0
 gathers the ranks' residuals first, so it is the one-process rule on the same windows. A slice
 too short for a level is still calibrated and marked (``small_calibration``). ``intervals
 calibrate`` on separate runs replaces it.
@@ -28,11 +28,11 @@ import traceback
 from roll_forecaster import CHANNELS, cli
 from roll_forecaster.data import gaps
 from roll_forecaster.data.dataset import load_series
-from roll_forecaster.forecast import (distributed, engine, layout, sources, stream,
-                                      train_summary, training, tsqr)
-from roll_forecaster.forecast.artifact import save
-from roll_forecaster.forecast.artifact import save_checkpoint
-from roll_forecaster.forecast.models import ARCHS, hyperparameters_of, make_config
+from roll_forecaster.training import (distributed, engine, layout, recipe, sources, stream,
+                                      train_summary, tsqr)
+from roll_forecaster.training.artifact import save
+from roll_forecaster.training.artifact import save_checkpoint
+from roll_forecaster.training.models import ARCHS, hyperparameters_of, make_config
 import torch
 from tqdm import tqdm
 
@@ -71,8 +71,8 @@ def build_parser():
                         help="bags: the gap rule's ceiling [s] (the node parameter "
                         'max_input_staleness)')
     parser.add_argument('--seed', type=int, default=0)
-    parser.add_argument('--max-epochs', type=int, default=training.Protocol.max_epochs)
-    parser.add_argument('--patience', type=int, default=training.Protocol.patience)
+    parser.add_argument('--max-epochs', type=int, default=recipe.Protocol.max_epochs)
+    parser.add_argument('--patience', type=int, default=recipe.Protocol.patience)
     parser.add_argument('--max-fit-windows', type=int, default=0,
                         help='per series, keep every k-th training window above this (0: all)')
     parser.add_argument('--balance', action='store_true',
@@ -83,7 +83,7 @@ def build_parser():
     fleet_group = parser.add_argument_group('streaming and distributed training (docs/fleet.md)')
     fleet_group.add_argument('--device', choices=distributed.DEVICES, default='auto',
                              help='auto: CUDA if available, else CPU')
-    fleet_group.add_argument('--batch-size', type=int, default=training.Protocol.batch_size,
+    fleet_group.add_argument('--batch-size', type=int, default=recipe.Protocol.batch_size,
                              help='windows per step per process (global batch: x world size)')
     fleet_group.add_argument('--lr-scaling', choices=engine.LR_SCALINGS, default='sqrt',
                              help='learning rate 1e-3 x sqrt (or x, or 1) of global batch / 50')
@@ -168,9 +168,9 @@ def _train(context, args, channels, hyperparameters):
         dt = load_series(data[0]).dt if data else 0.1
     columns = layout.Layout(list(dict.fromkeys(['roll'] + channels)), channels, args.lookback,
                             args.horizon)
-    protocol = training.Protocol(max_epochs=3 if args.quick else args.max_epochs,
-                                 patience=args.patience, balance=args.balance,
-                                 max_fit_windows=args.max_fit_windows)
+    protocol = recipe.Protocol(max_epochs=3 if args.quick else args.max_epochs,
+                               patience=args.patience, balance=args.balance,
+                               max_fit_windows=args.max_fit_windows)
     options = engine.Options(batch_size=args.batch_size, workers=args.workers,
                              lr_scaling=args.lr_scaling, shuffle_buffer=args.shuffle_buffer)
     cache, temporary = sources.make_cache_dir(context, args.cache)

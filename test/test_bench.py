@@ -3,7 +3,7 @@ import json
 
 from roll_forecaster import bench
 from roll_forecaster.data.dataset import save_series
-from roll_forecaster.forecast import bench_report, benchmarks
+from roll_forecaster.evaluation import bench_report, benchmarks
 from synthetic import oscillator_series
 import torch
 

@@ -7,8 +7,10 @@ from conftest import PARITY_RAD
 import numpy as np
 import pytest
 from roll_forecaster import CHANNELS
-from roll_forecaster.forecast import artifact, model_file, models, runtime, scoring
+from roll_forecaster.evaluation import scoring
+from roll_forecaster.forecast import model_file, runtime
 from roll_forecaster.forecast.experts import ExpertSet, load_experts
+from roll_forecaster.training import artifact, models
 import torch
 
 REPO = pathlib.Path(__file__).resolve().parents[1]

@@ -10,7 +10,8 @@ import pytest
 from roll_forecaster import CHANNELS
 from roll_forecaster.data import bagio
 from roll_forecaster.data.dataset import save_series
-from roll_forecaster.forecast import artifact, engine, report, training
+from roll_forecaster.evaluation import report
+from roll_forecaster.training import artifact, engine, recipe
 from synthetic import oscillator_series
 import torch
 
@@ -86,7 +87,7 @@ def test_report_rewrites_the_same_markdown_from_the_json(study_run, tmp_path):
 
 def test_report_before_after_counts_the_papers_claims_on_both_runs(study_run, tmp_path):
     """A data change (issue 32): results.md gets the before/after tables and the claims."""
-    from roll_forecaster.forecast import study_change
+    from roll_forecaster.evaluation import study_change
     root, _ = study_run
     after = json.loads((root / 'docs' / 'results.json').read_text())
     before = json.loads(json.dumps(after))
@@ -118,9 +119,9 @@ def test_report_before_after_counts_the_papers_claims_on_both_runs(study_run, tm
 
 def test_evaluate_bag_scores_every_window(tmp_path):
     series = oscillator_series(400)
-    splits = training.make_splits([series], CHANNELS, 10, 10, training.Protocol(max_epochs=1))
-    module, _ = engine.train('cnn', splits, 0, training.Protocol(max_epochs=1))
-    meta = training.model_meta('cnn', {}, splits, 0.1, {'data': ['synthetic']})
+    splits = recipe.make_splits([series], CHANNELS, 10, 10, recipe.Protocol(max_epochs=1))
+    module, _ = engine.train('cnn', splits, 0, recipe.Protocol(max_epochs=1))
+    meta = recipe.model_meta('cnn', {}, splits, 0.1, {'data': ['synthetic']})
     artifact.save(module, meta, tmp_path / 'm.pt')
     imu_t = np.arange(0.0, 39.9, 0.01)
     gauge_t = np.arange(0.0, 39.9, 0.05)
@@ -160,7 +161,8 @@ def test_evaluate_bag_scores_through_the_node_runtime_without_torch():
     # The node's numbers: the stored graph's forecasts, run here in this process, to the parity
     # bound; the TorchScript module (the old path) within what save accepted for the graph's
     # 8-bit dense layers (artifact.COMPACT_TOLERANCE_RAD), its RMSE within 1 %.
-    from roll_forecaster.forecast import runtime, scoring
+    from roll_forecaster.forecast import runtime
+    from roll_forecaster.evaluation import scoring
     module, meta = artifact.load(root / model)
     through_torch = scoring.offline_forecasts(module, meta, root / bag)
     through_onnx = scoring.offline_forecasts(runtime.load(root / model).runner, meta, root / bag)

@@ -10,26 +10,26 @@ import numpy as np
 import pytest
 from roll_forecaster import CHANNELS
 from roll_forecaster.cli import UserError
-from roll_forecaster.export import (load_checkpoint, model_for_heading, PER_HEADING_MODELS,
-                                    save_checkpoint)
-from roll_forecaster.forecast import artifact, engine, training
-from roll_forecaster.forecast.models import ARCHS
+from roll_forecaster.training import artifact, engine, recipe
+from roll_forecaster.training.artifact import (load_checkpoint, model_for_heading,
+                                               PER_HEADING_MODELS, save_checkpoint)
+from roll_forecaster.training.models import ARCHS
 from synthetic import oscillator_series
 import torch
 
 torch.set_num_threads(1)
 REPO = pathlib.Path(__file__).resolve().parents[1]
-QUICK = training.Protocol(max_epochs=2, patience=1)
+QUICK = recipe.Protocol(max_epochs=2, patience=1)
 
 
 @pytest.fixture(scope='module')
 def splits():
-    return training.make_splits([oscillator_series(500)], CHANNELS, 20, 20)
+    return recipe.make_splits([oscillator_series(500)], CHANNELS, 20, 20)
 
 
 def write_model(splits, arch, path):
     module, _ = engine.train(arch, splits, 0, QUICK)
-    meta = training.model_meta(arch, {}, splits, 0.1, {'data': ['synthetic'], 'seed': 0})
+    meta = recipe.model_meta(arch, {}, splits, 0.1, {'data': ['synthetic'], 'seed': 0})
     return module, artifact.save(module, meta, path)
 
 

@@ -13,7 +13,8 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 import numpy as np
 import pytest
 from roll_forecaster import CHANNELS
-from roll_forecaster.forecast import artifact, conformal
+from roll_forecaster.forecast import conformal
+from roll_forecaster.training import artifact
 import test_faults_node
 from test_faults_node import collect, D, DT, P, start_node, stop, wait_for
 from test_node import make_bag, replay, WindowLinear

@@ -21,7 +21,8 @@ from roll_forecaster import CHANNELS
 from roll_forecaster.data import bagio
 from roll_forecaster.data.assembler import WindowAssembler
 from roll_forecaster.data.segments import segments_from_bag
-from roll_forecaster.forecast import artifact, conformal
+from roll_forecaster.forecast import conformal
+from roll_forecaster.training import artifact
 from sensor_msgs.msg import Imu
 from std_msgs.msg import Float64MultiArray
 from test_node import make_bag, replay, WindowLinear

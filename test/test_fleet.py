@@ -15,12 +15,13 @@ from roll_forecaster.cli import UserError
 from roll_forecaster.data import bagio
 from roll_forecaster.data.dataset import load_series, save_series
 from roll_forecaster.data.segments import segments_from_bag
-from roll_forecaster.forecast import (artifact, distributed, engine, layout, live, sources, stream,
-                                      training, tsqr)
+from roll_forecaster.evaluation.bench_report import fleet_section
 from roll_forecaster.forecast.baselines import ARX
-from roll_forecaster.forecast.bench_report import fleet_section
-from roll_forecaster.forecast.train_runs import FLEET_YEAR_WINDOWS
+from roll_forecaster.forecast.experts import check_intervals
 from roll_forecaster.sim import scenarios, sensors
+from roll_forecaster.training import (artifact, distributed, engine, layout, recipe, sources,
+                                      stream, tsqr)
+from roll_forecaster.training.train_runs import FLEET_YEAR_WINDOWS
 from synthetic import oscillator_series
 import torch
 
@@ -63,7 +64,7 @@ def memory_series_weights(splits, groups):
 
 
 def memory_select_arx(splits, fit_weights=None, validation_weights=None,
-                      ridges=training.HIGHWAY_RIDGES):
+                      ridges=recipe.HIGHWAY_RIDGES):
     """
     Return the highway ARX of the whole design in memory: what the streaming QR must match.
 
@@ -88,9 +89,9 @@ def memory_select_arx(splits, fit_weights=None, validation_weights=None,
             arx = ARX(ridge=ridge).fit(x_fit, y_fit, fit_weights)
             error = arx.predict(x_val) - y_val
             loss = float(np.mean(np.mean(error ** 2, axis=1) * val_weights))
-            rmse = training.rmse_deg_per_step(error * scaler.roll_range, 0.0)
+            rmse = recipe.rmse_deg_per_step(error * scaler.roll_range, 0.0)
             yield ridge, arx, loss, float(np.mean(rmse))
-    return training.choose_ridge(candidates())
+    return recipe.choose_ridge(candidates())
 
 
 @pytest.mark.parametrize('balance,max_fit_windows', [(False, 0), (True, 200)])
@@ -102,8 +103,8 @@ def test_streamed_first_pass_matches_the_in_memory_protocol(tmp_path, balance,
         series = oscillator_series(500 + 150 * k, seed=k, amplitude=0.05 * (k + 1))
         series.values[:, 0] += np.random.default_rng(k).normal(0.0, 1e-3, len(series.time))
         save_series(paths[-1], series)
-    protocol = training.Protocol(balance=balance, max_fit_windows=max_fit_windows)
-    splits = training.make_splits([load_series(p) for p in paths], CHANNELS, 20, 20, protocol)
+    protocol = recipe.Protocol(balance=balance, max_fit_windows=max_fit_windows)
+    splits = recipe.make_splits([load_series(p) for p in paths], CHANNELS, 20, 20, protocol)
     plan = make_plan(paths, protocol, tmp_path)
     # The scaler (min/max) is exact; the windows are the in-memory ones, part by part.
     assert np.array_equal(plan.scaler.input_min, splits.scaler.input_min)
@@ -139,7 +140,7 @@ def test_streamed_first_pass_matches_the_in_memory_protocol(tmp_path, balance,
     # Solved in normalised units instead of raw ones: an ill-conditioned least squares (roll
     # noise 1e-3 rad) whose forecasts agree to 1e-5 rad and whose test RMSE agrees to 0.1 %.
     np.testing.assert_allclose(baseline, plain.predict(splits.test.x), atol=1e-5)
-    rmse = [training.rmse_deg_per_step(f, splits.test.y).mean()
+    rmse = [recipe.rmse_deg_per_step(f, splits.test.y).mean()
             for f in (baseline, plain.predict(splits.test.x))]
     assert np.isclose(rmse[0], rmse[1], rtol=1e-3)
 
@@ -149,7 +150,7 @@ def test_the_shards_of_ranks_and_workers_cover_every_fit_window_once(tmp_path):
     for k, n in enumerate((400, 900, 650)):
         paths.append(tmp_path / f's{k}.npz')
         save_series(paths[-1], oscillator_series(n, seed=k))
-    plan = make_plan(paths, training.Protocol(), tmp_path, d=10, p=10)
+    plan = make_plan(paths, recipe.Protocol(), tmp_path, d=10, p=10)
     world, workers, batch = 2, 2, 32
     steps = engine.steps_per_epoch(plan, world, batch)
     seen = {}
@@ -207,7 +208,7 @@ def test_same_seed_gives_the_same_model_and_workers_do_not_change_it(tmp_path):
     paths = [write_ship_bag(tmp_path / f'ship_{k}', seed=k, n=700) for k in range(2)]
     columns = layout.Layout(list(CHANNELS), list(CHANNELS), 10, 10)
     found = [sources.Source(str(p), 'bag', i) for i, p in enumerate(paths)]
-    protocol = training.Protocol(max_epochs=2, patience=2)
+    protocol = recipe.Protocol(max_epochs=2, patience=2)
     context = distributed.Context()
     (tmp_path / 'cache').mkdir()
     plan = engine.prepare(context, found, columns, protocol, 0.1, str(tmp_path / 'cache'))
@@ -269,7 +270,7 @@ def held_out_rmse(module, bag, d, p):
         inputs, roll = series.select(list(CHANNELS)), series.select(['roll'])[:, 0]
         x = np.lib.stride_tricks.sliding_window_view(inputs, d, axis=0)[:len(roll) - d - p + 1]
         y = np.lib.stride_tricks.sliding_window_view(roll, p)[d:]
-        forecast = training.predict(module, np.ascontiguousarray(x.transpose(0, 2, 1)))
+        forecast = recipe.predict(module, np.ascontiguousarray(x.transpose(0, 2, 1)))
         errors.append((forecast - y) ** 2)
     return float(np.degrees(np.sqrt(np.mean(np.concatenate(errors)))))
 
@@ -316,16 +317,16 @@ def test_torchrun_two_processes_train_on_disjoint_shards_as_well_as_one(tmp_path
     # Both artifacts carry the interval calibration on the whole validation slice: under
     # torchrun rank 0 fits it on every rank's residuals, the quantiles of |y - forecast| there.
     series = [s for bag in bags for s in segments_from_bag(bag, 0.1, list(CHANNELS))]
-    splits = training.make_splits(series, CHANNELS, 10, 10, training.Protocol(
+    splits = recipe.make_splits(series, CHANNELS, 10, 10, recipe.Protocol(
         **two_meta['training']['protocol']))
     n = len(splits.validation.x)
     assert n == seen['windows']['validation']
     for module, meta in ((one_module, one_meta), (two_module, two_meta)):
         calibration = meta['intervals']
-        assert live.check_intervals(calibration, 10) is None
+        assert check_intervals(calibration, 10) is None
         assert calibration['n_calibration_windows'] == n
         assert calibration['scale'] == 'none'
-        forecast = training.predict(module, splits.validation.x)
+        forecast = recipe.predict(module, splits.validation.x)
         scores = np.sort(np.abs(splits.validation.y - forecast), axis=0)
         for level, q in calibration['levels'].items():
             np.testing.assert_allclose(q, scores[math.ceil((n + 1) * float(level)) - 1],

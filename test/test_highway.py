@@ -16,8 +16,8 @@ import numpy as np
 from roll_forecaster import CHANNELS
 from roll_forecaster.data.dataset import Series
 from roll_forecaster.data.segments import segments_from_bag
-from roll_forecaster.forecast import artifact, engine, training, tsqr
 from roll_forecaster.forecast.baselines import ARX
+from roll_forecaster.training import artifact, engine, recipe, tsqr
 import torch
 
 torch.set_num_threads(1)
@@ -54,14 +54,14 @@ def rmse_deg(forecast, actual):
 def epoch_zero(splits, seed=0):
     """Return the highway net as training starts it (no epoch run) and its history."""
     return engine.train('convlstmpnet_highway', splits, seed,
-                        training.Protocol(max_epochs=0))
+                        recipe.Protocol(max_epochs=0))
 
 
 def test_epoch_zero_is_plain_least_squares_on_a_smooth_collinear_series():
-    splits = training.make_splits([collinear_series()], ['roll', 'wave_bow'], 20, 20)
+    splits = recipe.make_splits([collinear_series()], ['roll', 'wave_bow'], 20, 20)
     module, history = epoch_zero(splits)
     chosen = history['highway_arx']
-    assert [row['ridge'] for row in chosen['grid']] == list(training.HIGHWAY_RIDGES)
+    assert [row['ridge'] for row in chosen['grid']] == list(recipe.HIGHWAY_RIDGES)
     assert chosen['validation_loss'] == min(row['validation_loss'] for row in chosen['grid'])
     assert chosen['ridge'] == 0.0
     scaler, test = splits.scaler, splits.test
@@ -69,7 +69,7 @@ def test_epoch_zero_is_plain_least_squares_on_a_smooth_collinear_series():
     fixed = ARX(ridge=1e-6).fit(scaler.inputs(splits.fit.x), scaler.roll(splits.fit.y))
     fixed = rmse_deg(fixed.predict(scaler.inputs(test.x)) * scaler.roll_range + scaler.roll_min,
                      test.y)
-    start = rmse_deg(training.predict(module, test.x), test.y)
+    start = rmse_deg(recipe.predict(module, test.x), test.y)
     print(f'test RMSE deg: plain LS ARX {plain:.6f}, ridge 1e-6 ARX {fixed:.6f}, epoch-0 '
           f"highway {start:.6f}; max |coef| {chosen['max_abs_coef']:.2f}")
     assert fixed > 2 * plain  # the old fixed ridge would have started far behind ARX
@@ -80,7 +80,7 @@ def test_float32_highway_reproduces_the_float64_lstsq_solution():
     # four nearly collinear channels with very little noise: large coefficients
     series = collinear_series(n=2400, noise=1e-5, periods=np.linspace(10.5, 13.5, 8),
                               n_gauges=3)
-    splits = training.make_splits([series], CHANNELS, 20, 20)
+    splits = recipe.make_splits([series], CHANNELS, 20, 20)
     module, history = epoch_zero(splits)
     arx, chosen = tsqr.select_arx(engine.plan_of(splits, arx=True))
     assert chosen['ridge'] == history['highway_arx']['ridge'] == 0.0
@@ -89,7 +89,7 @@ def test_float32_highway_reproduces_the_float64_lstsq_solution():
     assert torch.equal(linear.weight, torch.as_tensor(arx.coef.T, dtype=torch.float32))
     scaler, test = splits.scaler, splits.test
     exact = arx.predict(scaler.inputs(test.x)) * scaler.roll_range + scaler.roll_min
-    single = training.predict(module, test.x)
+    single = recipe.predict(module, test.x)
     print(f"max |coef| {chosen['max_abs_coef']:.1f}; test RMSE deg float64 "
           f'{rmse_deg(exact, test.y):.3e}, float32 {rmse_deg(single, test.y):.3e}, '
           f'max |float32 - float64| {np.degrees(np.max(np.abs(single - exact))):.2e} deg')
@@ -98,11 +98,11 @@ def test_float32_highway_reproduces_the_float64_lstsq_solution():
 
 
 def test_early_stopping_never_returns_weights_worse_than_epoch_zero():
-    splits = training.make_splits([collinear_series(n=1200, noise=1e-3)], ['roll', 'wave_bow'],
-                                  20, 20)
+    splits = recipe.make_splits([collinear_series(n=1200, noise=1e-3)], ['roll', 'wave_bow'],
+                                20, 20)
     start, _ = epoch_zero(splits, seed=1)
-    ruinous = training.Protocol(max_epochs=3, patience=5, learning_rate=0.05,
-                                highway_lr_factor=1.0)
+    ruinous = recipe.Protocol(max_epochs=3, patience=5, learning_rate=0.05,
+                              highway_lr_factor=1.0)
     module, history = engine.train('convlstmpnet_highway', splits, 1, ruinous)
     losses = history['validation_loss']
     assert history['epochs_run'] == 3 and min(losses[1:]) > losses[0]
@@ -138,10 +138,10 @@ def test_train_on_a_bag_of_a_ship_we_did_not_simulate_does_not_lose_to_arx(tmp_p
     assert 'highway ARX ridge chosen on validation: ' in result.stdout
     _, meta = artifact.load(out)
     assert meta['arch'] == 'convlstmpnet_highway' and meta['d'] == meta['p'] == 20
-    assert meta['training']['highway_arx']['ridge'] in training.HIGHWAY_RIDGES
+    assert meta['training']['highway_arx']['ridge'] in recipe.HIGHWAY_RIDGES
     # the same splits and ARX as the tool: on validation the model can never lose to ARX
-    splits = training.make_splits(segments_from_bag(bag, DT, ['roll', 'wave_bow']),
-                                  ['roll', 'wave_bow'], 20, 20)
+    splits = recipe.make_splits(segments_from_bag(bag, DT, ['roll', 'wave_bow']),
+                                ['roll', 'wave_bow'], 20, 20)
     arx = ARX().fit(splits.fit.x, splits.fit.y)
     arx_validation = np.mean((arx.predict(splits.validation.x) - splits.validation.y) ** 2)
     model_validation = np.mean(np.radians(meta['validation_rmse_deg_per_step']) ** 2)

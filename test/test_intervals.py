@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 from roll_forecaster import CHANNELS, intervals
 from roll_forecaster.data.dataset import save_series, Series
-from roll_forecaster.forecast import artifact, conformal
+from roll_forecaster.forecast import conformal
+from roll_forecaster.training import artifact
 import torch
 
 

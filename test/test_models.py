@@ -2,9 +2,9 @@
 import numpy as np
 import pytest
 from roll_forecaster import CHANNELS
-from roll_forecaster.forecast import engine, training
 from roll_forecaster.forecast.baselines import ARX, persistence_forecast
-from roll_forecaster.forecast.models import ARCHS, Highway, make_model, ScaledForecaster
+from roll_forecaster.training import engine, recipe
+from roll_forecaster.training.models import ARCHS, Highway, make_model, ScaledForecaster
 from synthetic import oscillator_series
 import torch
 
@@ -56,12 +56,12 @@ def noisy_series(seed=0, n=800):
 
 
 def test_highway_starts_at_the_arx_fit():
-    splits = training.make_splits([noisy_series()], CHANNELS, 20, 20)
+    splits = recipe.make_splits([noisy_series()], CHANNELS, 20, 20)
     module, history = engine.train('convlstmpnet_highway', splits, 0,
-                                   training.Protocol(max_epochs=0))  # the start, no epoch run
+                                   recipe.Protocol(max_epochs=0))  # the start, no epoch run
     net = module.net
     chosen = history['highway_arx']
-    assert chosen['ridge'] in training.HIGHWAY_RIDGES
+    assert chosen['ridge'] in recipe.HIGHWAY_RIDGES
     scaler = splits.scaler
     arx = ARX(ridge=chosen['ridge']).fit(scaler.inputs(splits.fit.x), scaler.roll(splits.fit.y))
     with torch.no_grad():

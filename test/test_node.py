@@ -18,7 +18,8 @@ from rclpy.parameter import Parameter
 from rclpy.parameter_client import AsyncParameterClient
 from roll_forecaster import CHANNELS
 from roll_forecaster.data import bagio
-from roll_forecaster.forecast import artifact, scoring
+from roll_forecaster.evaluation import scoring
+from roll_forecaster.training import artifact
 from std_msgs.msg import Float64MultiArray
 import torch
 from trajectory_msgs.msg import JointTrajectory

@@ -12,7 +12,7 @@ from conftest import matched
 from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
 import pytest
-from roll_forecaster.forecast import scoring
+from roll_forecaster.evaluation import scoring
 from roll_forecaster.forecast.settings import Settings, SHIPPED_EXPERTS
 from std_msgs.msg import Float64MultiArray
 from test_node import collect, make_bag, reliable, replay, REPO, start_node, stop, TIMEOUT

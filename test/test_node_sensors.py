@@ -18,9 +18,10 @@ from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
 import pytest
 from roll_forecaster.data.segments import segments_from_bag
-from roll_forecaster.forecast import artifact, scoring
+from roll_forecaster.evaluation import scoring
 from roll_forecaster.forecast.experts import check_intervals
 from roll_forecaster.forecast.settings import Settings, SHIPPED_EXPERTS
+from roll_forecaster.training import artifact
 from test_node import collect, reliable, replay, REPO, start_node, stop, TIMEOUT, wait_for
 
 EXPERTS = [str(REPO / 'models' / name) for name in SHIPPED_EXPERTS]

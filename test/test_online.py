@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 from roll_forecaster import CHANNELS
 from roll_forecaster.cli import UserError
-from roll_forecaster.forecast import artifact, blas, engine, feed, live, online, training
+from roll_forecaster.forecast import blas, feed, live, online
 from roll_forecaster.forecast.settings import Settings
+from roll_forecaster.training import artifact, engine, recipe
 from synthetic import oscillator_series
 
 
@@ -96,10 +97,10 @@ def test_exponential_weights_follow_the_better_expert_and_start_on_the_first():
 
 def _model(tmp_path, name, seed, p=5, d=10):
     series = oscillator_series(400, seed=seed)
-    protocol = training.Protocol(max_epochs=1)
-    splits = training.make_splits([series], CHANNELS, d, p, protocol)
+    protocol = recipe.Protocol(max_epochs=1)
+    splits = recipe.make_splits([series], CHANNELS, d, p, protocol)
     module, _ = engine.train('cnn', splits, seed, protocol)
-    meta = training.model_meta('cnn', {}, splits, 0.1, {'data': ['synthetic']})
+    meta = recipe.model_meta('cnn', {}, splits, 0.1, {'data': ['synthetic']})
     artifact.save(module, meta, tmp_path / f'{name}.pt')
     return str(tmp_path / f'{name}.pt')
 

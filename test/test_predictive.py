@@ -105,7 +105,7 @@ def test_any_tick_sequence_costs_one_bounded_step_and_stays_finite(events):
 
 
 def test_scores_of_the_probabilities_and_the_band():
-    from roll_forecaster.forecast import probability_score as ps
+    from roll_forecaster.evaluation import probability_score as ps
     assert ps.brier([0.0, 1.0], [0, 1]) == 0.0 and ps.brier([0.5], [1]) == 0.25
     rows = ps.reliability([0.05, 0.07, 0.95], [0, 1, 1])
     assert np.allclose(rows, [(0.0, 0.1, 2, 0.06, 0.5), (0.9, 1.0, 1, 0.95, 1.0)])

@@ -24,7 +24,8 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from roll_forecaster import CHANNELS
 from roll_forecaster.cli import UserError
 from roll_forecaster.data import bagio, bagread, bagwrite
-from roll_forecaster.forecast import artifact, recording, scoring
+from roll_forecaster.evaluation import recording, scoring
+from roll_forecaster.training import artifact
 from rosbags.rosbag2 import Reader
 from rosbags.typesys import get_typestore, Stores
 import test_replay

@@ -8,8 +8,9 @@ from conftest import PARITY_RAD
 import numpy as np
 import pytest
 from roll_forecaster import CHANNELS
-from roll_forecaster.forecast import artifact, model_file, models, runtime
+from roll_forecaster.forecast import model_file, runtime
 from roll_forecaster.forecast.experts import ExpertSet, load_experts
+from roll_forecaster.training import artifact, models
 import torch
 
 META = {'arch': 'convlstmpnet', 'd': 20, 'p': 20, 'dt': 0.1, 'channels': list(CHANNELS)}
@@ -149,9 +150,13 @@ def test_loading_a_model_file_and_the_node_module_import_no_torch(model_path):
     """
     code = (
         'import sys\n'
-        'import roll_forecaster.ros.node, roll_forecaster.ros.rig\n'
+        'import roll_forecaster.ros.node, roll_forecaster.ros.replay, roll_forecaster.ros.view\n'
         'from roll_forecaster.forecast import blas, online, runtime\n'
         f'model = runtime.load({model_path!r})\n'
+        "rooms = sorted(m for m in sys.modules if m.split('.')[:2] in (\n"
+        "    ['roll_forecaster', 'training'], ['roll_forecaster', 'evaluation']))\n"
+        "assert not rooms, rooms  # the node's path loads the run time's room only\n"
+        'import roll_forecaster.ros.rig\n'
         'import numpy as np\n'
         'model.runner(np.zeros((1, 20, 4), np.float32))\n'
         'assert model.warning is None, model.warning\n'

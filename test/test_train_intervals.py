@@ -7,9 +7,10 @@ import pytest
 from roll_forecaster import CHANNELS, intervals
 from roll_forecaster.data.dataset import load_series, save_series
 from roll_forecaster.data.segments import segments_from_bag
-from roll_forecaster.forecast import (artifact, conformal, distributed, engine, layout, live,
-                                      sources, training)
-from roll_forecaster.forecast.calibration import calibrate, windows
+from roll_forecaster.forecast import conformal
+from roll_forecaster.forecast.experts import check_intervals
+from roll_forecaster.training import artifact, distributed, engine, layout, recipe, sources
+from roll_forecaster.training.calibration import calibrate, windows
 from scipy import stats
 from synthetic import oscillator_series
 from test_fleet import run_train, TINY, write_ship_bag
@@ -28,19 +29,19 @@ def direct_quantiles(residuals, scale, levels):
 def check_against_the_validation_slice(module, meta, series):
     """Check that the stored calibration is the one computed here from the artifact."""
     calibration = meta['intervals']
-    assert live.check_intervals(calibration, meta['p']) is None
+    assert check_intervals(calibration, meta['p']) is None
     assert set(calibration['levels']) == {f'{level:g}' for level in conformal.DEFAULT_LEVELS}
     for q in calibration['levels'].values():
         assert len(q) == meta['p'] and all(math.isfinite(v) and v >= 0 for v in q)
-    protocol = training.Protocol(**meta['training']['protocol'])
-    splits = training.make_splits(series, meta['channels'], meta['d'], meta['p'], protocol)
+    protocol = recipe.Protocol(**meta['training']['protocol'])
+    splits = recipe.make_splits(series, meta['channels'], meta['d'], meta['p'], protocol)
     n = len(splits.validation.x)
     assert calibration['n_calibration_windows'] == calibration['validation_windows'] == n
     assert calibration['calibration_stride'] == 1
     assert calibration['calibration_data'] == [f'train validation slice ({n} windows)']
     assert calibration['small_calibration'] is False
     assert calibration['levels_at_largest_score'] == []
-    residuals = splits.validation.y - training.predict(module, splits.validation.x)
+    residuals = splits.validation.y - recipe.predict(module, splits.validation.x)
     # The scale rule of intervals calibrate: Spearman rho of |residual| vs the window roll RMS.
     rms = np.sqrt(np.mean(splits.validation.x[:, :, 0] ** 2, axis=1))
     rho = stats.spearmanr(np.abs(residuals).mean(axis=1), rms).statistic
@@ -87,7 +88,7 @@ def test_intervals_calibrate_still_replaces_the_train_calibration(grid_model, tm
     module, meta = artifact.load(copy)
     calibration = meta['intervals']
     assert calibration['calibration_data'] == data and 'calibrated_by' not in calibration
-    assert live.check_intervals(calibration, P) is None
+    assert check_intervals(calibration, P) is None
     x, y = windows(meta, data)
     assert calibration['n_calibration_windows'] == len(x)
     assert calibration == calibrate(module, meta, x, y, data)
@@ -109,15 +110,15 @@ def test_train_on_bags_stores_its_validation_calibration(tmp_path):
 
 
 def test_a_tiny_validation_slice_is_calibrated_conservatively_and_marked():
-    splits = training.make_splits([oscillator_series(150)], CHANNELS, D, P)
+    splits = recipe.make_splits([oscillator_series(150)], CHANNELS, D, P)
     n = len(splits.validation.x)
     assert n == 15  # too few for 95 %: ceil(16 x 0.95) = 16 > 15
     forecast = np.repeat(splits.validation.x[:, -1, :1], P, axis=1)  # persistence
-    calibration = training.splits_intervals(splits, forecast)
+    calibration = recipe.splits_intervals(splits, forecast)
     assert calibration['small_calibration'] is True and calibration['n_calibration_windows'] == n
     assert calibration['levels_at_largest_score'] == ['0.95']
-    assert live.check_intervals(calibration, P) is None
-    scale = conformal.scale_from_rms(training.roll_rms_of(splits.validation.x, CHANNELS),
+    assert check_intervals(calibration, P) is None
+    scale = conformal.scale_from_rms(recipe.roll_rms_of(splits.validation.x, CHANNELS),
                                      calibration['scale'], calibration['scale_floor_rad'])
     scores = np.abs(splits.validation.y - forecast) / scale[:, None]
     np.testing.assert_array_equal(calibration['levels']['0.95'], scores.max(axis=0))
@@ -162,27 +163,27 @@ def test_every_kth_window_of_every_rank_calibrates_a_long_slice(tmp_path, monkey
     bags = [write_ship_bag(tmp_path / f'ship_{k}', seed=40 + k, n=700) for k in range(2)]
     columns = layout.Layout(list(CHANNELS), list(CHANNELS), D, P)
     found = [sources.Source(str(p), 'bag', i) for i, p in enumerate(bags)]
-    protocol = training.Protocol(max_epochs=1, patience=1)
+    protocol = recipe.Protocol(max_epochs=1, patience=1)
     (tmp_path / 'cache').mkdir()
     plan = engine.prepare(distributed.Context(), found, columns, protocol, 0.1,
                           str(tmp_path / 'cache'))
     module, _ = engine.fit(distributed.Context(), plan, 'convlstmpnet', TINY, 0, protocol,
                            engine.Options())
     series = [s for bag in bags for s in segments_from_bag(bag, 0.1, list(CHANNELS))]
-    splits = training.make_splits(series, CHANNELS, D, P, protocol)
+    splits = recipe.make_splits(series, CHANNELS, D, P, protocol)
     n = len(splits.validation.x)
     assert n == plan.counts['validation']
-    monkeypatch.setattr(training, 'CALIBRATION_WINDOWS', 40)
-    stride = training.calibration_stride(n)
+    monkeypatch.setattr(recipe, 'CALIBRATION_WINDOWS', 40)
+    stride = recipe.calibration_stride(n)
     assert stride >= 3 and (n // 2) % stride  # rank 1's share starts between kept windows
-    forecast = training.predict(module, splits.validation.x)
-    memory = training.splits_intervals(splits, forecast)  # the rule on windows in memory
+    forecast = recipe.predict(module, splits.validation.x)
+    memory = recipe.splits_intervals(splits, forecast)  # the rule on windows in memory
     kept = len(range(0, n, stride))
     assert memory['n_calibration_windows'] == kept and memory['validation_windows'] == n
     assert memory['calibration_data'] == [
         f'train validation slice ({kept} of {n} windows: one in {stride})']
     residuals = (splits.validation.y - forecast)[::stride]
-    rms = training.roll_rms_of(splits.validation.x[::stride], CHANNELS)
+    rms = recipe.roll_rms_of(splits.validation.x[::stride], CHANNELS)
     kind, floor, _ = conformal.choose_scale(residuals, rms)
     expected = direct_quantiles(residuals, conformal.scale_from_rms(rms, kind, floor),
                                 conformal.DEFAULT_LEVELS)

@@ -8,17 +8,17 @@ import numpy as np
 import pytest
 from roll_forecaster import CHANNELS
 from roll_forecaster.data.dataset import save_series
-from roll_forecaster.forecast import artifact, engine, training
+from roll_forecaster.training import artifact, engine, recipe
 from synthetic import oscillator_series
 import torch
 
 torch.set_num_threads(1)
-QUICK = training.Protocol(max_epochs=3, patience=2)
+QUICK = recipe.Protocol(max_epochs=3, patience=2)
 
 
 def test_split_is_chronological_and_scaler_sees_the_training_part_only():
     series = oscillator_series(800)
-    splits = training.make_splits([series], CHANNELS, 20, 20)
+    splits = recipe.make_splits([series], CHANNELS, 20, 20)
     # targets: fit < 512 <= validation < 640 <= test
     assert len(splits.fit.x) == 512 - 20 - 20 + 1
     assert len(splits.validation.x) == 128 - 20 + 1
@@ -27,7 +27,7 @@ def test_split_is_chronological_and_scaler_sees_the_training_part_only():
     assert np.array_equal(splits.test.x[0], series.values[620:640])
     spiked = oscillator_series(800)
     spiked.values[700:] *= 50.0  # a change in the test part must not move the scaler
-    other = training.make_splits([spiked], CHANNELS, 20, 20)
+    other = recipe.make_splits([spiked], CHANNELS, 20, 20)
     assert np.array_equal(other.scaler.input_min, splits.scaler.input_min)
     assert other.scaler.roll_range == splits.scaler.roll_range
     train_roll = series.values[:640, 0]
@@ -37,17 +37,17 @@ def test_split_is_chronological_and_scaler_sees_the_training_part_only():
 
 def test_channel_subset_and_several_series():
     series = [oscillator_series(400, seed=1), oscillator_series(600, seed=2)]
-    splits = training.make_splits(series, ['wave_bow', 'wave_port'], 10, 10)
+    splits = recipe.make_splits(series, ['wave_bow', 'wave_port'], 10, 10)
     assert splits.fit.x.shape[1:] == (10, 2)
     assert set(splits.test.group) == {0, 1}
-    with pytest.raises(training.UserError, match='too short'):
-        training.make_splits([oscillator_series(60)], CHANNELS, 20, 20)
+    with pytest.raises(recipe.UserError, match='too short'):
+        recipe.make_splits([oscillator_series(60)], CHANNELS, 20, 20)
 
 
 def test_balanced_weights_equalise_the_series():
     small, large = oscillator_series(600, amplitude=0.02), oscillator_series(600, amplitude=0.3)
-    splits = training.make_splits([small, large], CHANNELS, 20, 20,
-                                  training.Protocol(balance=True))
+    splits = recipe.make_splits([small, large], CHANNELS, 20, 20,
+                                recipe.Protocol(balance=True))
     plan = engine.plan_of(splits)  # the engine's weights, per series (segment)
     weights = np.array([s.fit_weight for s in plan.segments])[splits.fit.group]
     assert np.isclose(weights.mean(), 1.0)
@@ -60,7 +60,7 @@ def test_balanced_weights_equalise_the_series():
 
 
 def test_training_is_deterministic_by_seed_and_restores_the_best_epoch():
-    splits = training.make_splits([oscillator_series(500)], CHANNELS, 10, 10)
+    splits = recipe.make_splits([oscillator_series(500)], CHANNELS, 10, 10)
     first, history = engine.train('cnn', splits, seed=3, protocol=QUICK)
     again, _ = engine.train('cnn', splits, seed=3, protocol=QUICK)
     other, _ = engine.train('cnn', splits, seed=4, protocol=QUICK)
@@ -77,20 +77,20 @@ def test_training_is_deterministic_by_seed_and_restores_the_best_epoch():
 
 
 def test_early_stopping_stops_after_patience():
-    splits = training.make_splits([oscillator_series(400)], ['roll'], 10, 10)
-    _, history = engine.train('lstm', splits, 0, training.Protocol(max_epochs=50, patience=1,
-                                                                   learning_rate=0.5))
+    splits = recipe.make_splits([oscillator_series(400)], ['roll'], 10, 10)
+    _, history = engine.train('lstm', splits, 0, recipe.Protocol(max_epochs=50, patience=1,
+                                                                 learning_rate=0.5))
     assert history['epochs_run'] < 50
 
 
 def test_rolling_origin_folds_grow_and_stay_inside_the_training_part():
     series = oscillator_series(1000)
-    rounds = training.rolling_origin_folds([series], blocks=5, first=2)
+    rounds = recipe.rolling_origin_folds([series], blocks=5, first=2)
     assert [len(r[0][0].time) for r in rounds] == [480, 640, 800]
     assert [r[1] for r in rounds] == [2 / 3, 3 / 4, 4 / 5]
     for truncated, fraction in rounds:
-        splits = training.make_splits(truncated, CHANNELS, 20, 20,
-                                      training.Protocol(train_fraction=fraction))
+        splits = recipe.make_splits(truncated, CHANNELS, 20, 20,
+                                    recipe.Protocol(train_fraction=fraction))
         assert len(splits.test.x) > 0
 
 
@@ -121,7 +121,7 @@ def test_train_cli_writes_an_artifact_with_full_metadata(tmp_path):
     assert sorted(meta['test_rmse_deg_per_step_by_heading']) == ['150', '90']
     assert len(meta['validation_rmse_deg_per_step']) == 10
     assert meta['training']['protocol']['balance'] is True
-    assert meta['training']['highway_arx']['ridge'] in training.HIGHWAY_RIDGES
+    assert meta['training']['highway_arx']['ridge'] in recipe.HIGHWAY_RIDGES
     assert 'highway ARX ridge chosen on validation: ' in result.stdout
     assert (tmp_path / 'ckpt' / 'model.ckpt').is_file()
 
@@ -162,9 +162,9 @@ def test_train_cli_fails_with_one_line(args, message):
 
 def test_long_runs_keep_every_kth_training_window_and_all_test_windows():
     series = oscillator_series(2000)
-    full = training.make_splits([series], CHANNELS, 20, 20)
-    capped = training.make_splits([series], CHANNELS, 20, 20,
-                                  training.Protocol(max_fit_windows=400))
+    full = recipe.make_splits([series], CHANNELS, 20, 20)
+    capped = recipe.make_splits([series], CHANNELS, 20, 20,
+                                recipe.Protocol(max_fit_windows=400))
     stride = -(-len(full.fit.x) // 400)
     assert len(capped.fit.x) <= 400
     assert np.array_equal(capped.fit.x, full.fit.x[::stride])

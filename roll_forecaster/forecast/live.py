@@ -38,14 +38,10 @@ from roll_forecaster.data import input_checks
 from roll_forecaster.data.assembler import WindowAssembler
 from roll_forecaster.forecast.adaptive import AdaptiveMixture
 from roll_forecaster.forecast.coverage import IntervalTracking
-# check_intervals and SHIPPED_EXPERTS stay importable from here for code not yet moved to their
-# homes (bench, evaluate, ros/rig and the fleet's tests).
-from roll_forecaster.forecast.experts import (  # noqa: F401
-    check_intervals, ExpertSet, load_experts)
+from roll_forecaster.forecast.experts import ExpertSet, load_experts
 from roll_forecaster.forecast.inputs import InputChoice
 from roll_forecaster.forecast.intake import SampleIntake
-from roll_forecaster.forecast.settings import (  # noqa: F401
-    check_setting, Settings, SHIPPED_EXPERTS)
+from roll_forecaster.forecast.settings import check_setting, Settings
 
 
 TIMINGS_KEPT = 10000  # forecast / learn durations held between two take_* calls, at most

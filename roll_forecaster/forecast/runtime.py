@@ -113,7 +113,7 @@ def _through_torch(path, runtime, warning=None):
 
     The only import of torch on the node's path (see the module docstring).
     """
-    from roll_forecaster.forecast import torch_fallback
+    from roll_forecaster.training import torch_fallback
     module, meta = torch_fallback.load(path)
     torchscript = torch_fallback.TorchScriptRunner(module)
     if runtime == 'torchscript':

@@ -23,8 +23,9 @@ import time
 import numpy as np
 from roll_forecaster import cli, threads
 from roll_forecaster.data.ticks import first_tick
-from roll_forecaster.forecast import live, model_file
-from roll_forecaster.forecast.bench_report import percentiles_us, pool_runs
+from roll_forecaster.evaluation.bench_report import percentiles_us, pool_runs
+from roll_forecaster.forecast import model_file
+from roll_forecaster.forecast.settings import SHIPPED_EXPERTS
 from roll_forecaster.ros.executor import LeanExecutor
 from roll_forecaster.ros.install import installed_environment
 from roll_forecaster.ros.signals import SignalStop
@@ -257,7 +258,7 @@ def bench_node(prefix, model_path, imu_rate, duration, node_args=(), all_outputs
     """
     env, node_exe = installed_node(prefix)
     model_args = ['-p', f'model_path:={model_path}'] if model_path else []  # None: the mixture
-    meta = model_file.read(model_path or shipped_model(live.SHIPPED_EXPERTS[0], prefix))[0]
+    meta = model_file.read(model_path or shipped_model(SHIPPED_EXPERTS[0], prefix))[0]
     rig, result = drive([str(node_exe), *node_args, '--ros-args', *model_args], env, imu_rate,
                         duration, all_outputs)
     latencies, eligible, missed = rig.latencies(meta['dt'], meta['d'])

@@ -11,7 +11,7 @@ than waves alone, ConvLSTMPNet the best of CNN / LSTM / ConvLSTMPNet and ahead o
 one seed standard deviation, the best network against ARX. It formats; it trains nothing.
 """
 
-from roll_forecaster.forecast.report import DATASET_NAMES, fmt, NAMES, PAPER_TABLE5, PAPER_TABLE6
+from roll_forecaster.evaluation.report import DATASET_NAMES, fmt, NAMES, PAPER_TABLE5, PAPER_TABLE6
 
 PAPER_ARCHS = ('cnn', 'lstm', 'convlstmpnet')
 FEATURES = ('roll', 'waves', 'roll+waves')

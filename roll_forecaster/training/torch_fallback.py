@@ -10,7 +10,7 @@ the same way. Importing this module imports torch; only ``runtime._through_torch
 """
 
 import numpy as np
-from roll_forecaster.forecast import artifact
+from roll_forecaster.training import artifact
 import torch
 
 export_onnx = artifact.export_onnx

@@ -4,7 +4,7 @@ The catalogue of a training run: every segment of every source, the scaler, the 
 ``catalogue`` is the first pass: each rank reads its sources (round robin, ``sources``), the
 records are gathered, and every rank builds the same ``Plan``: the segments in (source,
 segment) order with their window counts, the min-max scaler fitted on the training parts (exact
-in any order), the balance weights (``training.series_weights``' rule, from the moments of each
+in any order), the balance weights (``recipe.series_weights``' rule, from the moments of each
 segment's fit targets) and, once ``tsqr.accumulate_arx`` has run, the ARX statistics.
 ``Plan.part_pieces`` cuts a part's windows into contiguous shares (ranks, workers).
 """
@@ -16,9 +16,9 @@ import time
 import numpy as np
 from roll_forecaster.cli import UserError
 from roll_forecaster.data import gaps
-from roll_forecaster.forecast import training
-from roll_forecaster.forecast.layout import Layout
-from roll_forecaster.forecast.sources import ordered_map, read_source
+from roll_forecaster.training import recipe
+from roll_forecaster.training.layout import Layout
+from roll_forecaster.training.sources import ordered_map, read_source
 
 DETAIL_LIMIT = 1000  # sources, labels and shards listed one by one in the metadata (then counts)
 
@@ -48,11 +48,11 @@ class Plan:
     """What the first pass found: segments, the scaler, the data summary, the ARX statistics."""
 
     layout: Layout
-    protocol: training.Protocol
+    protocol: recipe.Protocol
     dt: float
     segments: list
     sources: list
-    scaler: training.Scaler = None
+    scaler: recipe.Scaler = None
     counts: dict = field(default_factory=dict)  # part -> windows
     arx: dict = field(default_factory=dict)  # accumulated R factors
     timing: dict = field(default_factory=dict)
@@ -160,12 +160,12 @@ def _scaler(segments):
     spread = high - low
     roll_min = float(min(s.roll_min for s in segments))
     roll_spread = float(max(s.roll_max for s in segments)) - roll_min
-    return training.Scaler(low, np.where(spread > 0, spread, 1.0), roll_min,
-                           roll_spread if roll_spread > 0 else 1.0)
+    return recipe.Scaler(low, np.where(spread > 0, spread, 1.0), roll_min,
+                         roll_spread if roll_spread > 0 else 1.0)
 
 
 def _balance(plan):
-    """Set each segment's normalised window weights (training.series_weights, streamed)."""
+    """Set each segment's normalised window weights (recipe.series_weights, streamed)."""
     if not plan.protocol.balance:
         return
     raw = {}

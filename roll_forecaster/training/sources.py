@@ -24,8 +24,8 @@ import numpy as np
 from roll_forecaster.cli import UserError
 from roll_forecaster.data import dataset as datasets
 from roll_forecaster.data import gaps, segments
-from roll_forecaster.forecast import training
-from roll_forecaster.forecast.layout import save_rows, segment_record
+from roll_forecaster.training import recipe
+from roll_forecaster.training.layout import save_rows, segment_record
 from torch.utils.data import DataLoader, Dataset
 
 GLOB_CHARS = set('*?[')
@@ -130,7 +130,7 @@ def _read_series(source, layout, protocol):
     """First pass over an in-memory series: its record holds the array itself, no cache file."""
     values = np.ascontiguousarray(source.series.select(layout.columns), dtype=np.float64)
     record = dict(segment_record(values, layout, protocol),
-                  label=training.series_label(source.series, source.path), cache=values)
+                  label=recipe.series_label(source.series, source.path), cache=values)
     scenario = source.series.scenario
     return {'segments': [record], 'dt': float(source.series.dt),
             'scenario': {k: scenario[k] for k in SCENARIO_KEYS if k in scenario}, 'error': None}
@@ -165,7 +165,7 @@ def read_source(source, dt, layout, protocol, cache_dir, max_gap=None,
         else:
             one = datasets.load_series(source.path)
             series_list = [one]
-            labels = [training.series_label(one, pathlib.Path(source.path).stem)]
+            labels = [recipe.series_label(one, pathlib.Path(source.path).stem)]
             series_dt = one.dt
         records = []
         for k, (series, label) in enumerate(zip(series_list, labels)):

@@ -7,7 +7,7 @@ polled from /proc), the artifact metadata it writes, and the fleet measurement o
 ``bench train``: the simulated fleet (``simulate --preset fleet``, made once), windows/s for
 1..N processes (and N independent runs, the machine's ceiling), the GPU rows, peak RSS against
 the number of bags and the fleet-year extrapolation (docs/fleet.md).
-``roll_forecaster.forecast.bench_report`` turns the figures into docs/benchmarks.md.
+``roll_forecaster.evaluation.bench_report`` turns the figures into docs/benchmarks.md.
 """
 
 import json
@@ -21,7 +21,7 @@ import time
 
 import numpy as np
 from roll_forecaster import cli
-from roll_forecaster.forecast import artifact
+from roll_forecaster.training import artifact
 import torch
 from tqdm import tqdm
 

@@ -15,9 +15,9 @@ from multiprocessing import get_context
 import numpy as np
 from roll_forecaster import CHANNELS
 from roll_forecaster.data.dataset import sliding_windows
-from roll_forecaster.forecast import engine, training
 from roll_forecaster.forecast.baselines import ARX, persistence_forecast
-from roll_forecaster.forecast.models import hyperparameters_of, make_config
+from roll_forecaster.training import engine, recipe
+from roll_forecaster.training.models import hyperparameters_of, make_config
 import torch
 
 HEADINGS = ('150', '120', '090')  # the paper's datasets #1, #2, #3
@@ -31,13 +31,13 @@ class Settings:
     """What a studies run does; ``quick()`` shrinks it for tests."""
 
     seeds: tuple = (0, 1, 2)
-    paper_protocol: training.Protocol = field(
-        default_factory=lambda: training.Protocol(max_epochs=150, patience=10))
-    benchmark_protocol: training.Protocol = field(
-        default_factory=lambda: training.Protocol(max_epochs=30, patience=5,
-                                                  max_fit_windows=4000))
-    cv_protocol: training.Protocol = field(
-        default_factory=lambda: training.Protocol(max_epochs=60, patience=8))
+    paper_protocol: recipe.Protocol = field(
+        default_factory=lambda: recipe.Protocol(max_epochs=150, patience=10))
+    benchmark_protocol: recipe.Protocol = field(
+        default_factory=lambda: recipe.Protocol(max_epochs=30, patience=5,
+                                                max_fit_windows=4000))
+    cv_protocol: recipe.Protocol = field(
+        default_factory=lambda: recipe.Protocol(max_epochs=60, patience=8))
     cv_headings: tuple = ('120',)  # dataset #2, the paper's main case (Fig. 16)
     cv_blocks: int = 5
     cv_first: int = 2
@@ -48,7 +48,7 @@ class Settings:
     @classmethod
     def quick(cls):
         """Seconds, not minutes: one seed, two epochs, a two-point CV grid, one round."""
-        tiny = training.Protocol(max_epochs=2, patience=1)
+        tiny = recipe.Protocol(max_epochs=2, patience=1)
         return cls(seeds=(0,), paper_protocol=tiny, benchmark_protocol=tiny, cv_protocol=tiny,
                    cv_blocks=3, cv_filters=(32,), cv_units=(32, 64))
 
@@ -70,12 +70,12 @@ def summarise(per_seed):
 def baselines(splits):
     """ARX and persistence on the test windows of ``splits`` (persistence needs roll input)."""
     arx = ARX().fit(splits.fit.x, splits.fit.y)
-    rows = {'arx': (summarise([training.rmse_deg_per_step(arx.predict(splits.test.x),
-                                                          splits.test.y)]),
+    rows = {'arx': (summarise([recipe.rmse_deg_per_step(arx.predict(splits.test.x),
+                                                        splits.test.y)]),
                     arx.predict(splits.test.x))}
     if splits.channels[0] == 'roll':
         forecast = persistence_forecast(splits.test.x, splits.p)
-        rows['persistence'] = (summarise([training.rmse_deg_per_step(forecast, splits.test.y)]),
+        rows['persistence'] = (summarise([recipe.rmse_deg_per_step(forecast, splits.test.y)]),
                                forecast)
     return rows
 
@@ -124,8 +124,8 @@ class Trainer:
 
 def scored(fits, splits):
     """Summary over seeds of test RMSE curves, and the first seed's test forecast."""
-    forecasts = [training.predict(module, splits.test.x) for module, _ in fits]
-    summary = summarise([training.rmse_deg_per_step(f, splits.test.y) for f in forecasts])
+    forecasts = [recipe.predict(module, splits.test.x) for module, _ in fits]
+    summary = summarise([recipe.rmse_deg_per_step(f, splits.test.y) for f in forecasts])
     summary['epochs_run'] = [history['epochs_run'] for _, history in fits]
     return summary, forecasts[0]
 
@@ -137,7 +137,7 @@ def origins(n_windows, count=4):
 
 def study_one(datasets, settings, protocol, trainer):
     """Study I: LSTM with roll / waves / roll+waves, p = 10 and 20, per heading."""
-    cases = [(heading, p, feature, training.make_splits([series], channels, p, p, protocol))
+    cases = [(heading, p, feature, recipe.make_splits([series], channels, p, p, protocol))
              for heading, series in datasets.items()
              for p, (feature, channels) in itertools.product(settings.horizons, FEATURES.items())]
     n = len(settings.seeds)
@@ -163,7 +163,7 @@ def study_two(datasets, settings, protocol, trainer, study1):
     Also returns, per heading, the first seed's highway run (module, history, splits): the
     per-heading models that can be shipped.
     """
-    cases = {heading: training.make_splits([series], list(CHANNELS), 20, 20, protocol)
+    cases = {heading: recipe.make_splits([series], list(CHANNELS), 20, 20, protocol)
              for heading, series in datasets.items()}
     n, archs = len(settings.seeds), [a for a in STUDY2_ARCHS if a != 'lstm']
     fits = trainer.run([(arch, splits, seed, protocol, None) for splits in cases.values()
@@ -205,10 +205,10 @@ def cross_validate(datasets, settings, trainer):
     """
     folds = []
     for series in (datasets[heading] for heading in settings.cv_headings):
-        for truncated, fraction in training.rolling_origin_folds(
+        for truncated, fraction in recipe.rolling_origin_folds(
                 [series], settings.cv_blocks, settings.cv_first):
             protocol = replace(settings.cv_protocol, train_fraction=fraction)
-            folds.append((training.make_splits(truncated, list(CHANNELS), 20, 20, protocol),
+            folds.append((recipe.make_splits(truncated, list(CHANNELS), 20, 20, protocol),
                           protocol))
     candidates = [(arch, hyperparameters) for arch, grid in cv_candidates(settings).items()
                   for hyperparameters in grid]
@@ -216,7 +216,7 @@ def cross_validate(datasets, settings, trainer):
                         for arch, hyperparameters in candidates for splits, protocol in folds])
     table = {}
     for k, (arch, hyperparameters) in enumerate(candidates):
-        mse = [float(np.mean(np.degrees(training.predict(module, splits.test.x)
+        mse = [float(np.mean(np.degrees(recipe.predict(module, splits.test.x)
                                         - splits.test.y) ** 2))
                for (module, _), (splits, _) in zip(fits[k * len(folds):(k + 1) * len(folds)],
                                                    folds)]
@@ -238,14 +238,14 @@ def count_cv(datasets, settings):
 
 def validation_ratio(module, splits, arx):
     """Per-series validation RMSE of ``module`` over that of ARX (mean over steps)."""
-    forecast, baseline = training.predict(module, splits.validation.x), arx.predict(
+    forecast, baseline = recipe.predict(module, splits.validation.x), arx.predict(
         splits.validation.x)
     ratios = []
     for g in np.unique(splits.validation.group):
         rows = splits.validation.group == g
-        ratios.append(training.rmse_deg_per_step(forecast[rows], splits.validation.y[rows]).mean()
-                      / training.rmse_deg_per_step(baseline[rows],
-                                                   splits.validation.y[rows]).mean())
+        ratios.append(recipe.rmse_deg_per_step(forecast[rows], splits.validation.y[rows]).mean()
+                      / recipe.rmse_deg_per_step(baseline[rows],
+                                                 splits.validation.y[rows]).mean())
     return ratios
 
 
@@ -260,7 +260,7 @@ def all_heading_models(datasets, settings, protocol, trainer):
     """
     labels = list(datasets)
     balanced = replace(protocol, balance=True)
-    splits = {p: training.make_splits(list(datasets.values()), list(CHANNELS), p, p, balanced)
+    splits = {p: recipe.make_splits(list(datasets.values()), list(CHANNELS), p, p, balanced)
               for p in (20, 10)}
     candidates = [('convlstmpnet', False, 20), ('convlstmpnet', True, 20),
                   ('convlstmpnet_highway', True, 20), ('convlstmpnet', True, 10),
@@ -276,14 +276,14 @@ def all_heading_models(datasets, settings, protocol, trainer):
         table[f"{arch}{'' if balance else ' (unbalanced loss)'}"] = {
             'arch': arch, 'balance': balance, 'epochs_run': history['epochs_run'],
             'test_rmse_deg_per_step_by_heading':
-            training.test_rmse_by_group(module, splits[20], labels),
+            recipe.test_rmse_by_group(module, splits[20], labels),
             'validation_rmse_over_arx_by_heading':
             dict(zip(labels, validation_ratio(module, splits[20], arx)))}
     forecast = arx.predict(splits[20].test.x)
     group = splits[20].test.group
     table['arx'] = {'test_rmse_deg_per_step_by_heading': {
-        label: training.rmse_deg_per_step(forecast[group == g],
-                                          splits[20].test.y[group == g]).tolist()
+        label: recipe.rmse_deg_per_step(forecast[group == g],
+                                        splits[20].test.y[group == g]).tolist()
         for g, label in enumerate(labels)}}
     chosen = min((arch for arch, balance, p in candidates if balance and p == 20),
                  key=lambda arch: np.mean(list(
@@ -301,7 +301,7 @@ def shipped_scores(module, splits, labels, extra):
     ({kind: {heading: Series}}); ARX is fitted on the same pooled training windows as the model.
     """
     arx = ARX().fit(splits.fit.x, splits.fit.y)
-    forecasters = {'model': lambda x: training.predict(module, x), 'arx': arx.predict,
+    forecasters = {'model': lambda x: recipe.predict(module, x), 'arx': arx.predict,
                    'persistence': lambda x: persistence_forecast(x, splits.p)}
     cases = {'test': {label: (splits.test.x[splits.test.group == g],
                               splits.test.y[splits.test.group == g])
@@ -311,7 +311,7 @@ def shipped_scores(module, splits, labels, extra):
                                                 series.select(['roll'])[:, 0], splits.d,
                                                 splits.p)
                        for heading, series in runs.items()}
-    return {kind: {heading: {name: training.rmse_deg_per_step(forecast(x), y).tolist()
+    return {kind: {heading: {name: recipe.rmse_deg_per_step(forecast(x), y).tolist()
                              for name, forecast in forecasters.items()}
                    for heading, (x, y) in by_heading.items()}
             for kind, by_heading in cases.items()}

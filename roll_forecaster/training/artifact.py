@@ -27,7 +27,7 @@ from roll_forecaster.cli import UserError
 from roll_forecaster.forecast import model_file
 from roll_forecaster.forecast.model_file import (  # noqa: F401 (the artifact's public names)
     ArtifactError, check_meta, FORMAT, META_NAME, ONNX_NAME, parse_meta, PROBES_NAME)
-from roll_forecaster.forecast.models import make_model, ScaledForecaster
+from roll_forecaster.training.models import make_model, ScaledForecaster
 import torch
 
 PROBE_WINDOWS = 8  # windows stored with their graph's outputs (ONNX parity at load time)

@@ -14,7 +14,7 @@ import itertools
 
 import numpy as np
 from roll_forecaster.cli import UserError
-from roll_forecaster.forecast.layout import CHUNK
+from roll_forecaster.training.layout import CHUNK
 import torch
 from torch.utils.data import get_worker_info, IterableDataset
 

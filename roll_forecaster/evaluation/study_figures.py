@@ -4,16 +4,16 @@ The figures of ``evaluate studies``: docs/figures/res_*.png, drawn with matplotl
 This module owns Figs 13-16 of the paper on our data (per-step RMSE curves, consecutive
 forecasts against the actual roll, forecasts at four test origins) and the per-heading bar chart
 of the models for all headings (``write_figures``). It draws the results dict and the traces
-that ``forecast.study_run`` returns; the names it gives datasets and models are
-``forecast.report``'s.
+that ``evaluation.study_run`` returns; the names it gives datasets and models are
+``evaluation.report``'s.
 """
 
 import pathlib
 
 from matplotlib.figure import Figure
 import numpy as np
-from roll_forecaster.forecast import studies
-from roll_forecaster.forecast.report import DATASET_NAMES, NAMES
+from roll_forecaster.evaluation import studies
+from roll_forecaster.evaluation.report import DATASET_NAMES, NAMES
 
 TRACE_SECONDS = 60.0  # Fig. 14 shows at most this much of the test part
 

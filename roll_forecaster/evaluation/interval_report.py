@@ -5,7 +5,7 @@ This module owns the coverage goal (``COVERAGE_GOAL``), the check of calibrated 
 check runs with fresh seeds (``check``: per heading, level and step, written as intervals.json,
 intervals.md and one figure per model), its markdown (``markdown``) and figure (``plot``), and
 the section of results.md read back from intervals.json (``results_section``). The calibration
-and the coverage numbers are ``forecast.calibration``'s.
+and the coverage numbers are ``training.calibration``'s.
 """
 
 import json
@@ -14,9 +14,10 @@ import pathlib
 import numpy as np
 from roll_forecaster import cli
 from roll_forecaster.data import dataset
-from roll_forecaster.forecast import artifact, calibration, conformal, training
-from roll_forecaster.forecast.calibration import roll_windows
+from roll_forecaster.forecast import conformal
 from roll_forecaster.forecast.conformal import NORMALISE_ABOVE
+from roll_forecaster.training import artifact, calibration, recipe
+from roll_forecaster.training.calibration import roll_windows
 
 COVERAGE_GOAL = 0.03  # |empirical - nominal| per heading and step
 
@@ -32,7 +33,7 @@ def plot(path, module, meta, runs, level='0.9'):
         x, y = dataset.sliding_windows(series.select(meta['channels']),
                                        series.select(['roll'])[:, 0], d, p)
         origins = np.linspace(d, len(x) - d, 4).astype(int)
-        forecast = training.predict(module, x[origins])
+        forecast = recipe.predict(module, x[origins])
         lower, upper = conformal.bounds(forecast, roll_windows(x[origins], meta),
                                         meta['intervals'], float(level))
         for i, (axis, origin) in enumerate(zip(row, origins)):

@@ -20,9 +20,10 @@ import time
 import numpy as np
 from roll_forecaster import CHANNELS, cli
 from roll_forecaster.data import dataset
-from roll_forecaster.forecast import (
-    artifact, live, model_file, models, runtime, train_runs, training)
-from roll_forecaster.forecast.bench_report import percentiles_us
+from roll_forecaster.evaluation.bench_report import percentiles_us
+from roll_forecaster.forecast import model_file, runtime
+from roll_forecaster.forecast.experts import ExpertSet, load_experts
+from roll_forecaster.training import artifact, models, recipe, train_runs
 import torch
 from tqdm import tqdm
 
@@ -118,7 +119,7 @@ def _plain_experts(experts):
 
 def rmse_stored_over_plain(plain, experts, bags):
     """Return each expert's offline RMSE (``scoring``, deg) on ``bags`` through both graphs."""
-    from roll_forecaster.forecast import scoring
+    from roll_forecaster.evaluation import scoring
     rows = []
     for before, after in zip(plain, experts):
         for bag in bags:
@@ -137,18 +138,18 @@ def bench_experts(model_paths, calls, idle_calls=50, idle_s=0.1, rounds=5, bags=
 
     The node forecasts 10 times a second, so each call finds its weights (about 0.95 MB per
     model in float32, most of it the first dense layer) and code cold; the idle figure is that
-    case. Runs (the shipped experts, ``live.SHIPPED_EXPERTS``, the first the all-heading
+    case. Runs (the shipped experts, ``settings.SHIPPED_EXPERTS``, the first the all-heading
     model): the first model alone (the static node), the experts one session each (the
-    adaptive node before the fused session) and in one session (``live.ExpertSet``); for files
+    adaptive node before the fused session) and in one session (``ExpertSet``); for files
     whose graph holds 8-bit dense layers (``model_file.compact_graph``) also the first model and
     the one session on the plain export (float32), as before, and each expert's RMSE on
     ``bags`` through both graphs. The runs take turns, ``rounds`` times, so load on the machine
     meanwhile falls on each alike.
     """
-    experts, channels, d = live.load_experts(model_paths, 'auto')
+    experts, channels, d = load_experts(model_paths, 'auto')
     window = np.random.default_rng(0).normal(0, 0.1, (1, d, len(channels))).astype(np.float32)
     out = np.zeros((len(experts), experts[0].p))
-    fused = live.ExpertSet(experts, window.shape)
+    fused = ExpertSet(experts, window.shape)
 
     def separate(x):
         for i, expert in enumerate(experts):
@@ -158,7 +159,7 @@ def bench_experts(model_paths, calls, idle_calls=50, idle_s=0.1, rounds=5, bags=
             f'{len(experts)} experts, one session ({fused.note})': lambda x: fused(x, out)}
     plain = _plain_experts(experts)
     if plain:
-        plain_set = live.ExpertSet(plain, window.shape)
+        plain_set = ExpertSet(plain, window.shape)
         runs = {'one model, float32 dense layers (the plain export, before)': plain[0],
                 'one model (static node)': experts[0],
                 f'{len(experts)} experts, one session each (before)': separate,
@@ -202,20 +203,20 @@ def fit_windows(meta, data, counted):
     """
     Return (fit windows, where the count comes from) of a ``train`` run on ``data``.
 
-    The stream engine records them (``training.data_seen.windows.fit``); the memory engine's
+    The stream engine records them (``recipe.data_seen.windows.fit``); the memory engine's
     metadata has only the protocol, so they are the splits' windows under that protocol,
     counted once per protocol into ``counted``.
     """
     seen = meta['training'].get('data_seen')
     if seen:
         return int(seen['windows']['fit']), 'metadata'
-    names = {f.name for f in dataclasses.fields(training.Protocol)}
+    names = {f.name for f in dataclasses.fields(recipe.Protocol)}
     recorded = meta['training']['protocol']
     key = (tuple(meta['channels']), meta['d'], meta['p'], repr(sorted(recorded.items())))
     if key not in counted:
-        protocol = training.Protocol(**{k: v for k, v in recorded.items() if k in names})
-        splits = training.make_splits([dataset.load_series(p) for p in data],
-                                      list(meta['channels']), meta['d'], meta['p'], protocol)
+        protocol = recipe.Protocol(**{k: v for k, v in recorded.items() if k in names})
+        splits = recipe.make_splits([dataset.load_series(p) for p in data],
+                                    list(meta['channels']), meta['d'], meta['p'], protocol)
         counted[key] = int(len(splits.fit.y))
     return counted[key], 'splits'
 

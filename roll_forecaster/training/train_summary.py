@@ -7,8 +7,8 @@ plain ARX and persistence, the interval calibration) into the contract's model m
 """
 
 import numpy as np
-from roll_forecaster.forecast import training
-from roll_forecaster.forecast.catalogue import data_summary, DETAIL_LIMIT
+from roll_forecaster.training import recipe
+from roll_forecaster.training.catalogue import data_summary, DETAIL_LIMIT
 
 LIMIT = 20  # series listed one by one in the printed report
 
@@ -24,9 +24,9 @@ def artifact_meta(arch, hyperparameters, plan, history, arguments, seed, scores,
     info = {'data': list(arguments), 'labels': labels, 'seed': seed, **history,
             'data_seen': data_summary(plan, arguments)}
     layout = plan.layout
-    splits = training.Splits(fit=None, validation=None, test=None, scaler=plan.scaler,
-                             channels=layout.channels, d=layout.d, p=layout.p)
-    meta = training.model_meta(arch, hyperparameters, splits, plan.dt, info)
+    splits = recipe.Splits(fit=None, validation=None, test=None, scaler=plan.scaler,
+                           channels=layout.channels, d=layout.d, p=layout.p)
+    meta = recipe.model_meta(arch, hyperparameters, splits, plan.dt, info)
     meta['validation_rmse_deg_per_step'] = validation
     meta['test_rmse_deg_per_step_by_heading'] = {k: by_label[k]['model'] for k in labels
                                                  if k in by_label}

@@ -8,17 +8,17 @@ processes. The fit slice's R gives every ridge candidate by ``lstsq`` on
 ``[R11; sqrt(ridge n) I]`` (the in-memory design compressed to its R: the same solution, cutoff
 ``rcond`` taken at the in-memory row count); the validation slice's R gives its loss
 ``|R11 W - R12|^2 + |R22|^2`` without cancellation. ``select_arx`` applies the protocol's
-ridge choice (``training.choose_ridge``), ``baseline_arx`` is the plain least squares that every
+ridge choice (``recipe.choose_ridge``), ``baseline_arx`` is the plain least squares that every
 score stands beside.
 """
 
 import time
 
 import numpy as np
-from roll_forecaster.forecast import training
 from roll_forecaster.forecast.baselines import ARX
-from roll_forecaster.forecast.layout import CHUNK
-from roll_forecaster.forecast.sources import ordered_map
+from roll_forecaster.training import recipe
+from roll_forecaster.training.layout import CHUNK
+from roll_forecaster.training.sources import ordered_map
 
 
 def _r_update(r, block):
@@ -114,9 +114,9 @@ def _arx_of(solution, ridge=0.0):
     return arx
 
 
-def select_arx(plan, ridges=training.HIGHWAY_RIDGES):
+def select_arx(plan, ridges=recipe.HIGHWAY_RIDGES):
     """
-    Return (ARX in normalised units, report) as ``training.select_arx`` does, from the R factors.
+    Return (ARX in normalised units, report) as ``recipe.select_arx`` does, from the R factors.
 
     Each candidate is ``lstsq`` of the fit slice's R factor with the ridge rows below it; the
     validation loss (weighted, normalised) and RMSE (deg, unweighted) come from the validation
@@ -134,7 +134,7 @@ def select_arx(plan, ridges=training.HIGHWAY_RIDGES):
             per_step = _squared_errors(plan.arx[unweighted], solution, k) / n_val
             rmse = np.degrees(np.sqrt(per_step) * plan.scaler.roll_range)
             yield ridge, _arx_of(solution, ridge), loss, float(np.mean(rmse))
-    return training.choose_ridge(
+    return recipe.choose_ridge(
         candidates(), method='streaming QR (TSQR) of the normalised design, lstsq on its R factor')
 
 

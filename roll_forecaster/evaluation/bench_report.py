@@ -4,7 +4,7 @@ The report of ``bench``: docs/benchmarks.json and docs/benchmarks.md, the goals 
 This module owns the goals (``GOALS``, ``FLEET_GOALS``) and the markdown: the model and experts
 tables, the node runs with their variants, baseline and floors (``node_section``), soak, replay,
 training before/after (``train_section``) and the fleet (``fleet_section``). It formats the
-result dictionaries that ``forecast.benchmarks``, ``forecast.train_runs`` and ``ros.rig`` return,
+result dictionaries that ``evaluation.benchmarks``, ``training.train_runs`` and ``ros.rig`` return,
 and their one summary of timings (``percentiles_us``); it measures nothing, and imports no torch
 (the ROS rig's node runs use it).
 """

@@ -1,5 +1,5 @@
 """
-How ``evaluate bag`` and ``evaluate live`` print the scores of ``forecast.scoring``.
+How ``evaluate bag`` and ``evaluate live`` print the scores of ``evaluation.scoring``.
 
 The forecasters' RMSE table, the band's coverage and sharpness, the probabilities' Brier
 scores and reliability (``probability_score.probability_lines``), one line per RMSE, the live
@@ -7,7 +7,7 @@ run's summary.
 """
 
 import numpy as np
-from roll_forecaster.forecast import probability_score
+from roll_forecaster.evaluation import probability_score
 
 
 def adaptive_table(result):

@@ -1,7 +1,7 @@
 """
 The training engine: one loop for every model, on one process or many (PyTorch DDP).
 
-The protocol is ``training``'s (chronological 8:2 split per series and a validation slice at the
+The protocol is ``recipe``'s (chronological 8:2 split per series and a validation slice at the
 end of the training part, min-max scaling fitted on the training parts, windows of look-back d
 and horizon p, Adam, weighted MSE, early stopping that keeps epoch 0 unless a later epoch is
 strictly better, the highway started at the ARX whose ridge validates best), with nothing held
@@ -28,14 +28,14 @@ import time
 import numpy as np
 from roll_forecaster.cli import UserError
 from roll_forecaster.data import gaps
-from roll_forecaster.forecast import training
-from roll_forecaster.forecast.catalogue import catalogue, DETAIL_LIMIT
-from roll_forecaster.forecast.distributed import Context
-from roll_forecaster.forecast.layout import Layout
-from roll_forecaster.forecast.models import Highway, make_model, ScaledForecaster
-from roll_forecaster.forecast.sources import series_sources
-from roll_forecaster.forecast.stream import BLOCK, FitWindows, iterate_part, SHUFFLE_BUFFER
-from roll_forecaster.forecast.tsqr import accumulate_arx, select_arx
+from roll_forecaster.training import recipe
+from roll_forecaster.training.catalogue import catalogue, DETAIL_LIMIT
+from roll_forecaster.training.distributed import Context
+from roll_forecaster.training.layout import Layout
+from roll_forecaster.training.models import Highway, make_model, ScaledForecaster
+from roll_forecaster.training.sources import series_sources
+from roll_forecaster.training.stream import BLOCK, FitWindows, iterate_part, SHUFFLE_BUFFER
+from roll_forecaster.training.tsqr import accumulate_arx, select_arx
 import torch
 from torch.utils.data import DataLoader
 
@@ -88,7 +88,7 @@ def steps_per_epoch(plan, world_size, batch_size):
 
 
 def _validation_loss(context, plan, net):
-    """All-reduced weighted validation loss (normalised units), as training.train's."""
+    """All-reduced weighted validation loss (normalised units), as recipe.train's."""
     device = context.device
     total = 0.0
     net.eval()
@@ -265,7 +265,7 @@ SPLIT_FIELDS = ('train_fraction', 'validation_fraction', 'max_fit_windows')
 
 def train(arch, splits, seed=0, protocol=None, hyperparameters=None, progress=None):
     """
-    Train ``arch`` on the series of ``splits`` (``training.make_splits``), in this process.
+    Train ``arch`` on the series of ``splits`` (``recipe.make_splits``), in this process.
 
     The series go into the engine as in-memory sources (no cache file); its windows, scaler and
     balance weights are those of ``splits``. ``protocol`` (default: the splits') sets the
@@ -338,18 +338,18 @@ def evaluate(context, plan, module, arx):
 
 def validation_intervals(context, plan, module):
     """
-    Return the interval calibration on the validation slice (``training.validation_intervals``).
+    Return the interval calibration on the validation slice (``recipe.validation_intervals``).
 
     Each rank forecasts its contiguous share of the validation windows (``iterate_part``) and
-    keeps those of global index 0, k, 2k, ... (``training.calibration_stride``: all of them up
-    to ``training.CALIBRATION_WINDOWS``, so what is held stays bounded); their residuals [n, p]
+    keeps those of global index 0, k, 2k, ... (``recipe.calibration_stride``: all of them up
+    to ``recipe.CALIBRATION_WINDOWS``, so what is held stays bounded); their residuals [n, p]
     and roll RMS [n] go to rank 0 in rank order, which is the catalogue order of a one-process
     run, and rank 0 applies the one-process rule to them, so the result does not depend on which
     rank scored which window. Returns the meta entry on rank 0, None elsewhere.
     """
     layout = plan.layout
     total = plan.counts['validation']
-    stride = training.calibration_stride(total)
+    stride = recipe.calibration_stride(total)
     device = torch.device(context.device)
     module = module.to(device)
     position = total * context.rank // context.world_size  # part_pieces' share edges
@@ -362,7 +362,7 @@ def validation_intervals(context, plan, module):
         if not len(x):
             continue
         residuals.append(y - _forecast(module, x, device))
-        rms.append(training.roll_rms_of(x, layout.channels))
+        rms.append(recipe.roll_rms_of(x, layout.channels))
     module.to('cpu')
     with_roll = 'roll' in layout.channels
     mine = (np.concatenate(residuals), np.concatenate(rms) if with_roll else None)
@@ -375,7 +375,7 @@ def validation_intervals(context, plan, module):
     def joined(k):
         parts = [entry[k] for entry in gathered]
         return parts[0] if len(parts) == 1 else np.concatenate(parts)
-    return training.validation_intervals(joined(0), joined(1) if with_roll else None, total)
+    return recipe.validation_intervals(joined(0), joined(1) if with_roll else None, total)
 
 
 def _forecast(module, x, device):

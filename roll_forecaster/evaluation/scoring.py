@@ -7,9 +7,9 @@ window exactly as the offline model does scores the offline RMSE. A forecast mad
 scored against the roll at ticks k+1..k+p; forecasts whose horizon runs past the data are not
 scored.
 
-What a recording holds is read by ``roll_forecaster.forecast.recording``; the scores are
+What a recording holds is read by ``roll_forecaster.evaluation.recording``; the scores are
 rendered as ``evaluate bag`` and ``evaluate live`` print them by
-``roll_forecaster.forecast.score_report``.
+``roll_forecaster.evaluation.score_report``.
 """
 
 import sys
@@ -17,9 +17,11 @@ import sys
 import numpy as np
 from roll_forecaster.cli import UserError
 from roll_forecaster.data import bagio, segments
-from roll_forecaster.forecast import probability_score, runtime
-from roll_forecaster.forecast.recording import (publish_to_forecast_latency, read_live_exceedance,
-                                                read_live_intervals, read_recording)
+from roll_forecaster.evaluation import probability_score
+from roll_forecaster.evaluation.recording import (publish_to_forecast_latency,
+                                                  read_live_exceedance, read_live_intervals,
+                                                  read_recording)
+from roll_forecaster.forecast import runtime
 
 BATCH = 1024
 
@@ -36,7 +38,7 @@ def offline_forecasts(model, meta, bag_path):
     node's runtime, no torch) or a scripted module (``artifact.load``), run through torch.
     """
     if not hasattr(model, 'batch'):
-        from roll_forecaster.forecast import torch_fallback
+        from roll_forecaster.training import torch_fallback
         model = torch_fallback.TorchScriptRunner(model)
     d, dt = meta['d'], float(meta['dt'])
     forecasts = {}

@@ -7,7 +7,7 @@ split-conformal rule ``conformal.fit`` on the model's residuals, written into it
 ``intervals``; the scripted module is not touched), which runs a per-heading model takes
 (``matching_runs``) and the coverage and mean width per level and step (``coverage_table``).
 ``intervals calibrate`` and ``evaluate studies --models-dir`` call it; the coverage report is
-``forecast.interval_report``.
+``evaluation.interval_report``.
 """
 
 import pathlib
@@ -15,7 +15,8 @@ import pathlib
 import numpy as np
 from roll_forecaster import cli
 from roll_forecaster.data import dataset
-from roll_forecaster.forecast import artifact, conformal, training
+from roll_forecaster.forecast import conformal
+from roll_forecaster.training import artifact, recipe
 
 REPO = pathlib.Path(__file__).resolve().parents[2]
 
@@ -40,7 +41,7 @@ def windows(meta, paths):
 
 def calibrate(module, meta, x, y, source, levels=conformal.DEFAULT_LEVELS):
     """Fit the interval metadata for ``module`` on calibration windows x [n, d, C], y [n, p]."""
-    residuals = y - training.predict(module, x)
+    residuals = y - recipe.predict(module, x)
     rms = conformal.window_scale(roll_windows(x, meta), 'roll_rms', 0.0)
     return conformal.fit(residuals, rms, source, levels)
 
@@ -84,7 +85,7 @@ def runs_by_heading(paths):
     runs = {}
     for path in paths:
         series = dataset.load_series(path)
-        runs.setdefault(training.series_label(series, pathlib.Path(path).stem), []).append(series)
+        runs.setdefault(recipe.series_label(series, pathlib.Path(path).stem), []).append(series)
     return runs
 
 
@@ -95,7 +96,7 @@ def coverage_table(module, meta, runs):
         pieces = [dataset.sliding_windows(s.select(meta['channels']), s.select(['roll'])[:, 0],
                                           meta['d'], meta['p']) for s in series_list]
         x, y = np.concatenate([x for x, _ in pieces]), np.concatenate([y for _, y in pieces])
-        forecast = training.predict(module, x)
+        forecast = recipe.predict(module, x)
         roll = roll_windows(x, meta)
         entry = {}
         for level in meta['intervals']['levels']:

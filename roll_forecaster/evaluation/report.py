@@ -5,16 +5,16 @@ This module owns the paper's published numbers (``PAPER_TABLE4``-``PAPER_TABLE6`
 the tables and figures give the datasets and models (``DATASET_NAMES``, ``NAMES``), the markdown
 of Tables 4-6, the all-headings and shipped-model tables, the findings read off them and the
 closing note (``markdown``, ``closing_lines``), and the writing of results.json / results.md
-with the interval-coverage section (``forecast.interval_report.results_section``). It formats
-the dictionaries that ``forecast.study_run`` returns; it trains and measures nothing. The
-figures are ``forecast.study_figures``.
+with the interval-coverage section (``evaluation.interval_report.results_section``). It formats
+the dictionaries that ``evaluation.study_run`` returns; it trains and measures nothing. The
+figures are ``evaluation.study_figures``.
 """
 
 import json
 import pathlib
 
 import numpy as np
-from roll_forecaster.forecast import interval_report, studies
+from roll_forecaster.evaluation import interval_report, studies
 
 # The paper's numbers (CFD data, single runs), average RMSE in degrees.
 PAPER_TABLE5 = {  # heading -> p -> feature -> RMSE
@@ -219,7 +219,8 @@ def markdown(results):
             lines += ['Default: `convlstmpnet_d20_p20.pt` (any heading, nothing to set). Where '
                       'the relative wave direction is known (wave radar, hindcast), the '
                       'per-heading models `convlstmpnet_d20_p20_h{150,120,090}.pt` are better '
-                      '(table above); `roll_forecaster.export.model_for_heading(heading_deg)` '
+                      '(table above); '
+                      '`roll_forecaster.training.artifact.model_for_heading(heading_deg)` '
                       'picks the nearest trained heading for waves from port (0-180°); pass it '
                       "as the node's `model_path`.", '']
     lines += findings(results)

@@ -6,16 +6,17 @@ progress bar (``run``: Table 4 CV, Studies I and II on the paper-sized and bench
 models for all headings), and the artifacts of the chosen models (``ship``: d = p = 20 and
 d = p = 10 for all headings; ``ship_per_heading``: Study II's per-heading highway models), each
 with its scores and, where calibration runs exist, its forecast intervals
-(``forecast.calibration.calibrate_file``). The studies themselves are ``forecast.studies``; the
-report of the results is ``forecast.report`` and ``forecast.study_figures``.
+(``training.calibration.calibrate_file``). The studies themselves are ``evaluation.studies``; the
+report of the results is ``evaluation.report`` and ``evaluation.study_figures``.
 """
 
 import pathlib
 import time
 
 from roll_forecaster.data.dataset import load_series
-from roll_forecaster.forecast import artifact, calibration, studies, training
-from roll_forecaster.forecast.models import hyperparameters_of, make_config
+from roll_forecaster.evaluation import studies
+from roll_forecaster.training import artifact, calibration, recipe
+from roll_forecaster.training.models import hyperparameters_of, make_config
 from tqdm import tqdm
 
 DEFAULT_MODELS = {20: 'convlstmpnet_d20_p20.pt', 10: 'convlstmpnet_d10_p10.pt'}
@@ -51,10 +52,10 @@ def ship(benchmark, extra, chosen, shipped, models_dir, settings, data_files):
                 'epochs_run': history['epochs_run'], 'best_epoch': history['best_epoch'],
                 'protocol': history['protocol'],
                 'selection': 'lowest mean validation RMSE/ARX over headings (d = p = 20)'}
-        meta = training.model_meta(chosen, hyperparameters_of(make_config(chosen)), splits,
-                                   benchmark[labels[0]].dt, info)
-        meta['validation_rmse_deg_per_step'] = training.rmse_deg_per_step(
-            training.predict(module, splits.validation.x), splits.validation.y).tolist()
+        meta = recipe.model_meta(chosen, hyperparameters_of(make_config(chosen)), splits,
+                                 benchmark[labels[0]].dt, info)
+        meta['validation_rmse_deg_per_step'] = recipe.rmse_deg_per_step(
+            recipe.predict(module, splits.validation.x), splits.validation.y).tolist()
         scores = studies.shipped_scores(module, splits, labels, extra)
         for kind, by_heading in scores.items():
             meta[f'{kind}_rmse_deg_per_step_by_heading'] = {
@@ -73,7 +74,7 @@ def ship_per_heading(benchmark, extra, per_heading, models_dir, benchmark_dir, s
     """
     Write the per-heading highway models of Study II (first seed), for a known wave direction.
 
-    ``export.model_for_heading`` selects among them; each is scored beside ARX and persistence
+    ``artifact.model_for_heading`` selects among them; each is scored beside ARX and persistence
     on its own heading's test part and unseen runs.
     """
     written = {}
@@ -84,13 +85,13 @@ def ship_per_heading(benchmark, extra, per_heading, models_dir, benchmark_dir, s
                 'epochs_run': history['epochs_run'], 'best_epoch': history['best_epoch'],
                 'protocol': history['protocol'],
                 'selection': 'per-heading model of Study II; select with '
-                             'export.model_for_heading(relative wave direction)'}
+                             'artifact.model_for_heading(relative wave direction)'}
         arch = 'convlstmpnet_highway'
-        meta = training.model_meta(arch, hyperparameters_of(make_config(arch)), splits,
-                                   benchmark[heading].dt, info)
+        meta = recipe.model_meta(arch, hyperparameters_of(make_config(arch)), splits,
+                                 benchmark[heading].dt, info)
         meta['heading_deg'] = float(heading)
-        meta['validation_rmse_deg_per_step'] = training.rmse_deg_per_step(
-            training.predict(module, splits.validation.x), splits.validation.y).tolist()
+        meta['validation_rmse_deg_per_step'] = recipe.rmse_deg_per_step(
+            recipe.predict(module, splits.validation.x), splits.validation.y).tolist()
         own = {kind: {heading: runs[heading]} for kind, runs in extra.items()}
         scores = studies.shipped_scores(module, splits, labels, own)
         for kind, by_heading in scores.items():
