@@ -149,7 +149,7 @@ def test_paper_numbers_are_the_published_ones():
 def test_evaluate_bag_scores_through_the_node_runtime_without_torch():
     # score_bag_offline runs the file's ONNX graph as the node does: no torch in the process.
     model, bag = 'models/convlstmpnet_d10_p10.pt', 'bags/paper_150'
-    code = ('import json, sys\nfrom roll_forecaster.forecast import scoring\n'
+    code = ('import json, sys\nfrom roll_forecaster.evaluation import scoring\n'
             f'r = scoring.score_bag_offline({model!r}, {bag!r})\n'
             "print(json.dumps([r['rmse_deg_per_step'], 'torch' in sys.modules]))")
     root = pathlib.Path(__file__).resolve().parents[1]

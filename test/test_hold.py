@@ -63,7 +63,7 @@ def run(models, config, events, hold):
             stamp, _, channel, value = event
             push, args = _push(forecaster, channel, stamp, value)
             if hold and forecaster.hold(channel, stamp, push, *args):
-                most = max(most, len(forecaster.held))
+                most = max(most, len(forecaster.intake.held))
                 continue
             forecaster.release(channel, push, *args)
         else:
@@ -75,8 +75,8 @@ def run(models, config, events, hold):
             made[forecaster.tick] = (index, list(forecaster.roll),
                                      None if band is None else np.asarray(band).tolist())
             forecaster.learn()
-    counters = (dict(forecaster.received), dict(forecaster.rejected_total),
-                forecaster.assembler.restarts, forecaster.assembler.out_of_order,
+    counters = (dict(forecaster.intake.received), dict(forecaster.intake.rejected_total),
+                forecaster.intake.assembler.restarts, forecaster.intake.assembler.out_of_order,
                 forecaster.forecasts)
     return made, counters, most
 

@@ -103,7 +103,7 @@ def test_a_gauge_that_starts_after_the_choice_is_ignored_and_counted():
     samples['wave_bow'] = (stamps[late], values[late])
     forecaster, made = run([], samples)
     assert forecaster.channels == ('roll', 'roll_rate')[:1] and made
-    assert forecaster.ignored['wave_bow'] == late.sum()
+    assert forecaster.intake.ignored['wave_bow'] == late.sum()
 
 
 def test_a_static_model_waits_for_its_inputs_and_never_leaves_itself_out():

@@ -70,7 +70,7 @@ def test_the_adaptive_node_equals_its_offline_mirror(colcon_install, voyage, pro
     last = np.array(weights[-1].data).reshape(len(forecaster.names), forecaster.p)
     assert [d.label for d in weights[-1].layout.dim] == ['expert', 'horizon']
     np.testing.assert_allclose(last.sum(axis=0), 1.0, atol=1e-9)
-    np.testing.assert_allclose(last, forecaster.mixture.weights, atol=1e-6)
+    np.testing.assert_allclose(last, forecaster.expert_weights(), atol=1e-6)
     model = [s for array in diagnostics for s in array.status if s.name.endswith(': model')][-1]
     values = {kv.key: kv.value for kv in model.values}
     assert values['experts'].split(',') == forecaster.names

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from roll_forecaster import CHANNELS
 from roll_forecaster.cli import UserError
-from roll_forecaster.forecast import blas, feed, live, online
+from roll_forecaster.forecast import adaptive, blas, feed, live, online
 from roll_forecaster.forecast.settings import Settings
 from roll_forecaster.training import artifact, engine, recipe
 from synthetic import oscillator_series
@@ -127,13 +127,13 @@ def test_the_adaptive_forecaster_is_deterministic_and_bounded_per_tick(tmp_path)
         assert forecaster.names == ['a', 'b', 'rls', 'rls_stacked']
         runs.append(out)
     assert runs[0] == runs[1] and len(runs[0]) > 300
-    assert forecaster.mixture.scored.min() > 300  # every step's forecasts met their truth
+    assert forecaster.mixture.weighting.scored.min() > 300  # every step's forecasts met truth
     weights = forecaster.expert_weights()
     assert np.allclose(weights.sum(axis=0), 1.0) and weights.shape == (4, forecaster.p)
     # Both least-squares experts learnt from every matured window; the stacked one's regressors
     # are the window and the two models' p-step forecasts.
-    (_, rls, _), (_, stacked, _) = forecaster.learners
-    assert rls.updates == stacked.updates > 200 and forecaster.mixture.active.all()
+    (_, rls, _), (_, stacked, _) = forecaster.mixture.learners
+    assert rls.updates == stacked.updates > 200 and forecaster.mixture.weighting.active.all()
     assert stacked.n == forecaster.d * len(forecaster.channels) + 2 * forecaster.p + 1
     # The band is the errors' equal-tailed interval: ordered, and around the forecast once
     # its errors are unbiased; these toy models' are not, so only the order is checked.
@@ -163,7 +163,7 @@ def test_learning_after_the_forecast_gives_the_numbers_learning_inside_it_does(t
             lazy_made.append((lazy.tick, lazy.roll, lazy.interval()))
     assert made == lazy_made and len(made) > 100
     lazy.learn()
-    assert lazy.rls.updates == eager.rls.updates > 50
+    assert lazy.mixture.rls.updates == eager.mixture.rls.updates > 50
     assert np.array_equal(lazy.mixture.weights, eager.mixture.weights)
 
 
@@ -171,15 +171,16 @@ def test_a_restart_of_the_grid_restarts_the_learning(tmp_path):
     models = [_model(tmp_path, 'a', 0), _model(tmp_path, 'b', 1)]
     forecaster = live.LiveForecaster(models, Settings(rls_expert=True, rls_stacked=True))
     feed.drive(forecaster, _samples(20.0))
-    before = forecaster.rls.updates
+    before = forecaster.mixture.rls.updates
     assert before > 100
     forecaster.push_roll(1.0, 0.0)  # back in time by far more than a grid step
-    assert forecaster.assembler.restarts == 1
+    assert forecaster.intake.assembler.restarts == 1
     feed.drive(forecaster, {c: (s[s > 1.0], v[s > 1.0]) for c, (s, v) in _samples(4.0).items()})
     # 3 s of new data: at most 30 ticks, less d - 1 + p before the first truth has matured
-    assert 0 < forecaster.rls.updates <= 30 - 9 - 5 < before
-    assert forecaster.learners[1][1].updates == forecaster.rls.updates
-    assert forecaster.mixture.scored.max() <= 30 - 9 and not math.isnan(forecaster.mixture.range)
+    assert 0 < forecaster.mixture.rls.updates <= 30 - 9 - 5 < before
+    assert forecaster.mixture.learners[1][1].updates == forecaster.mixture.rls.updates
+    weighting = forecaster.mixture.weighting
+    assert weighting.scored.max() <= 30 - 9 and not math.isnan(weighting.range)
 
 
 def test_experts_of_another_step_count_are_refused(tmp_path):
@@ -197,7 +198,8 @@ def test_a_held_out_expert_joins_level_with_the_best():
 
 
 def test_the_timings_kept_between_two_takes_are_bounded(tmp_path, monkeypatch):
-    monkeypatch.setattr(live, 'TIMINGS_KEPT', 7)
+    monkeypatch.setattr(live, 'TIMINGS_KEPT', 7)  # the forecast durations
+    monkeypatch.setattr(adaptive, 'TIMINGS_KEPT', 7)  # the mixture's learn durations
     forecaster = live.LiveForecaster([_model(tmp_path, 'a', 0), _model(tmp_path, 'b', 1)],
                                      Settings(rls_expert=True))
     feed.drive(forecaster, _samples(10.0))  # about 80 forecasts, nobody taking the timings

@@ -166,10 +166,10 @@ def run_live_forecaster(bag_path, model_paths, settings=None):
 
     def keep(fc):
         bounds = fc.interval()
-        experts = fc.predictions.copy() if fc.adaptive else np.array([fc.roll])
+        experts = fc.mixture.predictions.copy() if fc.mixture is not None else np.array([fc.roll])
         table = fc.exceedance()
         made[fc.tick] = (np.array(fc.roll), experts, bounds, None if table is None else
-                         np.reshape(table, (len(fc.limits), fc.p + 1)))
+                         np.reshape(table, (len(fc.band.limits), fc.p + 1)))
     feed.drive(forecaster, bagio.read_bag(bag_path).channels, keep)
     if not made:
         raise UserError(f'{bag_path}: the forecaster made no forecast')
@@ -240,14 +240,14 @@ def _score_second_half(bag_path, forecaster, made, live_made=None):
     tabled = np.array([len(source[k]) > 3 and source[k][3] is not None for k in scored])
     if tabled.any():  # the probabilities come once the predictive distribution serves
         first_half = np.array([[truth[k + j] for j in range(1, p + 1)] for k in fit])
-        result['roll_limits_rad'] = list(forecaster.limits)
+        result['roll_limits_rad'] = list(forecaster.band.limits)
         result['probabilities_scored'] = int(tabled.sum())
         result['exceedance'] = probability_score.score_probabilities(
             np.stack([source[k][3] for k in np.array(scored)[tabled]]), actual[tabled],
-            forecaster.limits, first_half)
+            forecaster.band.limits, first_half)
     if forecaster.adaptive:
         result['final_weights_mean_over_steps'] = dict(zip(
-            expert_names, forecaster.mixture.weights.mean(axis=1).round(4).tolist()))
+            expert_names, forecaster.expert_weights().mean(axis=1).round(4).tolist()))
     return result
 
 

@@ -3,72 +3,88 @@ The adaptive mode's work at each tick: the experts, the in-situ learners and the
 
 ``AdaptiveMixture`` is the part of ``roll_forecaster.forecast.live.LiveForecaster`` that runs
 once the inputs are chosen with more than one expert, or an RLS one (ROS-free). At tick k every
-expert forecasts from the window (``_adapt``), the in-situ recursive-least-squares experts
+expert forecasts from the window (``forecast``), the in-situ recursive-least-squares experts
 (``online.RecursiveLeastSquares``: the ARX on the window, the long ARX on two windows back to
 back, the stacked one on the window and the model experts' forecasts) join them, and the
-mixture (``online.ExponentialWeights``) combines them per step. ``learn`` scores the step-j
-forecasts of tick k - j against the roll of tick k, updates the weights and lets the learners
-take the window of tick k - p and its truths (the band and the probabilities have their own
-errors: ``roll_forecaster.forecast.coverage``). A ring of the last p + 1 ticks holds what is still
-waiting for its truth; every piece restarts with the grid (``_restart_online``).
+mixture (``online.ExponentialWeights``, ``weighting``) combines them per step. ``learn`` scores
+the step-j forecasts of tick k - j against the roll of tick k, updates the weights and lets the
+learners take the window of tick k - p and its truths (the band and the probabilities have
+their own errors: ``roll_forecaster.forecast.coverage``). A ring of the last p + 1 ticks holds
+what is still waiting for its truth; everything restarts with the grid (``restart``).
 """
 
+import collections
 import math
 import time
 
 import numpy as np
 from roll_forecaster.forecast import online
 
+TIMINGS_KEPT = 10000  # learn durations held between two take_latencies calls, at most
+
 
 class AdaptiveMixture:
-    """The experts' mixture and the in-situ learners of ``LiveForecaster`` (a mixin of it)."""
+    """
+    The experts' mixture and the in-situ learners, for windows of ``d`` ticks of ``channels``.
 
-    def _make_online(self, m, stacked):
-        s, n = self.settings, len(self.names)
-        window_features = self.d * len(self.channels)
+    ``expert_set`` runs the ``m`` model experts at once (``experts.ExpertSet``); ``names`` are
+    the mixture's members (the experts', then ``rls``, ``rls_long``, ``rls_stacked``), ``p``
+    the horizon, ``roll_column`` the roll's column of the window, ``settings`` the forecaster's
+    ``Settings`` (the learners' and the weights' constants, ``rls_warmup``).
+    """
+
+    def __init__(self, expert_set, m, names, p, d, channels, roll_column, long, stacked,
+                 settings):
+        s, n = settings, len(names)
+        self.expert_set, self.m, self.names, self.p, self.d = expert_set, m, names, p, d
+        self.roll_column, self.long, self.rls_warmup = roll_column, long, s.rls_warmup
+        window_features = d * channels
         # The in-situ least-squares experts, as (index in the mixture, RLS, kind): one on the
         # window (the ARX, 'window'), one on the window of tick k - d and that of k back to
         # back ('long': 2d ticks; it nests the ARX; where the earlier window is missing, after a
         # start or a dropout, it forecasts as the ARX does), one on the window and the model
         # experts' forecasts of the tick ('stacked': linear stacking, it nests the ARX too).
         self.learners = []
-        if 'rls' in self.names:
+        if 'rls' in names:
             self.learners.append((m, online.RecursiveLeastSquares(
-                window_features, self.p, s.rls_forgetting, s.rls_ridge), 'window'))
-        if self.long:
+                window_features, p, s.rls_forgetting, s.rls_ridge), 'window'))
+        if long:
             self.learners.append((m + 1, online.RecursiveLeastSquares(
-                2 * window_features, self.p, s.rls_forgetting, s.rls_ridge), 'long'))
+                2 * window_features, p, s.rls_forgetting, s.rls_ridge), 'long'))
         if stacked:
             self.learners.append((n - 1, online.RecursiveLeastSquares(
-                window_features + m * self.p, self.p, s.rls_forgetting, s.rls_ridge),
-                'stacked'))
-        self.rls = self.learners[0][1] if 'rls' in self.names else None
-        self.mixture = online.ExponentialWeights(
-            n, self.p, s.mixture_discount, s.mixture_eta_scale, s.mixture_warmup,
+                window_features + m * p, p, s.rls_forgetting, s.rls_ridge), 'stacked'))
+        self.rls = self.learners[0][1] if 'rls' in names else None
+        self.weighting = online.ExponentialWeights(
+            n, p, s.mixture_discount, s.mixture_eta_scale, s.mixture_warmup,
             scale_free=s.mixture_scale_free, held_out=tuple(i for i, _, _ in self.learners))
-        self.stacked_features = np.zeros(window_features + m * self.p)
-        size = self.p + 1  # the forecasts of the last p ticks are still waiting for truths
+        self.stacked_features = np.zeros(window_features + m * p)
+        size = p + 1  # the forecasts of the last p ticks are still waiting for truths
         self.ring_tick = np.full(size, -1, dtype=np.int64)
         self.ring_valid = np.zeros(size, dtype=bool)
-        self.ring_predictions = np.zeros((size, n, self.p))
-        self.ring_features = np.zeros((size, self.d * len(self.channels)))
-        self.ring_long = np.zeros((size, 2 * self.d * len(self.channels)))
+        self.ring_predictions = np.zeros((size, n, p))
+        self.ring_features = np.zeros((size, window_features))
+        self.ring_long = np.zeros((size, 2 * window_features))
         self.ring_long_valid = np.zeros(size, dtype=bool)
-        self.ring_roll = np.zeros((size, self.d))  # the roll column of each tick's window
-        self.predictions = np.zeros((n, self.p))
-        self.steps = np.arange(1, self.p + 1)  # the step-j forecast of tick k matures at k + j
+        self.ring_roll = np.zeros((size, d))  # the roll column of each tick's window
+        self.predictions = np.zeros((n, p))  # every member's forecast of the last tick
+        self.steps = np.arange(1, p + 1)  # the step-j forecast of tick k matures at k + j
+        self._learn_tick = None  # the tick whose matured truths ``learn`` takes next
+        # Durations [s] of ``learn`` since the last take_latencies: the newest TIMINGS_KEPT, so
+        # a long offline drive that never takes them stays small.
+        self.latencies = collections.deque(maxlen=TIMINGS_KEPT)
 
-    def _adapt(self, tick):
+    def forecast(self, tick, window_input):
         """
-        Forecast tick k with what the mixture and the learners know from ticks before k.
+        Forecast tick k from ``window_input`` [1, d, C] with what was learnt before k.
 
         The truths that mature at k (the roll its window ends on) wait for ``learn``, so the
         path from a sample to its forecast holds only the experts and the combination.
         """
-        window = self.window_array.astype(np.float64)
+        window = window_input[0].astype(np.float64)
         features = window.reshape(-1)
         predictions = self.predictions
-        self.expert_set(self.window_input, predictions)
+        self.expert_set(window_input, predictions)
         slot = tick % len(self.ring_tick)
         if self.long:
             earlier = (tick - self.d) % len(self.ring_tick)
@@ -84,7 +100,7 @@ class AdaptiveMixture:
             else:
                 predictions[index] = learner.predict(
                     self._learner_features(features, predictions, kind == 'stacked'))
-        combined = self.mixture.combine(predictions)
+        combined = self.weighting.combine(predictions)
         self.ring_tick[slot], self.ring_valid[slot] = tick, True
         self.ring_predictions[slot] = predictions
         self.ring_features[slot] = features
@@ -111,11 +127,11 @@ class AdaptiveMixture:
         slots = (tick - self.steps) % size
         matured = self.ring_valid[slots] & (self.ring_tick[slots] == tick - self.steps)
         if matured.all():  # every step (the ring is full): the mixture's fast path
-            self.mixture.score_steps(None, self.ring_predictions[slots, :, self.steps - 1].T,
-                                     truth)
+            self.weighting.score_steps(
+                None, self.ring_predictions[slots, :, self.steps - 1].T, truth)
         elif matured.any():
             slots, columns = slots[matured], self.steps[matured] - 1
-            self.mixture.score_steps(columns, self.ring_predictions[slots, :, columns].T, truth)
+            self.weighting.score_steps(columns, self.ring_predictions[slots, :, columns].T, truth)
         slot = (tick - self.p) % size
         if self.learners and self.ring_valid[slot] and self.ring_tick[slot] == tick - self.p:
             target = roll[-self.p:]
@@ -128,11 +144,11 @@ class AdaptiveMixture:
                     learner.update(self._learner_features(
                         self.ring_features[slot], self.ring_predictions[slot],
                         kind == 'stacked'), target)
-                if learner.updates == self.settings.rls_warmup:
-                    self.mixture.join(index)
+                if learner.updates == self.rls_warmup:
+                    self.weighting.join(index)
                 elif learner.updates == 0:  # it reset: out until it has warmed up again
-                    self.mixture.active[index] = False
-        self.learn_latencies.append(time.perf_counter() - start)
+                    self.weighting.active[index] = False
+        self.latencies.append(time.perf_counter() - start)
 
     def _learner_features(self, window_features, predictions, stacked):
         """Return the regressors of an RLS expert: the window, and (stacked) the forecasts."""
@@ -140,20 +156,37 @@ class AdaptiveMixture:
             return window_features
         out, split = self.stacked_features, len(window_features)
         out[:split] = window_features
-        out[split:] = predictions[:len(self.experts)].reshape(-1)
+        out[split:] = predictions[:self.m].reshape(-1)
         if not math.isfinite(out[split:].sum()):  # an expert gone non-finite is out: zeros
             np.nan_to_num(out[split:], copy=False)
         return out
 
-    def _restart_online(self):
+    def restart(self):
+        """Forget what was learnt and what waits for its truth (the grid restarted)."""
         self._learn_tick = None
         self.ring_valid[:] = False
         if self.long:
             self.ring_long_valid[:] = False
         for _, learner, _ in self.learners:
             learner.reset()
-        self.mixture.reset()
+        self.weighting.reset()
 
-    def expert_weights(self):
-        """Return the mixture weights [N, p] (adaptive), or None."""
-        return self.mixture.weights if self.adaptive else None
+    @property
+    def weights(self):
+        """Return the mixture weights [N, p]."""
+        return self.weighting.weights
+
+    @property
+    def warming_up(self):
+        """Tell whether no member may be published yet (only RLS ones, none warmed up)."""
+        return not self.weighting.active.any()
+
+    def trailing_rmse(self):
+        """Return each member's recent RMSE [rad] (the weights' scores)."""
+        return self.weighting.trailing_rmse()
+
+    def take_latencies(self):
+        """Return the ``learn`` durations [s] since the last call, and forget them."""
+        latencies = list(self.latencies)
+        self.latencies.clear()
+        return latencies

@@ -1,8 +1,8 @@
 """
 The band and the probabilities the live forecaster publishes, from one predictive distribution.
 
-``IntervalTracking`` is the part of ``roll_forecaster.forecast.live.LiveForecaster`` that owns
-them (ROS-free). Every published forecast, static or adaptive, goes into
+``Band`` is the part of ``roll_forecaster.forecast.live.LiveForecaster`` that owns them
+(ROS-free). Every published forecast, static or adaptive, goes into
 ``roll_forecaster.forecast.predictive.HorizonErrors`` with the roll of every tick the grid
 serves; once ``interval_warmup`` whole-horizon error vectors have matured (of the newest
 ``error_window`` kept), the band at ``interval_level`` and the exceedance probabilities of each
@@ -18,62 +18,78 @@ from roll_forecaster.forecast import conformal
 from roll_forecaster.forecast.predictive import HorizonErrors
 
 
-class IntervalTracking:
-    """The band and probabilities of ``LiveForecaster`` (a mixin of it)."""
+class Band:
+    """
+    The band and probabilities of forecasts p steps ahead.
 
-    def _start_intervals(self):
-        """Make the predictive distribution (empty) once p and the inputs are known."""
-        s = self.settings
-        self.errors = HorizonErrors(self.p, s.error_window, s.interval_warmup,
-                                    s.interval_tracking, s.interval_level)
+    ``intervals`` is the artifact's calibration (``meta['intervals']``) the band starts from, or
+    None; ``settings`` the forecaster's ``Settings`` (the level, the window of errors, the
+    limits).
+    """
+
+    def __init__(self, p, settings, intervals):
+        s = settings
+        self.settings, self.intervals = s, intervals
+        self.errors = HorizonErrors(p, s.error_window, s.interval_warmup, s.interval_tracking,
+                                    s.interval_level)
         self.limits = tuple(float(limit) for limit in s.roll_limits)
-        self.exceedance_out = np.empty((len(self.limits), self.p + 1))
+        self.exceedance_out = np.empty((len(self.limits), p + 1))
 
-    def interval(self):
-        """Return (lower, upper), p floats each, of the last forecast; None without a band."""
-        if self._forecast is None:
-            return None
-        band = self.errors.band(self._forecast, self.settings.interval_level)
+    def restart(self):
+        """Forget the errors (the grid restarted)."""
+        self.errors.reset()
+
+    def observe(self, tick, roll):
+        """Take the roll [rad] at ``tick`` (every tick the grid serves)."""
+        self.errors.observe(tick, roll)
+
+    def issue(self, tick, forecast):
+        """Take the forecast published at ``tick`` (its errors mature with the truths)."""
+        self.errors.issue(tick, forecast)
+
+    def interval(self, forecast, roll_window):
+        """
+        Return (lower, upper), p floats each, of ``forecast``; None without a band.
+
+        ``roll_window`` is the roll column [d] of the window the forecast was made from (the
+        artifact's calibration scales by it).
+        """
+        band = self.errors.band(forecast, self.settings.interval_level)
         if band is not None:
             return band[0].tolist(), band[1].tolist()
         if self.intervals is None:
             return None
-        lower, upper = conformal.bounds(
-            self._forecast[None], self.window_array[None, :, self.roll_column],
-            self.intervals, self._calibrated_level())
+        lower, upper = conformal.bounds(forecast[None], roll_window[None], self.intervals,
+                                        self.calibrated_level())
         return lower[0].tolist(), upper[0].tolist()
 
-    def exceedance(self):
+    def exceedance(self, forecast):
         """
-        Return the last forecast's probabilities, limit by limit, as one list; None before.
+        Return the probabilities of ``forecast``, limit by limit, as one list; None before.
 
         Per limit L: the p probabilities P(|roll| > L) at steps 1..p, then P(|roll| <= L at
         every step of the horizon): len(roll_limits) * (p + 1) floats.
         """
-        if self._forecast is None:
-            return None
-        out = self.errors.exceedance(self._forecast, self.limits, self.exceedance_out)
+        out = self.errors.exceedance(forecast, self.limits, self.exceedance_out)
         return None if out is None else out.ravel().tolist()
 
-    def set_roll_limits(self, limits):
-        """Set the exceedance limits [rad] (at run time: the next forecast uses them)."""
-        self.settings.roll_limits = tuple(float(limit) for limit in limits)
-        if self.chosen and self.ready:
-            self.limits = self.settings.roll_limits
-            self.exceedance_out = np.empty((len(self.limits), self.p + 1))
+    def set_limits(self, limits):
+        """Set the exceedance limits [rad] (the next forecast uses them)."""
+        self.limits = tuple(float(limit) for limit in limits)
+        self.exceedance_out = np.empty((len(self.limits), self.exceedance_out.shape[1]))
 
-    def _calibrated_level(self):
+    def set_level(self, level):
+        """Set the band's coverage (tracked tails start again from it)."""
+        self.errors.set_level(level)
+
+    def calibrated_level(self):
         """Return the calibrated level nearest ``interval_level`` (the band before it serves)."""
         level = self.settings.interval_level
         return float(min(self.intervals['levels'], key=lambda key: abs(float(key) - level)))
 
-    def interval_source(self):
+    def source(self):
         """Say where the band comes from (for the log and ``/diagnostics``)."""
         s = self.settings
-        if not self.chosen:
-            return 'chosen with the inputs'
-        if not self.ready:
-            return 'none: nothing forecasts on these inputs'
         distribution = (f'the last {min(self.errors.count, s.error_window)} whole-horizon '
                         f'errors, level={s.interval_level:g}'
                         + (f', tails tracked (gain {s.interval_tracking:g})'
@@ -86,11 +102,5 @@ class IntervalTracking:
             data = self.intervals.get('calibration_data') or []
             source = data[0] if len(data) == 1 else f'{len(data)} calibration files'
             return (f"{self.intervals['method']} on {source} scale={self.intervals['scale']} "
-                    f'level={self._calibrated_level():g} until {waiting}')
+                    f'level={self.calibrated_level():g} until {waiting}')
         return f'none until {waiting}'
-
-    def set_interval_level(self, level):
-        """Coverage of the published band (tracked tails start again from it)."""
-        self.settings.interval_level = level
-        if getattr(self, 'errors', None) is not None:
-            self.errors.set_level(level)

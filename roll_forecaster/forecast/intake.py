@@ -1,24 +1,61 @@
 """
-Samples in: the live forecaster's checks of each sample and its way onto the grid (ROS-free).
+Samples in: the checks of each sample and its way onto the grid (ROS-free).
 
 ``SampleIntake`` is the part of ``roll_forecaster.forecast.live.LiveForecaster`` that takes
 samples: ``push_imu`` / ``push_roll`` / ``push_gauge`` check the stamp against ``clock``
 (``roll_forecaster.data.input_checks``), then the value (a physically impossible roll, rate or
 elevation, a frozen gauge), count what was received and rejected per input (``/diagnostics``),
-and put the sample on the grid (``roll_forecaster.data.assembler.WindowAssembler``), a rejected one
-as NaN so no window holds it. It also holds the input settings that may change at run time and
-the restart of every buffer (a new input source).
+and put the sample on the grid (``roll_forecaster.data.assembler.WindowAssembler``), a rejected
+one as NaN so no window holds it. It owns the grid, the frozen-gauge detectors, the counters and
+the samples held back (``hold``); it tells whoever wired it (``on_accepted``) of each sample the
+grid accepted, and knows nothing of experts, mixtures or bands.
 """
 
 import math
 
 from roll_forecaster.data import input_checks
+from roll_forecaster.data.assembler import WindowAssembler
 
 HOLD_AT_MOST = 16  # samples held back at most: one grid step's worth at 100 Hz IMU, 20 Hz gauges
 
 
 class SampleIntake:
-    """The sample checks, counters and grid pushes of ``LiveForecaster`` (a mixin of it)."""
+    """
+    The sample checks, counters and grid of ``LiveForecaster``.
+
+    ``inputs`` are every input it may use (until ``keep_only`` narrows the grid to those
+    chosen), ``d`` the look-back of the windows, ``settings`` the forecaster's ``Settings``
+    (its input checks; the setters change them at run time). ``on_accepted(channel, stamp)``,
+    if given, is called for each sample the grid accepted.
+    """
+
+    def __init__(self, inputs, d, dt, settings, on_accepted=None):
+        self.settings = settings
+        self.on_accepted = on_accepted
+        self.assembler = WindowAssembler(inputs, d, dt, max_gap=settings.max_input_staleness,
+                                         gap_factor=settings.gap_factor)
+        self.frozen = {c: input_checks.FrozenDetector(settings.gauge_frozen_after)
+                       for c in inputs if c.startswith('wave_')}
+        self.frozen_since = dict.fromkeys(self.frozen)
+        self.received = dict.fromkeys(inputs, 0)
+        self.rejected = dict.fromkeys(inputs, 0)
+        self.rejected_total = dict.fromkeys(inputs, 0)
+        self.rejected_reason = dict.fromkeys(inputs, '')
+        self.ignored = dict.fromkeys(inputs, 0)  # samples of inputs left out after the choice
+        self.clock = None  # callable giving the receiving clock (s), for the stamp check
+        self.now = None  # the clock reading of the sample being pushed, if taken when it arrived
+        self.held, self.held_reached = [], set()  # samples held back (``hold``)
+
+    def keep_only(self, channels, d):
+        """Narrow the grid to ``channels`` and windows of ``d`` ticks (the inputs chosen)."""
+        self.assembler.keep_only(channels, d)
+        for channel in list(self.frozen):
+            if channel not in channels:
+                del self.frozen[channel]
+
+    def delivered(self):
+        """Return the inputs whose grid buffer holds two samples or more (in input order)."""
+        return [c for c, buffer in self.assembler.buffers.items() if len(buffer) >= 2]
 
     def set_max_input_staleness(self, seconds):
         """Set the ceiling of the gap rule: the longest spacing ever interpolated over."""
@@ -173,8 +210,8 @@ class SampleIntake:
         accepted = self.assembler.push(channel, stamp, value)
         if self.assembler.restarts != restarts:
             self._reset_detectors()
-        if accepted and not self.chosen:
-            self._watch_settle(channel, stamp)
+        if accepted and self.on_accepted is not None:
+            self.on_accepted(channel, stamp)
 
     def take_period_counts(self, channel):
         """Return (received, rejected) samples of ``channel`` since the last call; reset them."""

@@ -46,7 +46,7 @@ class Diagnostics:
         self.over_budget_total += self.over_budget
         self.over_budget = 0
         for channel in fc.channels:
-            fc.take_period_counts(channel)
+            fc.intake.take_period_counts(channel)
         fc.take_latencies()
         if fc.adaptive:
             fc.take_learn_latencies()
@@ -69,16 +69,16 @@ class Diagnostics:
         array.header.stamp = stamp
         name = self.name
         for channel in fc.channels:
-            newest = fc.assembler.buffers[channel].newest
+            newest = fc.intake.assembler.buffers[channel].newest
             stale = math.inf if newest is None else now - newest
-            received, rejected = fc.take_period_counts(channel)
+            received, rejected = fc.intake.take_period_counts(channel)
             status = DiagnosticStatus(name=f'{name}: input {channel}', hardware_id=name)
             status.level, status.message = input_status(
                 fc, channel, topics[channel], stale, staleness_limit, rejected, count_publishers)
             status.values = key_values(
                 topic=topics[channel], rate_hz=received / elapsed,
-                staleness_s=stale, buffer_fill=fc.assembler.fill(channel),
-                rejected_samples=fc.rejected_total[channel], rejected_last_period=rejected)
+                staleness_s=stale, buffer_fill=fc.intake.assembler.fill(channel),
+                rejected_samples=fc.intake.rejected_total[channel], rejected_last_period=rejected)
             array.status.append(status)
         if self.thread_pools is None or (fc.chosen and not self.pools_after_choice):
             self.thread_pools, self.pools_after_choice = threads.describe(), fc.chosen
@@ -88,7 +88,7 @@ class Diagnostics:
     def _model_status(self, fc, topics):
         """Return the model's status: what forecasts, how fast, what went wrong in the period."""
         name = self.name
-        latencies = fc.take_latencies()
+        latencies, grid = fc.take_latencies(), fc.intake.assembler
         model = DiagnosticStatus(name=f'{name}: model', hardware_id=name,
                                  level=DiagnosticStatus.OK, message='ok')
         model.values = key_values(
@@ -97,13 +97,13 @@ class Diagnostics:
             inference_latency_mean_ms=1e3 * sum(latencies) / len(latencies) if latencies else 0.0,
             inference_latency_max_ms=1e3 * max(latencies, default=0.0),
             forecasts_published=fc.forecasts, forecasts_not_finite=fc.not_finite,
-            ticks_skipped=fc.assembler.skipped_ticks,
-            samples_out_of_order=fc.assembler.out_of_order, restarts=fc.assembler.restarts,
+            ticks_skipped=grid.skipped_ticks, samples_out_of_order=grid.out_of_order,
+            restarts=grid.restarts,
             interval_level=fc.settings.interval_level if fc.intervals is not None else 'none',
             intervals=fc.interval_source(),
             inputs_present=','.join(fc.inputs_present) if fc.chosen else 'choosing',
             experts_left_out='; '.join(f'{n} {why}' for n, why in fc.left_out.items()) or 'none',
-            samples_of_inputs_left_out=sum(fc.ignored.values()),
+            samples_of_inputs_left_out=sum(fc.intake.ignored.values()),
             warming_up_ticks=fc.warming_up, blas_threads=self.thread_pools)
         if not fc.chosen:
             watched, settle = fc.settle_progress()
@@ -111,8 +111,8 @@ class Diagnostics:
                              f'watched, waiting for {list(fc.inputs)}')
         elif fc.stalled:
             model.level, model.message = DiagnosticStatus.ERROR, fc.stalled
-        elif fc.adaptive and not fc.mixture.active.any():
-            updates = max((learner.updates for _, learner, _ in fc.learners), default=0)
+        elif fc.mixture is not None and fc.mixture.warming_up:
+            updates = max((learner.updates for _, learner, _ in fc.mixture.learners), default=0)
             model.message = (f'warming up: RLS {updates}/{fc.settings.rls_warmup} updates, '
                              f'{fc.warming_up} ticks not published yet')
         if fc.adaptive:
@@ -127,13 +127,13 @@ class Diagnostics:
                 expert_trailing_rmse_deg=','.join(
                     f'{math.degrees(r):.4f}' for r in fc.mixture.trailing_rmse())
                 if ready else 'none',
-                rls_resets=','.join(str(learner.resets) for _, learner, _ in fc.learners)
-                if ready and fc.learners else 'none')
-        jumps = fc.assembler.jumps_forward - self.jumps_reported
-        self.jumps_reported = fc.assembler.jumps_forward
-        channel = fc.assembler.last_jump_channel
+                rls_resets=','.join(str(learner.resets) for _, learner, _ in fc.mixture.learners)
+                if ready and fc.mixture.learners else 'none')
+        jumps = fc.intake.assembler.jumps_forward - self.jumps_reported
+        self.jumps_reported = fc.intake.assembler.jumps_forward
+        channel = fc.intake.assembler.last_jump_channel
         model.values += key_values(
-            clock_jumps_forward=fc.assembler.jumps_forward,
+            clock_jumps_forward=fc.intake.assembler.jumps_forward,
             last_jump_input=topics.get(channel, 'none') if channel else 'none')
         if jumps:
             model.level = DiagnosticStatus.WARN
@@ -166,12 +166,12 @@ def input_status(fc, channel, topic, stale, staleness_limit, rejected, count_pub
                  'and stamps against this node (ros2 topic info -v)' if publishers
                  else f'nothing publishes {topic}')
         return DiagnosticStatus.ERROR, f'{source} dropped out ({age}): no forecasts; {cause}'
-    if fc.frozen_since.get(channel) is not None:  # gauges only
-        return DiagnosticStatus.ERROR, f'{source} frozen: {fc.rejected_reason[channel]}'
+    if fc.intake.frozen_since.get(channel) is not None:  # gauges only
+        return DiagnosticStatus.ERROR, f'{source} frozen: {fc.intake.rejected_reason[channel]}'
     if rejected:
         level = DiagnosticStatus.ERROR if channel.startswith('wave_') else DiagnosticStatus.WARN
         return level, (f'{source}: {rejected} samples rejected '
-                       f'({fc.rejected_reason[channel]}); no forecast over them')
+                       f'({fc.intake.rejected_reason[channel]}); no forecast over them')
     return DiagnosticStatus.OK, 'ok'
 
 

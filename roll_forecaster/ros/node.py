@@ -185,9 +185,9 @@ class RollForecaster(LifecycleNode):
         clock = self.get_clock()
         if clock.ros_time_is_active:
             handle = clock.handle
-            fc.clock = lambda: handle.get_now().nanoseconds * 1e-9
+            fc.intake.clock = lambda: handle.get_now().nanoseconds * 1e-9
         else:
-            fc.clock = lambda: time.time_ns() * 1e-9
+            fc.intake.clock = lambda: time.time_ns() * 1e-9
 
     def _activate(self):
         fc = self.forecaster
@@ -369,7 +369,7 @@ class RollForecaster(LifecycleNode):
                                      None if fc is None else fc.meta)
             if reason:
                 return SetParametersResult(successful=False, reason=reason)
-        if fc is not None and fc.held:  # the samples that came before the change go in first
+        if fc is not None and fc.intake.held:  # the samples before the change go in first
             self._release_held()
             if self.active:
                 self._publish_due()
