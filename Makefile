@@ -8,7 +8,12 @@ STAMP := $(VENV)/.requirements-installed
 export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
 export ROS_LOG_DIR ?= $(CURDIR)/log/ros
 
-.PHONY: setup build test demo clean
+# The suite runs on two pytest-xdist workers (one per core here), a test file per worker at a time
+# (its module fixtures are made once); conftest.py gives every test a ROS domain of its own.
+WORKERS ?= 2
+PYTEST := $(PY) -m pytest -p no:cacheprovider -n $(WORKERS) --dist loadfile
+
+.PHONY: setup build test check demo clean
 setup: $(STAMP) build
 
 $(STAMP): requirements.txt
@@ -23,7 +28,12 @@ build: $(STAMP)
 	@echo "built into install/ (ros2 run resolves install/roll_forecaster/lib/roll_forecaster/<tool>)"
 
 test: setup
-	$(PY) -m pytest test
+	$(PYTEST) --durations=15 test
+
+# The inner loop: the lint, the import contracts and the fast unit tests of the ROS-free rooms.
+check: setup
+	$(PYTEST) --durations=5 test/package/test_flake8.py test/package/test_pep257.py \
+		test/package/test_architecture.py test/data test/forecast test/sim/test_waves.py
 
 # The main job: regenerate the paper's three sea-state-7 datasets and bags with their validation
 # table and figures, then replay a shipped bag through the installed node and score it live.

@@ -25,7 +25,7 @@ setup(
     maintainer_email='roll-forecaster@example.com',
     description='Multi-step ship roll forecasting (ConvLSTMPNet) for ROS 2 Jazzy.',
     license='Apache-2.0',
-    extras_require={'test': ['pytest', 'hypothesis']},
+    extras_require={'test': ['pytest', 'pytest-xdist', 'hypothesis']},
     entry_points={
         'console_scripts': [f'{tool} = {package_name}.{tool}:main' for tool in TOOLS],
     },

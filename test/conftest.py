@@ -105,16 +105,41 @@ def ros_domain(monkeypatch):
         os.close(lock)
 
 
-@pytest.fixture(scope='session')
-def _colcon_build(tmp_path_factory):
-    from roll_forecaster.ros.install import installed_environment
-    base = tmp_path_factory.mktemp('colcon')
+def shared_folder(tmp_path_factory, name, make):
+    """
+    Return a folder that ``make(folder)`` filled once for the whole run, every worker included.
+
+    Without pytest-xdist it is made in this run's temp folder. Under xdist every worker is a
+    session of its own: the first to ask makes it in the run's shared temp root, under a file
+    lock, and the others wait for it and use it (``done`` marks a folder made whole).
+    """
+    import filelock
+    worker = os.environ.get('PYTEST_XDIST_WORKER')
+    root = tmp_path_factory.getbasetemp()
+    if worker is not None:
+        root = root.parent  # the run's root, above every worker's own temp folder
+    folder = root / name
+    with filelock.FileLock(str(root / f'{name}.lock')):
+        if not (folder / 'done').exists():
+            folder.mkdir(exist_ok=True)
+            make(folder)
+            (folder / 'done').touch()
+    return folder
+
+
+def _colcon(base):
     colcon = pathlib.Path(sys.executable).parent / 'colcon'
     subprocess.run(
         [str(colcon), '--log-base', str(base / 'log'), 'build', '--base-paths', str(REPO),
          '--build-base', str(base / 'build'), '--install-base', str(base / 'install'),
          '--packages-select', 'roll_forecaster'],
         cwd=base, check=True, capture_output=True, env=os.environ.copy())
+
+
+@pytest.fixture(scope='session')
+def _colcon_build(tmp_path_factory):
+    from roll_forecaster.ros.install import installed_environment
+    base = shared_folder(tmp_path_factory, 'colcon', _colcon)
     env, lib = installed_environment(base / 'install')
     return env, lib, base / 'install'
 

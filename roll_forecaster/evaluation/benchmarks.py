@@ -34,7 +34,8 @@ CHECKOUT = pathlib.Path(__file__).resolve().parents[2]  # the folder holding thi
 def call_latency(function, x, calls, warmup=500):
     """Time ``calls`` single calls of ``function(x)`` after a warm-up, without autograd."""
     samples = np.empty(calls, dtype=np.int64)
-    with torch.inference_mode():
+    with torch.no_grad():  # not inference_mode: it fails on a scripted module once an ONNX
+        # export ran in the process (test_bench under xdist: "Inference tensors cannot be saved")
         for _ in range(warmup):
             function(x)
         for i in range(calls):
@@ -62,7 +63,7 @@ def count_macs(net, x):
 
     handles = [m.register_forward_hook(hook) for m in net.modules()
                if isinstance(m, (torch.nn.Linear, torch.nn.Conv1d, torch.nn.LSTM))]
-    with torch.inference_mode():
+    with torch.no_grad():
         net(x)
     for handle in handles:
         handle.remove()
@@ -73,7 +74,7 @@ def gemm_gflops(size=512, repeats=20):
     """Measure one core's float32 GEMM throughput (best of ``repeats``) in GFLOP/s."""
     a, b = torch.randn(size, size), torch.randn(size, size)
     best = float('inf')
-    with torch.inference_mode():
+    with torch.no_grad():
         torch.mm(a, b)
         for _ in range(repeats):
             start = time.perf_counter()

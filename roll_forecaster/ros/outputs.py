@@ -8,7 +8,7 @@ about 35 µs. A ``Template`` is the message's CDR (XCDR1, little endian), writte
 field with ``struct`` (``CdrWriter``; importing rosbags' type store for it cost the node's
 start-up about 250 ms), with a distinct marker in every float64 it will rewrite and in the
 header stamp; the markers' offsets are found once, so a tick writes its values through a numpy
-view of the bytes. test/test_outputs.py checks the bytes against rosbags' serialization of the
+view of the bytes. test/ros/test_outputs.py checks the bytes against rosbags' serialization of the
 same message filled field by field (the CDR the bag tools write and read), and rclpy's decoding
 of them. (rclpy's own ``serialize_message`` is no reference: here it returns its size estimate,
 1004 bytes for the 688 of a 20-point trajectory, the rest uninitialised.)

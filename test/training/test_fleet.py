@@ -26,7 +26,7 @@ from synthetic import oscillator_series
 import torch
 
 torch.set_num_threads(1)
-REPO = pathlib.Path(__file__).resolve().parents[1]
+REPO = pathlib.Path(__file__).resolve().parents[2]
 TINY = {'lstm_units': 8, 'filters': [4, 8], 'dense': [16, 8]}
 
 

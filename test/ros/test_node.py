@@ -25,7 +25,7 @@ import torch
 from trajectory_msgs.msg import JointTrajectory
 import yaml
 
-REPO = pathlib.Path(__file__).resolve().parents[1]
+REPO = pathlib.Path(__file__).resolve().parents[2]
 D, P, DT = 20, 10, 0.1
 TIMEOUT = 60
 

@@ -152,7 +152,7 @@ def test_evaluate_bag_scores_through_the_node_runtime_without_torch():
     code = ('import json, sys\nfrom roll_forecaster.evaluation import scoring\n'
             f'r = scoring.score_bag_offline({model!r}, {bag!r})\n'
             "print(json.dumps([r['rmse_deg_per_step'], 'torch' in sys.modules]))")
-    root = pathlib.Path(__file__).resolve().parents[1]
+    root = pathlib.Path(__file__).resolve().parents[2]
     done = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
                           timeout=300, cwd=root, env=dict(os.environ, PYTHONPATH=str(root)))
     assert done.returncode == 0, done.stderr

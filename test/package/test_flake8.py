@@ -4,7 +4,7 @@ import pathlib
 from ament_flake8.main import main_with_errors
 import pytest
 
-REPO = pathlib.Path(__file__).resolve().parents[1]
+REPO = pathlib.Path(__file__).resolve().parents[2]
 # The sources only: never build/, install/ or .venv/.
 LINTED = [str(REPO / name) for name in ('roll_forecaster', 'test', 'launch', 'setup.py')]
 

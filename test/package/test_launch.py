@@ -2,7 +2,7 @@
 import ast
 import pathlib
 
-REPO = pathlib.Path(__file__).resolve().parents[1]
+REPO = pathlib.Path(__file__).resolve().parents[2]
 LAUNCH = REPO / 'launch' / 'roll_forecaster.launch.py'
 
 

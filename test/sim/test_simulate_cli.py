@@ -12,7 +12,7 @@ from roll_forecaster import CHANNELS
 from roll_forecaster.data import bagio
 from roll_forecaster.data.dataset import load_series
 
-REPO = pathlib.Path(__file__).resolve().parents[1]
+REPO = pathlib.Path(__file__).resolve().parents[2]
 
 
 def simulate(*args):

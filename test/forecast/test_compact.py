@@ -13,7 +13,7 @@ from roll_forecaster.forecast.experts import ExpertSet, load_experts
 from roll_forecaster.training import artifact, models
 import torch
 
-REPO = pathlib.Path(__file__).resolve().parents[1]
+REPO = pathlib.Path(__file__).resolve().parents[2]
 META = {'arch': 'convlstmpnet', 'd': 20, 'p': 20, 'dt': 0.1, 'channels': list(CHANNELS)}
 
 

@@ -18,7 +18,7 @@ from synthetic import oscillator_series
 import torch
 
 torch.set_num_threads(1)
-REPO = pathlib.Path(__file__).resolve().parents[1]
+REPO = pathlib.Path(__file__).resolve().parents[2]
 QUICK = recipe.Protocol(max_epochs=2, patience=1)
 
 

@@ -16,7 +16,7 @@ from trajectory_msgs.msg import JointTrajectory
 P = 20
 DT_NS = 100_000_000
 finite = st.floats(allow_nan=False, allow_infinity=False, width=64)
-REPO = pathlib.Path(__file__).resolve().parents[1]
+REPO = pathlib.Path(__file__).resolve().parents[2]
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 TYPES = TYPESTORE.types

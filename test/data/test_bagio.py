@@ -8,7 +8,7 @@ from roll_forecaster import GAUGES
 from roll_forecaster.cli import UserError
 from roll_forecaster.data import bagio
 
-REPO = pathlib.Path(__file__).resolve().parents[1]
+REPO = pathlib.Path(__file__).resolve().parents[2]
 SHIPPED = [REPO / 'bags' / f'paper_{h}' for h in ('150', '120', '090')]
 
 

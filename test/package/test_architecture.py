@@ -3,7 +3,7 @@ import pathlib
 import subprocess
 import sys
 
-REPO = pathlib.Path(__file__).resolve().parents[1]
+REPO = pathlib.Path(__file__).resolve().parents[2]
 CONTRACTS = ('tools over ROS adapters over evaluation over training over the run time over data',
              'rclpy and the ROS message packages are imported under roll_forecaster.ros only',
              'no import cycles between the modules of any one room',
