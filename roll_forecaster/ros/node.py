@@ -58,6 +58,9 @@ from roll_forecaster.ros.signals import SignalStop
 from sensor_msgs.msg import Imu
 
 OUTPUT_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+# The exceedance limits: the last value kept for subscribers that come later (latched).
+LATCHED_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
 # Sensor-data QoS (best effort, volatile, keep last), with a history of 50 instead of 5: a stall
 # of the node (a busy core, a page fault) up to 0.5 s of a 100 Hz IMU then loses no sample, where
 # a lost run of samples longer than dt blocks d windows (d ticks without a forecast).
@@ -131,7 +134,11 @@ class RollForecaster(LifecycleNode):
     def on_activate(self, state):
         """Subscribe to the inputs and start the diagnostics: forecasting starts."""
         result = self._transition('activate', self._activate, self._stop_forecasting)
-        return super().on_activate(state) if result == SUCCESS else result
+        if result != SUCCESS:
+            return result
+        result = super().on_activate(state)  # the publishers are enabled from here on
+        self.outputs.publish_limits()
+        return result
 
     def on_deactivate(self, state):
         """Stop forecasting: no subscription, no diagnostics (buffers reset at activate)."""
@@ -220,9 +227,10 @@ class RollForecaster(LifecycleNode):
         self.forecaster = self.outputs = self.diagnostics = self.diagnostics_pub = None
         self.topics = {}
 
-    def _publisher(self, message_type, topic):
+    def _publisher(self, message_type, topic, latched=False):
         publisher = self.create_lifecycle_publisher(
-            message_type, topic, OUTPUT_QOS, event_callbacks=PUBLISHER_EVENTS)
+            message_type, topic, LATCHED_QOS if latched else OUTPUT_QOS,
+            event_callbacks=PUBLISHER_EVENTS)
         self.publishers_made.append(publisher)
         return publisher
 

@@ -247,6 +247,7 @@ def apply_parameter(node, name, value):
     elif name == 'roll_limits':
         fc.set_roll_limits(value)
         node.outputs.make_messages()  # the exceedance output's layout: one row per limit
+        node.outputs.publish_limits()  # before the next forecast (dropped while inactive)
     elif name in ('imu_topic', 'wave_height_topic') and node.active:
         topics = {n: node.get_parameter(n).value for n in ('imu_topic', 'wave_height_topic')}
         topics[name] = value

@@ -4,7 +4,9 @@ The node's forecast outputs: their publishers, and one tick's numbers written an
 ``ForecastOutputs`` creates the publishers of ``<forecast_topic>`` (Float64MultiArray, the p
 forecast values), ``<forecast_topic>/trajectory`` (the stamped JointTrajectory),
 ``<forecast_topic>/interval`` (2p bounds), ``<forecast_topic>/exceedance`` (per roll limit L, the
-p probabilities P(|roll| > L) per step, then P(|roll| <= L at every step): limits x (p + 1)) and
+p probabilities P(|roll| > L) per step, then P(|roll| <= L at every step): limits x (p + 1)),
+``<forecast_topic>/exceedance_limits`` (latched: the limits L [rad] of those rows, in their
+order, sent at activation and at every change of ``roll_limits``, before the next forecast) and
 ``<forecast_topic>/expert_weights`` (adaptive: the mixture's weights, experts x p). Their
 messages are serialized once (``roll_forecaster.ros.outputs``, again once the inputs are chosen
 and the experts' count is known); ``publish`` writes one tick's numbers into the bytes and sends
@@ -12,7 +14,7 @@ them. An output nobody subscribes to is not built.
 """
 
 from roll_forecaster.ros import outputs
-from std_msgs.msg import Float64MultiArray
+from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from trajectory_msgs.msg import JointTrajectory
 
 
@@ -20,7 +22,7 @@ class ForecastOutputs:
     """The publishers of the forecaster's outputs and their pre-serialized messages."""
 
     def __init__(self, publisher, forecast_topic, forecaster, publish_trajectory):
-        """Create the publishers with ``publisher(message_type, topic)``, then the messages."""
+        """Create the publishers with ``publisher(message_type, topic, latched)``; the messages."""
         fc = self.forecaster = forecaster
         self.p, self.dt_ns = fc.p, round(fc.dt * 1e9)
         self.publish_trajectory = publish_trajectory
@@ -30,6 +32,8 @@ class ForecastOutputs:
         # (the band from the first forecast where the model carries a calibration).
         self.interval_pub = publisher(Float64MultiArray, forecast_topic + '/interval')
         self.exceedance_pub = publisher(Float64MultiArray, forecast_topic + '/exceedance')
+        self.limits_pub = publisher(Float64MultiArray, forecast_topic + '/exceedance_limits',
+                                    latched=True)
         self.weights_pub = None
         if fc.adaptive:
             self.weights_pub = publisher(Float64MultiArray, forecast_topic + '/expert_weights')
@@ -47,6 +51,14 @@ class ForecastOutputs:
         self.weights_out = outputs.float64_array(
             [('expert', experts, experts * p), ('horizon', p, p)], experts * p)
         self.trajectory_out = outputs.trajectory('roll', 'base_link', self.dt_ns, p)
+
+    def publish_limits(self):
+        """Send the limits [rad] of the exceedance rows on the latched topic (while active)."""
+        limits = [float(limit) for limit in self.forecaster.settings.roll_limits]
+        message = Float64MultiArray(data=limits)
+        message.layout.dim = [MultiArrayDimension(label='limit', size=len(limits),
+                                                  stride=len(limits))]
+        self.limits_pub.publish(message)
 
     def publish(self, tick, roll):
         """Publish the forecast ``roll`` of ``tick`` on every output somebody subscribes to."""

@@ -16,7 +16,9 @@ it without message-path arithmetic:
   over the steps) and ``experts``, [{``label``, ``value`` (the mean), ``per_step``}];
 - ``/view/quiescence`` from ``roll_forecast/exceedance``: ``quiescence`` (per limit L,
   P(abs(roll) <= L at every step)) and ``limits``, [{``label``, ``value`` (the quiescence),
-  ``exceedance`` (the p values P(abs(roll) > L))}].
+  ``exceedance`` (the p values P(abs(roll) > L))}]; the label is the limit in degrees
+  (``5°``) from the node's latched ``roll_forecast/exceedance_limits``, ``limit i`` while
+  those are unknown or do not match the rows.
 
 Every channel is advertised at start, before its first message; a message is built only while a
 client subscribes to its channel. The log time of a message is the node's clock (the bag's time
@@ -53,6 +55,8 @@ IMU_QOS = QoSProfile(depth=50, history=HistoryPolicy.KEEP_LAST,
                      reliability=ReliabilityPolicy.BEST_EFFORT,
                      durability=DurabilityPolicy.VOLATILE)
 OUTPUT_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+LATCHED_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)  # the node's limits
 WAKE_PERIOD = 0.5  # s: the longest the spin waits without returning to Python
 WARN_THROTTLE = 5.0  # s between repeated lines about messages that cannot be unpacked
 
@@ -162,17 +166,26 @@ def weights_message(msg):
                         for i, (mean, row) in enumerate(zip(means, experts))]}
 
 
-def quiescence_message(msg):
+def limit_labels(limits, n):
+    """Return the labels of ``n`` exceedance rows: the ``limits`` [rad] in degrees if n match."""
+    if limits is not None and len(limits) == n and all(map(math.isfinite, limits)):
+        return [f'{math.degrees(limit):.4g}°' for limit in limits]
+    return [f'limit {i + 1}' for i in range(n)]
+
+
+def quiescence_message(msg, limits=None):
     """
     Return the ``/view/quiescence`` message of ``roll_forecast/exceedance``.
 
     Per limit, p exceedance probabilities and then the quiescence probability (layout
-    [{limit, n_limits, n_limits (p + 1)}, {horizon, p + 1, p + 1}]).
+    [{limit, n_limits, n_limits (p + 1)}, {horizon, p + 1, p + 1}]); ``limits`` [rad] are those
+    of ``roll_forecast/exceedance_limits``, or None.
     """
-    limits = [finite(row) for row in rows(msg, 'exceedance')]
-    return {'quiescence': [row[-1] for row in limits],
-            'limits': [{'label': f'limit {i + 1}', 'value': row[-1], 'exceedance': row[:-1]}
-                       for i, row in enumerate(limits)]}
+    table = [finite(row) for row in rows(msg, 'exceedance')]
+    labels = limit_labels(limits, len(table))
+    return {'quiescence': [row[-1] for row in table],
+            'limits': [{'label': label, 'value': row[-1], 'exceedance': row[:-1]}
+                       for label, row in zip(labels, table)]}
 
 
 class RollView(Node):
@@ -199,12 +212,19 @@ class RollView(Node):
                 ('/view/trajectory', JointTrajectory, trajectory_message),
                 ('/view/band', Float64MultiArray, band_message),
                 ('/view/weights', Float64MultiArray, weights_message),
-                ('/view/quiescence', Float64MultiArray, quiescence_message)):
+                ('/view/quiescence', Float64MultiArray,
+                 lambda msg: quiescence_message(msg, self.limits))):
             suffix = CHANNELS[channel][0]
             topic = topics['imu_topic'] if suffix == 'imu' else prefix + suffix
             qos = IMU_QOS if suffix == 'imu' else OUTPUT_QOS
             self.create_subscription(message_type, topic, self._logging(channel, convert), qos)
             self.topics[channel] = self.resolve_topic_name(topic)
+        self.limits = None  # [rad], the node's roll_limits, once its latched message came
+        self.create_subscription(Float64MultiArray, prefix + '/exceedance_limits',
+                                 self._on_limits, LATCHED_QOS)
+
+    def _on_limits(self, msg):
+        self.limits = [float(limit) for limit in msg.data]
 
     def _logging(self, channel_name, convert):
         channel = self.channels[channel_name]

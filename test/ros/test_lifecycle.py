@@ -19,8 +19,9 @@ from lifecycle_msgs.msg import Transition
 from lifecycle_msgs.srv import ChangeState, GetAvailableTransitions, GetState
 from rclpy.parameter import Parameter
 from rclpy.parameter_client import AsyncParameterClient
-from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Imu
+from std_msgs.msg import Float64MultiArray
 from test_node import D, DT, make_model
 from trajectory_msgs.msg import JointTrajectory
 
@@ -28,6 +29,8 @@ TIMEOUT = 60
 IMU_RATE = 50.0  # Hz
 NODE = '/roll_forecaster'
 RELIABLE = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                     durability=DurabilityPolicy.TRANSIENT_LOCAL)
 RELIABLE_IMU = ['-p', 'qos_overrides./imu.subscription.reliability:=reliable',
                 '-p', 'qos_overrides./imu.subscription.depth:=1000']
 # Samples the feeder publishes in a phase that must give no forecast: a whole look-back window
@@ -242,7 +245,16 @@ def test_a_bad_parameter_or_model_fails_configure_with_one_line(colcon_install, 
     assert f'{not_a_model}: not a TorchScript archive' in failed[1], err
 
 
+def latched_limits(probe):
+    """Subscribe to the node's latched exceedance limits; return the list of those received."""
+    received = []
+    probe.create_subscription(Float64MultiArray, '/roll_forecast/exceedance_limits',
+                              lambda msg: received.append(msg), LATCHED)
+    return received
+
+
 def test_autostart_activates_and_roll_limits_are_checked(colcon_install, tmp_path):
+    """The limits' checks, and the latched topic that names the exceedance rows' limits."""
     model = make_model(tmp_path / 'roll.pt', ['roll'])
     with spinning_node('lifecycle_probe') as probe:
         node = start_node(colcon_install, '-p', f'model_path:={model}')
@@ -251,12 +263,17 @@ def test_autostart_activates_and_roll_limits_are_checked(colcon_install, tmp_pat
             assert lifecycle.state() == 'active'
             client = AsyncParameterClient(probe, 'roll_forecaster')
             assert client.wait_for_services(timeout_sec=TIMEOUT)
+            early = latched_limits(probe)  # after activation: the latched value, the defaults
+            wait_for(lambda: early, node)
+            assert list(early[0].data) == [math.radians(5.0), math.radians(10.0)]
+            assert [(d.label, d.size) for d in early[0].layout.dim] == [('limit', 2)]
 
             def set_limits(limits):
                 return answered(lambda: client.set_parameters(
                     [Parameter('roll_limits', value=limits)]), node).results[0]
 
             assert set_limits([0.05, 0.1, 0.2]).successful
+            wait_for(lambda: list(early[-1].data) == [0.05, 0.1, 0.2], node)
             refused = set_limits([0.1, 0.1])
             assert not refused.successful and 'distinct' in refused.reason
             assert not set_limits([-0.1]).successful
@@ -264,6 +281,11 @@ def test_autostart_activates_and_roll_limits_are_checked(colcon_install, tmp_pat
             limits, autostart = answered(
                 lambda: client.get_parameters(['roll_limits', 'autostart']), node).values
             assert list(limits.double_array_value) == [0.05, 0.1, 0.2] and autostart.bool_value
+            late = latched_limits(probe)  # a consumer that comes later reads the rows' limits
+            wait_for(lambda: late, node)
+            assert list(late[0].data) == [0.05, 0.1, 0.2] and late[0].layout.dim[0].size == 3
+            # Nothing was sent for the refused values (a set sent again sends its value again).
+            assert all(list(m.data) == [0.05, 0.1, 0.2] for m in early[1:])
         finally:
             err = stop(node)
     assert ']: model window-linear' in err and ']: configure: ' not in err, err

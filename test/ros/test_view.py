@@ -170,6 +170,12 @@ def test_the_view_unpacks_the_layouts_into_degrees_and_nulls():
                                      'per_step': [0.0, 0.5, 1.0]}
     quiet = view_module.quiescence_message(exceedance_array([0.25, 0.75], p=3))
     assert quiet['quiescence'] == [0.25, 0.75]
+    assert [e['label'] for e in quiet['limits']] == ['limit 1', 'limit 2']  # limits unknown
+    labelled = view_module.quiescence_message(exceedance_array([0.25, 0.75], p=3),
+                                              [math.radians(5.0), 0.25])
+    assert [e['label'] for e in labelled['limits']] == ['5°', '14.32°']
+    mismatched = view_module.quiescence_message(exceedance_array([0.25, 0.75], p=3), [0.1])
+    assert [e['label'] for e in mismatched['limits']] == ['limit 1', 'limit 2']
     assert quiet['limits'][1]['exceedance'] == pytest.approx([1 / 30, 2 / 30, 3 / 30])
     for message in (band, weights, quiet):
         json.dumps(message, allow_nan=False)  # JSON proper: no NaN
@@ -442,7 +448,8 @@ def test_a_websocket_client_sees_the_channels_and_receives_messages_while_a_repl
         port = served_port(lines, view)
         # The view's subscriptions are in the graph beside the node's.
         wait_for(lambda: probe.count_subscribers('/imu') >= 2 and all(
-            probe.count_subscribers(t) >= 1 for t in FORECAST_TOPICS), node, view)
+            probe.count_subscribers(t) >= 1 for t in (
+                *FORECAST_TOPICS, '/roll_forecast/exceedance_limits')), node, view)
 
         with connect(f'ws://127.0.0.1:{port}', subprotocols=SUBPROTOCOLS, proxy=None,
                      open_timeout=TIMEOUT, max_size=None) as ws:
@@ -503,8 +510,11 @@ def test_a_websocket_client_sees_the_channels_and_receives_messages_while_a_repl
         assert sum(means) == pytest.approx(1.0, abs=1e-6)
         assert [e['value'] for e in weights['experts']] == means
         assert all(len(e['per_step']) == P for e in weights['experts'])
-    assert view_module.quiescence_message(exceedance_array([0.25, 0.75])) in [
-        m for _, m in got['/view/quiescence']]
+    # The probe's message, labelled by the node's limits or by their order (whichever came).
+    probe_message = view_module.quiescence_message(exceedance_array([0.25, 0.75]))
+    assert probe_message['quiescence'] in [m['quiescence'] for _, m in got['/view/quiescence']]
+    # The node's latched roll_forecast/exceedance_limits label its rows in degrees.
+    assert [e['label'] for e in got['/view/quiescence'][-1][1]['limits']] == ['5°', '10°']
 
     # The live tab of the layout reads these channels and fields.
     layout = load_layout()
