@@ -26,6 +26,14 @@ with 8 % jitter and noise, a 5 Hz bow gauge, two 1 s dropouts, 300 s::
         --noise-gyro-dps 0.05 --imu-rate 10.8 --jitter 0.08 --channels roll,wave_bow \
         --gauge-rates bow=5 --dropout 100:1 --dropout 200:1 --out out/sim --name hw_120
 
+Its sea can change partway (``roll_forecaster/sim/change.py``): the ship turns at a realistic
+rate, the sea builds or eases (Hs and Tp ramp). E.g. 300 s in beam seas, then a turn to 150 deg
+at 3 deg/s (model scale) starting at 150 s, noisy, IMU only at 10.8 Hz::
+
+    python -m roll_forecaster.simulate --heading 90 --duration 300 --noise sea \
+        --change-at 150 --change-heading 150 --imu-rate 10.8 --jitter 0.08 --imu-only \
+        --out out/sim --name turn_090_150
+
 This module is the command line only: what each preset runs is ``sim.scenarios``, running and
 writing them ``sim.batch``, the validation report ``sim.validation_report``.
 """
@@ -37,7 +45,7 @@ import sys
 import numpy as np
 
 from roll_forecaster.cli import parser as make_parser, run_main, UserError
-from roll_forecaster.sim import batch, scenarios, timing
+from roll_forecaster.sim import batch, change, scenarios, timing
 from roll_forecaster.sim.ship import KCS_MODEL
 
 
@@ -99,6 +107,7 @@ def build_parser():
                    help='validation: the first of those seeds (fresh seeds: one nobody tuned to)')
     p.add_argument('--quiet', action='store_true', help='no progress output')
     timing.add_arguments(p)
+    change.add_arguments(p)
     return p
 
 
@@ -123,6 +132,10 @@ def _validate_args(args):
     if args.dt > 0.05:
         raise UserError(f'--dt {args.dt:g} s is too large for RK4 on this model (at most 0.05)')
     args.hardware = timing.from_args(args)
+    args.change = change.from_args(args)
+    if args.change is not None and (args.validate or args.figures or args.report):
+        raise UserError('--change-at: the validation report is for a steady sea (run it '
+                        'without the change)')
     if args.preset == 'fleet' and not (args.ships >= 1 and args.jobs >= 1 and
                                        np.isfinite(args.hours) and args.hours > 0):
         raise UserError('--preset fleet needs --ships >= 1, --hours > 0 and --jobs >= 1')

@@ -1,7 +1,7 @@
 """Synthetic roll series for tests: a damped oscillator driven by a random-phase wave sum."""
 import numpy as np
 from roll_forecaster import CHANNELS
-from roll_forecaster.data.dataset import Series
+from roll_forecaster.data.dataset import save_series, Series
 
 
 def oscillator_series(n=800, dt=0.1, seed=0, amplitude=0.1, heading=90.0):
@@ -27,3 +27,15 @@ def oscillator_series(n=800, dt=0.1, seed=0, amplitude=0.1, heading=90.0):
     values = np.column_stack([roll, waves[0, ::10], waves[1, ::10], waves[2, ::10]])
     return Series(time=time, values=values, channels=CHANNELS, dt=dt,
                   scenario={'heading_deg': heading, 'generator': 'test oscillator', 'seed': seed})
+
+
+def calibration_series(path, seed, n=12000):
+    """Roll oscillating with a slowly varying amplitude (errors grow with it), plus noise."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(n) * 0.1
+    amplitude = 0.05 + 0.3 * np.abs(np.convolve(rng.normal(size=n), np.ones(400) / 20, 'same'))
+    roll = amplitude * np.sin(2 * np.pi * t / 2.1 + rng.uniform(0, 6)) + rng.normal(0, 0.002, n)
+    waves = rng.normal(0, 0.05, (n, 3))
+    save_series(path, Series(t, np.column_stack([roll, waves]), CHANNELS, 0.1,
+                             {'heading_deg': 90.0}))
+    return str(path)

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from roll_forecaster.sim.change import ChangingSea
 from roll_forecaster.sim.hydro import HEAVE, interp_matrix, PITCH, ROLL, SWAY
 from roll_forecaster.sim.ship import GRAVITY
 from roll_forecaster.sim.waves import synthesize
@@ -80,12 +81,39 @@ class MotionOptions:
     sway_fixed: bool = False  # restrain sway (a towed model free in heave, roll and pitch only)
 
 
+def _excitation(model, field, t):
+    """Return the wave excitation [len(t), 4] of ``field`` at times ``t``."""
+    ex = model.excitation_transfer(field.omega, field.mu)
+    return synthesize(t, field.omega_e, field.complex_amplitudes()[:, None] * ex)
+
+
+def _wave_levels(model, field, t, opt):
+    """
+    Return the wave levels [len(t), S] along the hull's strips at the stage times ``t``.
+
+    Synthesised at the full steps (even indices, ``t`` of odd length), the half steps between
+    them interpolated; zero without the parametric roll restoring.
+    """
+    strips = model.strips
+    n_s = len(strips.x)
+    zeta = np.zeros((len(t), n_s))
+    if not opt.parametric:
+        return zeta
+    phase = np.exp(1j * field.spatial_phase(strips.x, np.zeros(n_s))).T  # [N, S]
+    att = np.exp(-field.k * model.ship.draft / 2.0) if opt.smith else np.ones_like(field.k)
+    c = field.complex_amplitudes()
+    zeta[::2] = synthesize(t[::2], field.omega_e, (c * att)[:, None] * phase)
+    zeta[1::2] = 0.5 * (zeta[:-1:2] + zeta[2::2])
+    return zeta
+
+
 def simulate_motion(model, field, duration, options=None, initial_roll=0.0, progress=None):
     """
     Integrate the motions for ``duration`` seconds of the record (plus the warm-up).
 
-    ``field`` may be None (calm water: roll decay from ``initial_roll``). Returns a
-    MotionResult on t = 0, dt, ..., duration.
+    ``field`` may be None (calm water: roll decay from ``initial_roll``), a ``WaveField`` or a
+    ``change.ChangingSea`` (a sea that changes partway). Returns a MotionResult on t = 0, dt,
+    ..., duration.
     """
     import time
 
@@ -106,19 +134,14 @@ def simulate_motion(model, field, duration, options=None, initial_roll=0.0, prog
         ramp_len = max(warm / 3.0, 1e-9)
         ramp = np.clip((t_half + n_warm * dt) / ramp_len, 0.0, 1.0)
         ramp = 0.5 - 0.5 * np.cos(np.pi * ramp)
-        ex = model.excitation_transfer(field.omega, field.mu)
-        c = field.complex_amplitudes()
-        force = synthesize(t_half, field.omega_e, c[:, None] * ex) * ramp[:, None]
-        if opt.parametric:
-            # wave levels along the hull at the step times; half steps interpolated
-            phase = np.exp(1j * field.spatial_phase(strips.x, np.zeros(n_s))).T  # [N, S]
-            att = np.exp(-field.k * model.ship.draft / 2.0) if opt.smith else np.ones_like(field.k)
-            zeta = np.empty((len(t_half), n_s))
-            zeta[::2] = synthesize(t_half[::2], field.omega_e, (c * att)[:, None] * phase)
-            zeta[1::2] = 0.5 * (zeta[:-1:2] + zeta[2::2])
-            zeta *= ramp[:, None]
+        if isinstance(field, ChangingSea):  # a sea that changes: its knots, interpolated
+            force = field.combine(t_half, lambda f, t: _excitation(model, f, t))
+            zeta = field.combine(t_half, lambda f, t: _wave_levels(model, f, t, opt), even=True)
         else:
-            zeta = np.zeros((len(t_half), n_s))
+            force = _excitation(model, field, t_half)
+            zeta = _wave_levels(model, field, t_half, opt)
+        force *= ramp[:, None]
+        zeta *= ramp[:, None]
     else:
         force = np.zeros((len(t_half), 4))
         zeta = np.zeros((len(t_half), n_s))

@@ -42,9 +42,15 @@ def gauge_series(model, field, t, roll_amplitude=np.deg2rad(10.0)):
 
     Incident wave + diffracted wave (zero-speed BEM at the wave frequency) + the waves radiated by
     the ship's motion (BEM radiation at the encounter frequency times the linear motion response,
-    roll with the equivalent viscous damping at ``roll_amplitude``).
+    roll with the equivalent viscous damping at ``roll_amplitude``). A sea that changes
+    (``change.ChangingSea``): its knots' elevations, interpolated as the motion's inputs are.
     """
+    from roll_forecaster.sim.change import ChangingSea
     from roll_forecaster.sim.waves import synthesize
+
+    if isinstance(field, ChangingSea):
+        return field.combine(np.asarray(t, dtype=float),
+                             lambda knot, times: gauge_series(model, knot, times, roll_amplitude))
 
     points = np.array([GAUGES[g] for g in GAUGE_NAMES])
     incident = np.exp(1j * field.spatial_phase(points[:, 0], points[:, 1])).T  # [N, 3]
@@ -70,13 +76,15 @@ def run_scenario(scenario, progress=None):
     gauges_sensor (noisy), motion (the solver's MotionResult), model, field, wall_seconds; with a
     ``hardware`` entry also ``streams`` (``timing.hardware_streams``: what the bag gets).
     """
-    from roll_forecaster.sim import hydro, motion, sensors, timing, waves
+    from roll_forecaster.sim import change, hydro, motion, sensors, timing, waves
 
     s = scenario
     model = hydro.HullModel(kg=s['kg'], speed=s['speed'])
-    field = waves.make_field(s['hs'], s['tp'], s['heading_deg'], s['speed'],
-                             n_components=s['components'], seed=s['seed'],
-                             spreading_s=s.get('spreading_s'))
+
+    def field_of(hs, tp, heading, band, components):
+        return waves.make_field(hs, tp, heading, s['speed'], n_components=components,
+                                seed=s['seed'], band=band, spreading_s=s.get('spreading_s'))
+    field = change.make_sea(field_of, s)  # one WaveField, or a ChangingSea (``change``)
     started = time.time()
     options = motion.MotionOptions(dt=s['dt'])
     result = motion.simulate_motion(model, field, s['duration'], options=options,
@@ -144,11 +152,12 @@ def to_grid(run, duration, sensor=True):
 
 
 def make_scenario(name, heading, seed, duration, noise, hs, tp, speed, kg, components, dt,
-                  imu_rate, gauge_rate, spreading_s, dataset=None, hardware=None):
+                  imu_rate, gauge_rate, spreading_s, dataset=None, hardware=None, change=None):
     """
     Build the scenario dict stored with every output (JSON-serialisable).
 
-    ``hardware`` (``timing.from_args``; None: nominal streams) becomes the ``hardware`` entry.
+    ``hardware`` (``timing.from_args``; None: nominal streams) becomes the ``hardware`` entry,
+    ``change`` (``change.from_args``; None: a steady sea) the ``change`` entry.
     """
     from roll_forecaster.sim import waves
 
@@ -176,6 +185,8 @@ def make_scenario(name, heading, seed, duration, noise, hs, tp, speed, kg, compo
         scenario['paper_dataset'] = dataset
     if hardware is not None:
         scenario['hardware'] = hardware
+    if change is not None:
+        scenario['change'] = change
     return scenario
 
 
@@ -206,7 +217,7 @@ def single_scenario(args):
     return make_scenario(
         name, args.heading, args.seed, duration, noise, args.hs, args.tp, args.speed, args.kg,
         args.components, args.dt, args.imu_rate, args.gauge_rate, spreading,
-        hardware=args.hardware)
+        hardware=args.hardware, change=args.change)
 
 
 def paper_scenarios(args):

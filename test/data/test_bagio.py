@@ -1,6 +1,7 @@
 """Bags: written with rosbags, read back with rosbags and independently with the mcap library."""
 import pathlib
 
+from mcap_reader import mcap_messages
 import numpy as np
 import pytest
 
@@ -46,16 +47,6 @@ def test_rosbags_roundtrip(bag):
         assert np.all(np.diff(gt) > 0)
     assert series.scenario['heading_deg'] == 90.0 and series.scenario['seed'] == 3
     assert series.scenario['stamp_origin'] == bagio.STAMP_ORIGIN
-
-
-def mcap_messages(path):
-    from mcap.reader import make_reader
-    from mcap_ros2.decoder import DecoderFactory
-    (mcap_file,) = pathlib.Path(path).glob('*.mcap')
-    with open(mcap_file, 'rb') as stream:
-        reader = make_reader(stream, decoder_factories=[DecoderFactory()])
-        return [(schema.name, channel.topic, message.log_time, decoded)
-                for schema, channel, message, decoded in reader.iter_decoded_messages()]
 
 
 def test_mcap_library_reads_types_counts_and_stamps(bag):

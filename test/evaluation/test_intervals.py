@@ -4,9 +4,9 @@ import json
 import numpy as np
 import pytest
 from roll_forecaster import CHANNELS, intervals
-from roll_forecaster.data.dataset import save_series, Series
 from roll_forecaster.forecast import conformal
 from roll_forecaster.training import artifact
+from synthetic import calibration_series
 import torch
 
 
@@ -21,18 +21,6 @@ class HoldLastRoll(torch.nn.Module):
         return x[:, -1, 0:1].repeat(1, self.p)
 
 
-def _series(path, seed, n=12000):
-    """Roll oscillating with a slowly varying amplitude (errors grow with it), plus noise."""
-    rng = np.random.default_rng(seed)
-    t = np.arange(n) * 0.1
-    amplitude = 0.05 + 0.3 * np.abs(np.convolve(rng.normal(size=n), np.ones(400) / 20, 'same'))
-    roll = amplitude * np.sin(2 * np.pi * t / 2.1 + rng.uniform(0, 6)) + rng.normal(0, 0.002, n)
-    waves = rng.normal(0, 0.05, (n, 3))
-    save_series(path, Series(t, np.column_stack([roll, waves]), CHANNELS, 0.1,
-                             {'heading_deg': 90.0}))
-    return str(path)
-
-
 @pytest.fixture
 def model(tmp_path):
     path = tmp_path / 'hold.pt'
@@ -42,7 +30,7 @@ def model(tmp_path):
 
 
 def test_calibration_is_stored_in_the_model_file_and_keeps_the_module(model, tmp_path):
-    data = [_series(tmp_path / f'calib_{i}.npz', i) for i in range(2)]
+    data = [calibration_series(tmp_path / f'calib_{i}.npz', i) for i in range(2)]
     before = artifact.load(model)[0](torch.ones(2, 8, 4))
     assert intervals.main(['calibrate', str(model), '--data', *data]) == 0
     module, meta = artifact.load(model)
@@ -56,8 +44,8 @@ def test_calibration_is_stored_in_the_model_file_and_keeps_the_module(model, tmp
 
 
 def test_coverage_on_fresh_series_is_near_nominal(model, tmp_path):
-    calib = [_series(tmp_path / f'calib_{i}.npz', i) for i in range(3)]
-    check = [_series(tmp_path / f'check_{i}.npz', 10 + i) for i in range(3)]
+    calib = [calibration_series(tmp_path / f'calib_{i}.npz', i) for i in range(3)]
+    check = [calibration_series(tmp_path / f'check_{i}.npz', 10 + i) for i in range(3)]
     intervals.main(['calibrate', str(model), '--data', *calib])
     out = tmp_path / 'docs'
     assert intervals.main(['check', '--models', str(model), '--check', *check,
@@ -70,6 +58,6 @@ def test_coverage_on_fresh_series_is_near_nominal(model, tmp_path):
 
 
 def test_an_uncalibrated_model_is_refused_in_one_line(model, tmp_path, capsys):
-    check = [_series(tmp_path / 'check.npz', 5, n=500)]
+    check = [calibration_series(tmp_path / 'check.npz', 5, n=500)]
     assert intervals.main(['check', '--models', str(model), '--check', *check]) == 2
     assert 'not calibrated' in capsys.readouterr().err

@@ -7,6 +7,7 @@ values that are the truth at the jittered instants, roll_rate read back as the s
 angular velocity x, and sensor noise of about the stated standard deviation.
 """
 
+from mcap_reader import mcap_messages
 import numpy as np
 import pytest
 
@@ -15,7 +16,6 @@ from roll_forecaster.cli import UserError
 from roll_forecaster.data import bagio
 from roll_forecaster.data.dataset import load_series
 from roll_forecaster.sim import batch, scenarios, timing
-from test_bagio import mcap_messages
 
 COMMON = ('--heading', 120, '--seed', 5, '--quiet')
 # IMU just above the 10 Hz grid, a bow gauge below it, the port gauge above; starboard left out

@@ -12,9 +12,8 @@ from roll_forecaster.forecast.experts import check_intervals
 from roll_forecaster.training import artifact, distributed, engine, layout, recipe, sources
 from roll_forecaster.training.calibration import calibrate, windows
 from scipy import stats
-from synthetic import oscillator_series
+from synthetic import calibration_series, oscillator_series
 from test_fleet import run_train, TINY, write_ship_bag
-from test_intervals import _series as calibration_series
 
 D = P = 10
 
