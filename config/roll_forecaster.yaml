@@ -15,6 +15,9 @@
     mixture_eta_scale: 1.0          # exponential weights' rate in units of 1/(8 s)
     mixture_scale_free: true        # s: best expert's mean squared error per step (false: R^2)
     mixture_warmup: 20
+    mixture_floor: 0.001            # no weight below this fraction of the best's (a new best takes over fast)
+    mixture_scale_discount: 0.98    # the learning rate reads the best expert's recent (5 s) error
+    rls_restart_ratio: 4.0          # an RLS expert 4x the best member's recent MSE for 5 s starts again
     error_window: 200               # whole-horizon error vectors kept for the band and probabilities
     interval_warmup: 100            # of them matured before the band and probabilities use them
     interval_tracking: 0.0025       # gain of the band's tracked tails per step (0: plain window quantiles)

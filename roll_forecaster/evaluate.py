@@ -64,6 +64,17 @@ def bag_command(args):
         pathlib.Path(args.json).write_text(json.dumps(result, indent=1) + '\n')
 
 
+def change_command(args):
+    """Score the forecaster through a sea change beside the steady run; print, --json."""
+    from roll_forecaster.evaluation import change_score
+    experts, settings = adaptive_setup(args)
+    result = change_score.score_change(args.changed, args.steady, experts, settings)
+    print('\n'.join(change_score.report(result)))
+    if args.json:
+        pathlib.Path(args.json).write_text(json.dumps(dict(result, command=args.command_line),
+                                                      indent=1))
+
+
 def adaptive_setup(args):
     """Return (expert paths, Settings) of the node's adaptive forecaster from the options."""
     if args.no_experts:
@@ -76,6 +87,8 @@ def adaptive_setup(args):
         dt=args.dt, lookback=args.lookback, horizon=args.horizon, gap_factor=args.gap_factor,
         max_input_staleness=args.max_gap, error_window=args.error_window,
         interval_warmup=args.interval_warmup, interval_tracking=args.interval_tracking,
+        mixture_floor=args.mixture_floor, mixture_scale_discount=args.mixture_scale_discount,
+        rls_restart_ratio=args.rls_restart_ratio,
         roll_limits=tuple(float(v) for v in args.roll_limits.split(',')))
     return experts, settings
 
@@ -135,7 +148,13 @@ def main(argv=None):
     live.add_argument('inputs', help='the input bag replayed into the node')
     live.add_argument('--model', help='the node ran this one model (model_path); default: '
                       'the adaptive mixture, as the node by default')
-    for sub in (bag, live):
+    change = commands.add_parser(
+        'change', help='the forecaster through a sea that changes (simulate --change-at): '
+        'RMSE from 20 s after the change ends beside a run of the new sea from the start, the '
+        "band's coverage and the settling times", formatter_class=parser.formatter_class)
+    change.add_argument('changed', help='bag of simulate --change-at')
+    change.add_argument('steady', help='bag of the sea after the change from the start')
+    for sub in (bag, live, change):
         sub.add_argument('--experts', nargs='+', help='expert model files (default: the '
                          'shipped all-heading and per-heading models, as the node)')
         sub.add_argument('--no-rls', action='store_true', help='without the RLS experts')
@@ -160,12 +179,19 @@ def main(argv=None):
                          help='matured whole-horizon errors before it serves')
         sub.add_argument('--interval-tracking', type=float, default=Settings.interval_tracking,
                          help="the node's interval_tracking: gain of the band's tracked tails")
+        sub.add_argument('--mixture-floor', type=float, default=Settings.mixture_floor,
+                         help="the node's mixture_floor (0: no floor)")
+        sub.add_argument('--mixture-scale-discount', type=float,
+                         default=Settings.mixture_scale_discount,
+                         help="the node's mixture_scale_discount")
+        sub.add_argument('--rls-restart-ratio', type=float, default=Settings.rls_restart_ratio,
+                         help="the node's rls_restart_ratio (0: never)")
         sub.add_argument('--json', help='also write the scores here')
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     args.command_line = 'evaluate ' + ' '.join(sys.argv[1:] if argv is None else argv)
     {'studies': studies_command, 'report': report_command, 'bag': bag_command,
-     'live': live_command}[args.command](args)
+     'live': live_command, 'change': change_command}[args.command](args)
 
 
 if __name__ == '__main__':

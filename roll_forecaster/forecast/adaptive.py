@@ -21,6 +21,8 @@ import numpy as np
 from roll_forecaster.forecast import online
 
 TIMINGS_KEPT = 10000  # learn durations held between two take_latencies calls, at most
+RESTART_HOLD = 50  # ticks a learner must stay far behind the best member before it restarts
+RESTART_AFTER = 10  # x rls_warmup: updates a learner needs before it may restart (again)
 
 
 class AdaptiveMixture:
@@ -38,6 +40,7 @@ class AdaptiveMixture:
         s, n = settings, len(names)
         self.expert_set, self.m, self.names, self.p, self.d = expert_set, m, names, p, d
         self.roll_column, self.long, self.rls_warmup = roll_column, long, s.rls_warmup
+        self.restart_ratio = s.rls_restart_ratio
         window_features = d * channels
         # The in-situ least-squares experts, as (index in the mixture, RLS, kind): one on the
         # window (the ARX, 'window'), one on the window of tick k - d and that of k back to
@@ -57,7 +60,8 @@ class AdaptiveMixture:
         self.rls = self.learners[0][1] if 'rls' in names else None
         self.weighting = online.ExponentialWeights(
             n, p, s.mixture_discount, s.mixture_eta_scale, s.mixture_warmup,
-            scale_free=s.mixture_scale_free, held_out=tuple(i for i, _, _ in self.learners))
+            scale_free=s.mixture_scale_free, held_out=tuple(i for i, _, _ in self.learners),
+            floor=s.mixture_floor, scale_discount=s.mixture_scale_discount)
         self.stacked_features = np.zeros(window_features + m * p)
         size = p + 1  # the forecasts of the last p ticks are still waiting for truths
         self.ring_tick = np.full(size, -1, dtype=np.int64)
@@ -70,6 +74,8 @@ class AdaptiveMixture:
         self.predictions = np.zeros((n, p))  # every member's forecast of the last tick
         self.steps = np.arange(1, p + 1)  # the step-j forecast of tick k matures at k + j
         self._learn_tick = None  # the tick whose matured truths ``learn`` takes next
+        self.behind = dict.fromkeys(range(n), 0)  # ticks each learner has been far behind
+        self.restarts = 0  # learners started again because the sea they learnt is gone
         # Durations [s] of ``learn`` since the last take_latencies: the newest TIMINGS_KEPT, so
         # a long offline drive that never takes them stays small.
         self.latencies = collections.deque(maxlen=TIMINGS_KEPT)
@@ -148,7 +154,39 @@ class AdaptiveMixture:
                     self.weighting.join(index)
                 elif learner.updates == 0:  # it reset: out until it has warmed up again
                     self.weighting.active[index] = False
+        if self.restart_ratio and self.learners:
+            self._restart_the_stale()
         self.latencies.append(time.perf_counter() - start)
+
+    def _restart_the_stale(self):
+        """
+        Start a learner again once its recent MSE stayed ``restart_ratio`` x the best's.
+
+        After the sea changes, a least-squares fit with a long memory (``rls_forgetting``)
+        forecasts the old sea for minutes; far behind the best member for ``RESTART_HOLD``
+        ticks, it starts again from the prior and rejoins after ``rls_warmup`` updates on the
+        new sea. A learner restarts only once it has ``RESTART_AFTER`` x ``rls_warmup`` updates
+        (200 s at 10 Hz): one that learnt the new sea only is not started again for being
+        slower than the best. In a steady sea the learners stay close to the best and never
+        restart.
+        """
+        weighting = self.weighting
+        recent = weighting.recent_mse()
+        live = weighting.active & np.isfinite(recent)
+        if not live.any():
+            return
+        best = recent[live].min()
+        for index, learner, _ in self.learners:
+            if weighting.active[index] and recent[index] > self.restart_ratio * best and (
+                    learner.updates >= RESTART_AFTER * self.rls_warmup):
+                self.behind[index] += 1
+            else:
+                self.behind[index] = 0
+            if self.behind[index] >= RESTART_HOLD:
+                self.behind[index] = 0
+                learner.restart()
+                weighting.active[index] = False  # out until it has warmed up again
+                self.restarts += 1
 
     def _learner_features(self, window_features, predictions, stacked):
         """Return the regressors of an RLS expert: the window, and (stacked) the forecasts."""

@@ -98,12 +98,16 @@ class RecursiveLeastSquares:
         self.resets += 1
         self.reset()
 
+    def restart(self):
+        """Start again from the prior (counted as a reset): what it learnt no longer holds."""
+        self._reset_counted()
+
 
 class ExponentialWeights:
     """Per-step weights over N experts from discounted squared errors."""
 
     def __init__(self, n_experts, p, discount=0.999, eta_scale=1.0, warmup=20, start=0,
-                 scale_free=False, held_out=()):
+                 scale_free=False, held_out=(), floor=0.0, scale_discount=None):
         if not 0.0 < discount <= 1.0:
             raise ValueError(f'mixture discount {discount} is not in (0, 1]')
         if not eta_scale > 0.0:
@@ -113,11 +117,21 @@ class ExponentialWeights:
         self.start = int(start)
         self.scale_free = bool(scale_free)
         self.held_out = tuple(held_out)  # experts that ``join`` later (a learner warming up)
+        if not 0.0 <= floor < 1.0:
+            raise ValueError(f'mixture floor {floor} is not in [0, 1)')
+        # The weight of an expert relative to the best's never falls below ``floor``: its lead
+        # in the losses the weights read is held at -ln(floor) / eta (0: no floor).
+        self.lead_cap = -math.log(floor) if floor > 0.0 else math.inf
+        # The scale-free eta's MSE: discounted as the losses are, or faster (recent errors).
+        self.scale_discount = self.discount if scale_discount is None else float(scale_discount)
         self.reset()
 
     def reset(self):
         """Forget every loss; the weights go back to the start expert."""
         self.loss = np.zeros((self.n, self.p))  # discounted sums of squared errors
+        self.lead = np.zeros((self.n, self.p))  # the same, each held within its cap of the best
+        self.recent = np.zeros((self.n, self.p))  # squared errors discounted by scale_discount
+        self.recent_count = np.zeros((self.n, self.p))
         self.count = np.zeros((self.n, self.p))  # discounted counts (for the trailing RMSE)
         self.scored = np.zeros(self.p, dtype=int)
         self.range = 0.0  # R: largest |truth| seen
@@ -147,6 +161,10 @@ class ExponentialWeights:
         if not everyone:
             errors = np.where(self.active[:, None], errors, 0.0)  # held out: not scored
         self.loss[:, columns] = self.discount * self.loss[:, columns] + errors
+        self.lead[:, columns] = self.discount * self.lead[:, columns] + errors
+        self.recent[:, columns] = self.scale_discount * self.recent[:, columns] + errors
+        self.recent_count[:, columns] = (self.scale_discount * self.recent_count[:, columns]
+                                         + self.active[:, None])
         self.count[:, columns] = self.discount * self.count[:, columns] + self.active[:, None]
         self.scored[columns] += 1
         self.range = max(self.range, abs(float(truth)))
@@ -159,17 +177,26 @@ class ExponentialWeights:
             ready = (np.arange(self.p) if steps is None else steps)[warm]
             if not len(ready):
                 return
-        loss = self.loss[:, ready]
+        loss = self.lead[:, ready]
         if not everyone:
             loss = np.where(self.active[:, None], loss, np.inf)
         if self.scale_free:
             best = np.argmin(loss, axis=0)
             index = np.arange(loss.shape[1])
-            scale = loss[best, index] / np.maximum(self.count[:, ready][best, index], 1e-12)
+            scale = (self.recent[:, ready][best, index]
+                     / np.maximum(self.recent_count[:, ready][best, index], 1e-12))
             eta = self.eta_scale / (8.0 * np.maximum(scale, 1e-30))  # per step: the best's MSE
         else:
             eta = self.eta_scale / (8.0 * self.range ** 2)
-        weights = np.exp(-eta * (loss - loss.min(axis=0)))
+        excess = loss - loss.min(axis=0)
+        if self.lead_cap < math.inf:  # the best's lead held: a new best takes over in a few ticks
+            cap = self.lead_cap / eta
+            over = excess > cap
+            if over.any():
+                excess = np.minimum(excess, cap)
+                self.lead[:, ready] = np.where(over & self.active[:, None],
+                                               loss.min(axis=0) + cap, self.lead[:, ready])
+        weights = np.exp(-eta * excess)
         self.weights[:, ready] = weights / weights.sum(axis=0)
 
     def join(self, expert):
@@ -179,11 +206,14 @@ class ExponentialWeights:
         Its losses become those of the best active expert per step, so it neither starts with
         the advantage of the truths it skipped nor pays for its learning transient.
         """
-        others = np.where(self.active[:, None], self.loss, np.inf)
+        others = np.where(self.active[:, None], self.lead, np.inf)
         others[expert] = np.inf
         best = np.argmin(others, axis=0)
         steps = np.arange(self.p)
         self.loss[expert] = self.loss[best, steps]
+        self.lead[expert] = self.lead[best, steps]
+        self.recent[expert] = self.recent[best, steps]
+        self.recent_count[expert] = self.recent_count[best, steps]
         self.count[expert] = self.count[best, steps]
         self.active[expert] = True
 
@@ -192,6 +222,11 @@ class ExponentialWeights:
         if not math.isfinite(predictions.sum()):
             predictions = np.nan_to_num(predictions)
         return np.einsum('np,np->p', self.weights, predictions)
+
+    def recent_mse(self):
+        """Return each expert's recent mean squared error over the steps [N] (scale_discount)."""
+        with np.errstate(invalid='ignore', divide='ignore'):
+            return self.recent.sum(axis=1) / self.recent_count.sum(axis=1)
 
     def trailing_rmse(self):
         """Return each expert's discounted RMSE over the steps [N] (NaN before any truth)."""

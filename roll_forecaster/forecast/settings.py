@@ -48,10 +48,19 @@ class Settings:
     rls_forgetting: float = 0.9999
     rls_ridge: float = 1e-6
     rls_warmup: int = 200  # updates before the RLS expert joins the mixture
+    # A learner whose recent MSE stays this many times the best member's starts again (the
+    # sea it learnt is gone; 0: never).
+    rls_restart_ratio: float = 4.0
     mixture_discount: float = 0.999
     mixture_eta_scale: float = 1.0
     mixture_scale_free: bool = True  # eta per step from the best expert's mean squared error
     mixture_warmup: int = 20  # matured truths per step before the weights move off the start
+    # No expert's weight falls below this fraction of the best's (0: none): when the sea
+    # changes, the expert that is best for the new one takes over within seconds.
+    mixture_floor: float = 1e-3
+    # The scale-free eta reads the best expert's recent MSE, discounted per tick by this (50
+    # ticks, 5 s: after a change the rate follows the new sea, not the old one's errors).
+    mixture_scale_discount: float = 0.98
     # The predictive distribution (forecast.predictive): the newest error_window whole-horizon
     # error vectors; it gives the band and the probabilities once interval_warmup have matured.
     error_window: int = 200
@@ -92,8 +101,12 @@ def check_setting(name, value, meta=None):
         return f'runtime {value!r} is not one of {runtime.RUNTIMES}'
     if name == 'rls_forgetting' and not 0.0 < value <= 1.0:
         return f'rls_forgetting {value:g} is not in (0, 1]'
-    if name == 'mixture_discount' and not 0.0 < value <= 1.0:
-        return f'mixture_discount {value:g} is not in (0, 1]'
+    if name in ('mixture_discount', 'mixture_scale_discount') and not 0.0 < value <= 1.0:
+        return f'{name} {value:g} is not in (0, 1]'
+    if name == 'mixture_floor' and not 0.0 <= value < 1.0:
+        return f'mixture_floor {value:g} is not in [0, 1)'
+    if name == 'rls_restart_ratio' and not (value == 0 or (math.isfinite(value) and value > 1)):
+        return f'rls_restart_ratio {value:g} must be 0 (never) or above 1'
     if name in ('rls_ridge', 'mixture_eta_scale') and not value > 0:
         return f'{name} {value:g} must be positive'
     if name == 'interval_level' and meta is not None and meta.get('adaptive'):

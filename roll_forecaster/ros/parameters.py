@@ -33,7 +33,8 @@ SETTINGS = ('runtime', 'gauge_names', 'channels', 'dt', 'lookback', 'horizon', '
             'gauge_frozen_after', 'interval_level', 'max_future_stamp', 'rls_expert',
             'rls_long', 'rls_stacked', 'rls_forgetting', 'rls_ridge', 'rls_warmup',
             'mixture_discount', 'mixture_eta_scale', 'mixture_scale_free', 'mixture_warmup',
-            'error_window', 'interval_warmup', 'interval_tracking', 'roll_limits')
+            'mixture_floor', 'mixture_scale_discount', 'rls_restart_ratio', 'error_window',
+            'interval_warmup', 'interval_tracking', 'roll_limits')
 DEFAULT_EXPERTS = list(SHIPPED_EXPERTS)
 DEFAULT_ROLL_LIMITS = [math.radians(5.0), math.radians(10.0)]
 DEFAULTS = Settings()
@@ -107,6 +108,15 @@ PARAMETERS = {
         '(false: the exp-concave rate with its regret bound at mixture_eta_scale 1)')),
     'mixture_warmup': (DEFAULTS.mixture_warmup, _descriptor(
         'matured truths per step before the weights leave the first expert')),
+    'mixture_floor': (DEFAULTS.mixture_floor, _descriptor(
+        "no expert's weight falls below this fraction of the best's (0: none); after a sea "
+        'change the expert best for the new sea takes over within seconds', low=0.0, high=0.1)),
+    'mixture_scale_discount': (DEFAULTS.mixture_scale_discount, _descriptor(
+        "per-tick discount of the best expert's recent mean squared error that scales the "
+        'learning rate (mixture_scale_free)', low=0.9, high=1.0)),
+    'rls_restart_ratio': (DEFAULTS.rls_restart_ratio, _descriptor(
+        'an RLS expert whose recent mean squared error stays this many times the best '
+        "member's for 50 ticks starts again from its prior (0: never)", low=0.0, high=100.0)),
     'error_window': (DEFAULTS.error_window, _descriptor(
         'whole-horizon error vectors kept for the band and the exceedance probabilities (the '
         'newest)')),

@@ -206,3 +206,73 @@ def test_the_timings_kept_between_two_takes_are_bounded(tmp_path, monkeypatch):
     assert forecaster.forecasts > 50
     assert len(forecaster.take_latencies()) == 7 and forecaster.take_latencies() == []
     assert len(forecaster.take_learn_latencies()) == 7
+
+
+def _ticks_until_the_new_best_leads(**options):
+    """Expert 0 best for 2000 ticks, then expert 1: ticks until expert 1 has weight > 0.9."""
+    mixture = online.ExponentialWeights(2, 1, discount=0.999, warmup=1, scale_free=True,
+                                        **options)
+    rng = np.random.default_rng(0)
+    for tick in range(4000):
+        truth = rng.normal()
+        small, large = rng.normal(0, 0.1), rng.normal(0, 1.0)
+        good, bad = (small, large) if tick < 2000 else (large, small)
+        mixture.score(0, np.array([truth + good, truth + bad]), truth)
+        if tick >= 2000 and mixture.weights[1, 0] > 0.9:
+            return tick - 2000
+    return None
+
+
+def test_the_floor_lets_the_expert_best_for_a_new_sea_take_over_within_ticks():
+    """Count the ticks: with the floor and the recent scale, a new best leads at once."""
+    fast = _ticks_until_the_new_best_leads(floor=1e-3, scale_discount=0.98)
+    slow = _ticks_until_the_new_best_leads()  # no floor, the scale as discounted as the losses
+    assert fast is not None and fast <= 10
+    assert slow is None or slow > 20 * fast
+    with pytest.raises(ValueError, match='floor'):
+        online.ExponentialWeights(2, 1, floor=1.0)
+
+
+def _ar2(n, theta, rng, radius=0.99):
+    """Return an AR(2) series: a lightly damped oscillation at ``theta`` rad per tick."""
+    a1, a2 = 2 * radius * math.cos(theta), -radius ** 2
+    x = np.zeros(n)
+    for k in range(2, n):
+        x[k] = a1 * x[k - 1] + a2 * x[k - 2] + rng.normal(0, 0.01)
+    return x / x.std()
+
+
+def _restarts_over(series, p=5, d=6, oracle_noise=0.3):
+    """
+    Drive an AdaptiveMixture of an oracle (the truth plus noise) and an RLS expert.
+
+    Return (restarts, the RLS expert's updates at the end, its weight at the end).
+    """
+    rng = np.random.default_rng(1)
+    window_input = np.zeros((1, d, 1), dtype=np.float32)
+    oracle = {}
+
+    def expert_set(window, out):
+        out[0] = oracle['forecast']
+    settings = Settings(rls_expert=True, rls_warmup=20, rls_forgetting=0.9999)
+    mixture = adaptive.AdaptiveMixture(expert_set, 1, ['oracle', 'rls'], p, d, 1, 0, False,
+                                       False, settings)
+    for tick in range(d, len(series) - p):
+        window_input[0, :, 0] = series[tick - d + 1:tick + 1]
+        oracle['forecast'] = series[tick + 1:tick + p + 1] + rng.normal(0, oracle_noise, p)
+        mixture.forecast(tick, window_input)
+        mixture.learn()
+    return mixture.restarts, mixture.rls.updates, mixture.weights[1].mean()
+
+
+def test_an_rls_expert_that_learnt_a_sea_gone_starts_again_once_and_rejoins():
+    rng = np.random.default_rng(2)
+    steady = _ar2(6000, 0.3, rng)
+    restarts, updates, weight = _restarts_over(steady)
+    assert restarts == 0 and updates > 5000 and weight > 0.5  # better than the oracle, kept
+    changed = np.concatenate([steady[:3000], _ar2(3000, math.pi - 0.3, rng)])
+    restarts, updates, weight = _restarts_over(changed)
+    assert restarts == 1  # once: what it learnt after the restart is the new sea
+    assert 2000 < updates < 3000 and weight > 0.5  # it rejoined and leads again
+    never = Settings(rls_restart_ratio=0.0)
+    assert never.rls_restart_ratio == 0.0

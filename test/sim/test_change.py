@@ -55,6 +55,7 @@ def test_after_a_turn_the_roll_forgets_the_old_sea_and_follows_the_new_heading(t
     # The same components at the new heading: the excitation after the turn is the steady
     # run's, and the roll's memory of the old sea decays (it halves about every 10 s here: the
     # slow sway-yaw of the course keeping holds it longest).
+
     def gap(lo):
         span = (changed['imu_t'] > lo) & (changed['imu_t'] < lo + 10.0)
         rms = np.sqrt(np.mean((changed['roll'][span] - steady['roll'][span]) ** 2))

@@ -1,0 +1,165 @@
+"""
+The node through a sea that changes: ``evaluate change CHANGED STEADY``.
+
+``CHANGED`` is a bag of ``simulate --change-at`` (its scenario says when the change starts and
+ends), ``STEADY`` a bag of the sea after the change from the start (the same seed: for a turn,
+the same waves at the new heading). Both are driven through the node's ``LiveForecaster`` with
+their samples (``feed.drive``, what the node does), and scored on the same span: from ``after``
+seconds (20) after the change ends to the end of the run. Beside the RMSE, their ratio and the
+band's coverage per step, the settling times, in seconds after the change ends (on 10 s windows
+moved by 1 s; None: not within the run):
+
+- ``mixture``: the windowed RMSE stays within ``RATIO`` (1.15) x the steady run's;
+- ``weights``: the mixture's mean weights stay within a total variation of ``WEIGHTS_TV`` (0.1)
+  of their mean over the last 30 s of the run;
+- ``rls``: each in-situ RLS expert's windowed RMSE stays within ``RATIO`` x its own on the steady
+  run (the slowest of them);
+- ``band``: the band's windowed mean width stays within ``WIDTH`` (10 %) of the steady run's.
+"""
+
+import numpy as np
+from roll_forecaster.cli import UserError
+from roll_forecaster.data import bagio
+from roll_forecaster.evaluation import scoring
+from roll_forecaster.forecast import feed, live
+
+AFTER = 20.0  # s after the change ends: where the score starts
+WINDOW = 20.0  # s: the windows of the settling times
+RATIO = 1.15  # the windowed RMSE, changed / steady, that counts as settled
+WEIGHTS_TV = 0.2  # the total variation from the final weights that counts as settled
+WIDTH = 0.15  # the band's relative width difference that counts as settled
+FINAL = 30.0  # s at the end of the run whose mean weights are the final ones
+
+
+def drive(bag_path, model_paths, settings):
+    """Drive a ``LiveForecaster`` over a bag; return (forecaster, record, truth, first tick)."""
+    forecaster = live.LiveForecaster(model_paths, settings)
+    record = {}
+
+    def keep(fc):
+        bounds = fc.interval()
+        weights = fc.expert_weights()
+        members = fc.mixture.predictions.copy() if fc.mixture is not None else None
+        record[fc.tick] = (np.array(fc.roll), None if bounds is None else np.array(bounds),
+                           None if weights is None else weights.mean(axis=1), members)
+    feed.drive(forecaster, bagio.read_bag(bag_path).channels, keep)
+    if not record:
+        raise UserError(f'{bag_path}: the forecaster made no forecast')
+    truth = scoring.roll_on_grid(bag_path, forecaster.dt)
+    return forecaster, record, truth, min(truth)
+
+
+def _span(record, truth, first, dt, p, start, end):
+    """Return the ticks in [start, end) s of the run whose whole horizon has truth."""
+    return [k for k in sorted(record) if start <= (k - first) * dt < end
+            and all(k + j in truth for j in range(1, p + 1))]
+
+
+def _actual(truth, ticks, p):
+    return np.array([[truth[k + j] for j in range(1, p + 1)] for k in ticks])
+
+
+def _rmse_deg(forecasts, actual):
+    return float(np.degrees(np.sqrt(np.mean((forecasts - actual) ** 2))))
+
+
+def _settled(times, ok):
+    """Return the first time from which every later window is ``ok``, or None."""
+    for i in range(len(times)):
+        if all(ok[i:]):
+            return float(times[i])
+    return None
+
+
+def score_change(changed_bag, steady_bag, model_paths, settings):
+    """Score the forecaster on the changed and the steady bag; return the result dict."""
+    change = bagio.read_bag(changed_bag).scenario.get('change')
+    if change is None:
+        raise UserError(f'{changed_bag}: no sea change in its scenario (simulate --change-at)')
+    end = change['at_s'] + change['duration_s']
+    runs = {}
+    for name, bag in (('changed', changed_bag), ('steady', steady_bag)):
+        runs[name] = drive(bag, model_paths, settings)
+    fc, record, truth, first = runs['changed']
+    p, dt = fc.p, fc.dt
+    last = max((k - first) * dt for k in record)
+    start = end + AFTER
+    result = {'change': change, 'score_from_s': start, 'experts': list(fc.names),
+              'restarts': fc.mixture.restarts if fc.mixture is not None else 0}
+    spans = {}
+    for name, (_, rec, tru, fir) in runs.items():
+        ticks = _span(rec, tru, fir, dt, p, start, last + dt)
+        if not ticks:
+            raise UserError(f'{name} run: no forecast from {start:g} s on')
+        spans[name] = ticks
+        actual = _actual(tru, ticks, p)
+        forecasts = np.array([rec[k][0] for k in ticks])
+        bands = [rec[k][1] for k in ticks]
+        covered = np.array([(b[0] <= y) & (y <= b[1]) for b, y in zip(bands, actual)
+                            if b is not None], dtype=float)
+        result[name] = {
+            'rmse_deg': _rmse_deg(forecasts, actual),
+            'coverage_per_step': covered.mean(axis=0).round(4).tolist() if len(covered) else [],
+            'band_width_deg': float(np.degrees(np.mean([b[1] - b[0] for b in bands
+                                                        if b is not None]))),
+            'forecasts': len(ticks)}
+    result['ratio'] = result['changed']['rmse_deg'] / result['steady']['rmse_deg']
+    result['settling_s'] = _settling(runs, end, last, p, dt)
+    return result
+
+
+def _settling(runs, end, last, p, dt):
+    """Return the settling times [s after the change ends] of the mixture, weights, RLS, band."""
+    fc, record, truth, first = runs['changed']
+    _, s_record, s_truth, s_first = runs['steady']
+    starts = np.arange(end, last - WINDOW + dt, 1.0)
+    names = list(fc.names)
+    learners = [i for i, name in enumerate(names) if name.startswith('rls')]
+    final_ticks = [k for k in record if (k - first) * dt >= last - FINAL]
+    final = np.mean([record[k][2] for k in final_ticks if record[k][2] is not None], axis=0)
+    mixture_ok, weights_ok, rls_ok, band_ok = [], [], [], []
+    for start in starts:
+        ticks = _span(record, truth, first, dt, p, start, start + WINDOW)
+        steady = _span(s_record, s_truth, s_first, dt, p, start, start + WINDOW)
+        actual, s_actual = _actual(truth, ticks, p), _actual(s_truth, steady, p)
+        mixture = _rmse_deg(np.array([record[k][0] for k in ticks]), actual)
+        s_mixture = _rmse_deg(np.array([s_record[k][0] for k in steady]), s_actual)
+        mixture_ok.append(mixture <= RATIO * s_mixture)
+        weights = np.mean([record[k][2] for k in ticks], axis=0)
+        weights_ok.append(0.5 * np.abs(weights - final).sum() <= WEIGHTS_TV)
+        rls_ok.append(all(
+            _rmse_deg(np.array([record[k][3][i] for k in ticks]), actual)
+            <= RATIO * _rmse_deg(np.array([s_record[k][3][i] for k in steady]), s_actual)
+            for i in learners))
+        width = np.mean([record[k][1][1] - record[k][1][0] for k in ticks])
+        s_width = np.mean([s_record[k][1][1] - s_record[k][1][0] for k in steady])
+        band_ok.append(abs(width / s_width - 1.0) <= WIDTH)
+    times = starts - end
+
+    def at(ok):
+        return _settled(times, ok)
+    return {'mixture': at(mixture_ok), 'weights': at(weights_ok),
+            'rls': at(rls_ok) if learners else None, 'band': at(band_ok)}
+
+
+def report(result):
+    """Return the printed lines of a ``score_change`` result."""
+    c, s, changed = result['change'], result['settling_s'], result['changed']
+    low, high = (min(changed['coverage_per_step']), max(changed['coverage_per_step']))
+    steady = result['steady']
+
+    def seconds(value):
+        return 'not within the run' if value is None else f'{value:.0f} s'
+    return [
+        f"change: heading {c['from']['heading_deg']:g} -> {c['to']['heading_deg']:g} deg, "
+        f"Hs {c['from']['hs']:g} -> {c['to']['hs']:g} m, Tp {c['from']['tp']:g} -> "
+        f"{c['to']['tp']:g} s, from {c['at_s']:g} s for {c['duration_s']:g} s; scored from "
+        f"{result['score_from_s']:g} s to the end",
+        f"RMSE after the change {changed['rmse_deg']:.3f} deg, the steady run on the same span "
+        f"{steady['rmse_deg']:.3f} deg: ratio {result['ratio']:.2f} (goal <= {RATIO})",
+        f'coverage per step after the change {low:.3f}-{high:.3f} (steady '
+        f"{min(steady['coverage_per_step']):.3f}-{max(steady['coverage_per_step']):.3f}); "
+        f"band width {changed['band_width_deg']:.3f} deg (steady {steady['band_width_deg']:.3f})",
+        f"settling after the change ends: mixture {seconds(s['mixture'])}, weights "
+        f"{seconds(s['weights'])}, RLS experts {seconds(s['rls'])}, band {seconds(s['band'])}; "
+        f"RLS restarts {result['restarts']}"]
