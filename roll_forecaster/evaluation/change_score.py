@@ -63,6 +63,12 @@ def _rmse_deg(forecasts, actual):
     return float(np.degrees(np.sqrt(np.mean((forecasts - actual) ** 2))))
 
 
+def _mean_width(record, ticks):
+    """Return the mean band width [rad] of the forecasts of ``ticks`` with a band, or None."""
+    widths = [record[k][1][1] - record[k][1][0] for k in ticks if record[k][1] is not None]
+    return float(np.mean(widths)) if widths else None
+
+
 def _settled(times, ok):
     """Return the first time from which every later window is ``ok``, or None."""
     for i in range(len(times)):
@@ -97,11 +103,11 @@ def score_change(changed_bag, steady_bag, model_paths, settings):
         bands = [rec[k][1] for k in ticks]
         covered = np.array([(b[0] <= y) & (y <= b[1]) for b, y in zip(bands, actual)
                             if b is not None], dtype=float)
+        width = _mean_width(rec, ticks)
         result[name] = {
             'rmse_deg': _rmse_deg(forecasts, actual),
             'coverage_per_step': covered.mean(axis=0).round(4).tolist() if len(covered) else [],
-            'band_width_deg': float(np.degrees(np.mean([b[1] - b[0] for b in bands
-                                                        if b is not None]))),
+            'band_width_deg': None if width is None else float(np.degrees(width)),
             'forecasts': len(ticks)}
     result['ratio'] = result['changed']['rmse_deg'] / result['steady']['rmse_deg']
     result['settling_s'] = _settling(runs, end, last, p, dt)
@@ -131,9 +137,10 @@ def _settling(runs, end, last, p, dt):
             _rmse_deg(np.array([record[k][3][i] for k in ticks]), actual)
             <= RATIO * _rmse_deg(np.array([s_record[k][3][i] for k in steady]), s_actual)
             for i in learners))
-        width = np.mean([record[k][1][1] - record[k][1][0] for k in ticks])
-        s_width = np.mean([s_record[k][1][1] - s_record[k][1][0] for k in steady])
-        band_ok.append(abs(width / s_width - 1.0) <= WIDTH)
+        width = _mean_width(record, ticks)
+        s_width = _mean_width(s_record, steady)
+        band_ok.append(width is not None and s_width is not None
+                       and abs(width / s_width - 1.0) <= WIDTH)
     times = starts - end
 
     def at(ok):

@@ -15,7 +15,7 @@ import pytest
 from roll_forecaster import simulate
 from roll_forecaster.cli import UserError
 from roll_forecaster.sim import change, scenarios, waves
-from test_sim_hardware import simulate_in_process
+from simulated import simulate_in_process
 
 STEADY = ('--duration', 90, '--noise', 'none', '--seed', 7)
 
@@ -117,8 +117,9 @@ def test_the_knots_weights_interpolate_two_at_a_time():
 
 def test_the_change_is_stored_with_the_bag_and_its_hardware_streams_follow_it(tmp_path):
     scenario, run, bag = simulate_in_process(
-        tmp_path, '--duration', 40, '--change-at', 10, '--change-heading', 150,
-        '--turn-rate', 6, '--imu-rate', 10.8, '--jitter', 0.1, '--imu-only', '--name', 'turn')
+        tmp_path, '--heading', 120, '--seed', 5, '--quiet', '--duration', 40, '--change-at', 10,
+        '--change-heading', 150, '--turn-rate', 6, '--imu-rate', 10.8, '--jitter', 0.1,
+        '--imu-only', '--name', 'turn')
     stored = bag.scenario['change']
     assert stored == scenario['change']
     assert stored['from']['heading_deg'] == 120.0 and stored['to']['heading_deg'] == 150.0

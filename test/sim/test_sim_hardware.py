@@ -13,9 +13,9 @@ import pytest
 
 from roll_forecaster import simulate
 from roll_forecaster.cli import UserError
-from roll_forecaster.data import bagio
 from roll_forecaster.data.dataset import load_series
-from roll_forecaster.sim import batch, scenarios, timing
+from roll_forecaster.sim import scenarios, timing
+import simulated
 
 COMMON = ('--heading', 120, '--seed', 5, '--quiet')
 # IMU just above the 10 Hz grid, a bow gauge below it, the port gauge above; starboard left out
@@ -30,11 +30,8 @@ IMU_ONLY_HARDWARE = (*IMU_ONLY, '--imu-only', '--jitter', 0.1, '--jitter-dist', 
 
 
 def simulate_in_process(out, *argv):
-    """Run ``simulate`` on one scenario in this process: (scenario, run, bag read back)."""
-    args = simulate.parse_args([*map(str, (*COMMON, *argv)), '--out', str(out)])
-    scenario = scenarios.single_scenario(args)
-    ((scenario, run),) = batch.produce(out, [scenario], bags=True, truth=True, quiet=True)
-    return scenario, run, bagio.read_bag(out / scenario['name'])
+    """Run ``simulate`` on one scenario of ``COMMON`` and ``argv`` (``simulated``)."""
+    return simulated.simulate_in_process(out, *argv, common=COMMON)
 
 
 @pytest.fixture(scope='module')
