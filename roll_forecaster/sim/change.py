@@ -145,11 +145,6 @@ class ChangingSea:
             total[first:last + 1] += weight.reshape((-1,) + (1,) * (part.ndim - 1)) * part
         return total
 
-    @property
-    def first(self):
-        """Return the sea before the change (its knot 0)."""
-        return self.knots[0]
-
 
 def make_sea(field_of, scenario):
     """
