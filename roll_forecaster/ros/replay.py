@@ -25,6 +25,7 @@ import threading
 import time
 
 import rclpy
+from rclpy.duration import Duration
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -41,6 +42,7 @@ DEFAULT_RECORD_TOPICS = ('roll_forecast', 'roll_forecast/trajectory', 'roll_fore
                          'roll_forecast/exceedance', 'roll_forecast/expert_weights')
 DISCOVERY_PERIOD = 0.5  # s between looks for record topics that appeared in the graph
 DEFAULT_WAIT = 5.0  # s: the default bound of the wait for the subscribers
+ACK_WAIT = 5.0  # s: at the end, the longest wait for the reliable subscribers' acknowledgements
 
 
 def message_class(msgtype):
@@ -162,6 +164,23 @@ def _messages(reader, connections, start):
         except Exception as error:  # rosbags and mcap raise their own errors for bad bytes
             raise cli.UserError(f'{reader.path}: cannot read bag ({_reason(error)})') from None
         yield message
+
+
+def _acknowledged(publishers, seconds):
+    """
+    Wait up to ``seconds`` in all until the reliable subscribers acknowledged every message.
+
+    A subscriber's reader can match the replay's writer after the writer matched it (discovery
+    is not symmetric): the last messages reach it by the reliable protocol's retransmission,
+    which needs the writer alive. Ending at once could lose them; best-effort topics return at
+    once. Returns whether everything was acknowledged in time.
+    """
+    end = time.monotonic() + seconds
+    acked = True
+    for publisher in publishers:
+        left = max(0.0, end - time.monotonic())
+        acked &= publisher.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9)))
+    return acked
 
 
 def _wait(seconds, interval=0.05):
@@ -315,6 +334,7 @@ def _run(argv, args, reader, connections, remaps):
         while play(node, reader, connections, publishers, args, recorder, clock_pub):
             if not args.loop:
                 break
+        _acknowledged([publisher for _, publisher in publishers.values()], ACK_WAIT)
         if recorder is not None:
             _wait(args.linger)
     except (KeyboardInterrupt, ExternalShutdownException):
