@@ -418,6 +418,14 @@ def served_port(lines, process):
     raise AssertionError('view never said where it serves')
 
 
+DEGREES = ['5°', '10°']  # the labels of the node's default roll_limits
+
+
+def labels(quiescence):
+    """Return the row labels of a ``/view/quiescence`` message."""
+    return [entry['label'] for entry in quiescence['limits']]
+
+
 def bag_rolls():
     """Return {IMU header stamp (ns): roll (rad)} of the played bag."""
     typestore = get_typestore(Stores.ROS2_JAZZY)
@@ -477,8 +485,11 @@ def test_a_websocket_client_sees_the_channels_and_receives_messages_while_a_repl
             replay = subprocess.Popen(replay_command(colcon_install, '--rate', '2'),
                                       env=colcon_install['env'], stdout=subprocess.DEVNULL,
                                       stderr=subprocess.PIPE, text=True)
-            client.wait(lambda: all(t in client.messages for t in expected), node, view,
-                        describe=lambda: {t: len(m) for t, m in client.messages.items()})
+            # Every channel, and a quiescence row labelled by the node's latched limits: the
+            # probe's message may reach the view before the node's latched one does.
+            client.wait(lambda: all(t in client.messages for t in expected) and any(
+                labels(m) == DEGREES for _, m in client.messages['/view/quiescence']),
+                node, view, describe=lambda: {t: len(m) for t, m in client.messages.items()})
     finally:
         results = {name: stop(process) for name, process in
                    (('replay', replay), ('view', view), ('node', node)) if process is not None}
@@ -513,8 +524,10 @@ def test_a_websocket_client_sees_the_channels_and_receives_messages_while_a_repl
     # The probe's message, labelled by the node's limits or by their order (whichever came).
     probe_message = view_module.quiescence_message(exceedance_array([0.25, 0.75]))
     assert probe_message['quiescence'] in [m['quiescence'] for _, m in got['/view/quiescence']]
-    # The node's latched roll_forecast/exceedance_limits label its rows in degrees.
-    assert [e['label'] for e in got['/view/quiescence'][-1][1]['limits']] == ['5°', '10°']
+    # The node's latched roll_forecast/exceedance_limits label its rows in degrees, from the
+    # first message that came after them on.
+    labelled = [labels(m) == DEGREES for _, m in got['/view/quiescence']]
+    assert labelled[labelled.index(True):] == [True] * (len(labelled) - labelled.index(True))
 
     # The live tab of the layout reads these channels and fields.
     layout = load_layout()
