@@ -18,9 +18,10 @@
     mixture_floor: 0.001            # no weight below this fraction of the best's (a new best takes over fast)
     mixture_scale_discount: 0.98    # the learning rate reads the best expert's recent (5 s) error
     rls_restart_ratio: 4.0          # an RLS expert 4x the best member's recent MSE for 5 s starts again
-    error_window: 200               # whole-horizon error vectors kept for the band and probabilities
+    error_window: 2000              # whole-horizon error vectors kept: the band's (200 s at dt 0.1 s)
+    probability_window: 200         # the newest of them: the exceedance probabilities' (20 s)
     interval_warmup: 100            # of them matured before the band and probabilities use them
-    interval_tracking: 0.0025       # gain of the band's tracked tails per step (0: plain window quantiles)
+    interval_tracking: 0.01         # gain of the band's tracked tails per step (0: plain window quantiles)
     max_future_stamp: 1.0           # s: stamps further ahead of the node clock are rejected
     runtime: auto                   # auto | onnxruntime | torchscript (auto: ONNX Runtime if it matches)
     imu_topic: imu                  # sensor_msgs/Imu, roll from the orientation quaternion

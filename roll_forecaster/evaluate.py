@@ -5,7 +5,9 @@ Evaluate: the paper's studies on our data (docs/results.md, JSON, PNG), or score
 datasets and can write the shipped models; ``evaluate bag`` drives the node's forecaster over a
 bag offline (or one model over every window, ``--model``) and scores its second half: RMSE, the
 band's coverage and sharpness, the exceedance probabilities' Brier scores and reliability beside
-climatology; ``evaluate live`` compares a node's recorded forecasts with that offline run.
+climatology; ``evaluate live`` compares a node's recorded forecasts with that offline run;
+``evaluate change`` scores a run whose sea changes beside a steady one; ``evaluate calibration``
+pools the band's coverage and the probabilities' reliability over many bags, before and after.
 
 This module is the command line only. The runs of the studies and the shipped models are
 ``evaluation.study_run``, their report (results.md, results.json) ``evaluation.report`` and their
@@ -75,6 +77,21 @@ def change_command(args):
                                                       indent=1))
 
 
+def calibration_command(args):
+    """Score the band and the probabilities on many bags, each variant beside the others."""
+    from roll_forecaster.evaluation import calibration_score
+
+    experts, settings = adaptive_setup(args)
+    variants = [(args.label, settings)] + [
+        calibration_score.parse_variant(text, settings) for text in args.compare]
+    factors = tuple(float(v) for v in args.limits_std.split(','))
+    results = calibration_score.score(args.bags, experts, variants, factors, args.jobs)
+    print('\n'.join(calibration_score.report(results, settings.interval_level)))
+    if args.json:
+        pathlib.Path(args.json).write_text(json.dumps(
+            {'command': args.command_line, 'results': results}, indent=1))
+
+
 def adaptive_setup(args):
     """Return (expert paths, Settings) of the node's adaptive forecaster from the options."""
     if args.no_experts:
@@ -86,6 +103,7 @@ def adaptive_setup(args):
         interval_level=args.interval_level, channels=tuple(args.channels.split(',')),
         dt=args.dt, lookback=args.lookback, horizon=args.horizon, gap_factor=args.gap_factor,
         max_input_staleness=args.max_gap, error_window=args.error_window,
+        probability_window=args.probability_window,
         interval_warmup=args.interval_warmup, interval_tracking=args.interval_tracking,
         mixture_floor=args.mixture_floor, mixture_scale_discount=args.mixture_scale_discount,
         rls_restart_ratio=args.rls_restart_ratio,
@@ -111,7 +129,7 @@ def live_command(args):
 
 @cli.run_main
 def main(argv=None):
-    """Command line: ``evaluate studies|bag|live`` (see --help of each)."""
+    """Command line: ``evaluate studies|report|bag|live|change|calibration`` (see --help)."""
     parser = cli.parser(__doc__.strip().splitlines()[0])
     commands = parser.add_subparsers(dest='command', required=True)
     run = commands.add_parser('studies', help='Tables 4-6, Figs 13-16, docs/results.md',
@@ -154,7 +172,20 @@ def main(argv=None):
         "band's coverage and the settling times", formatter_class=parser.formatter_class)
     change.add_argument('changed', help='bag of simulate --change-at')
     change.add_argument('steady', help='bag of the sea after the change from the start')
-    for sub in (bag, live, change):
+    calibration = commands.add_parser(
+        'calibration', help="the band's coverage and width and the pooled reliability of "
+        "P(quiet horizon) over many bags (limits at multiples of each run's roll std), each "
+        '--compare variant beside the settings given', formatter_class=parser.formatter_class)
+    calibration.add_argument('bags', nargs='+', help='rosbag2 bags with the inputs')
+    calibration.add_argument('--limits-std', default='1,2', help='the roll limits, in '
+                             "multiples of each run's roll standard deviation")
+    calibration.add_argument('--label', default='given', help='the name of the settings given')
+    calibration.add_argument('--compare', action='append', default=[],
+                             metavar='LABEL:NAME=VALUE,...', help='also these settings (the '
+                             'given ones with NAME changed to VALUE), side by side')
+    calibration.add_argument('--jobs', type=int, default=1,
+                             help='worker processes (one thread each)')
+    for sub in (bag, live, change, calibration):
         sub.add_argument('--experts', nargs='+', help='expert model files (default: the '
                          'shipped all-heading and per-heading models, as the node)')
         sub.add_argument('--no-rls', action='store_true', help='without the RLS experts')
@@ -174,7 +205,9 @@ def main(argv=None):
             f'{v!r}' for v in Settings.roll_limits), help="the node's roll_limits: limits [rad] "
             'of the exceedance probabilities, comma-separated (default: 5 and 10 deg)')
         sub.add_argument('--error-window', type=int, default=Settings.error_window,
-                         help='whole-horizon errors of the predictive distribution')
+                         help='whole-horizon errors of the band')
+        sub.add_argument('--probability-window', type=int, default=Settings.probability_window,
+                         help='the newest of them that the exceedance probabilities come from')
         sub.add_argument('--interval-warmup', type=int, default=Settings.interval_warmup,
                          help='matured whole-horizon errors before it serves')
         sub.add_argument('--interval-tracking', type=float, default=Settings.interval_tracking,
@@ -191,7 +224,8 @@ def main(argv=None):
     torch.set_num_threads(1)
     args.command_line = 'evaluate ' + ' '.join(sys.argv[1:] if argv is None else argv)
     {'studies': studies_command, 'report': report_command, 'bag': bag_command,
-     'live': live_command, 'change': change_command}[args.command](args)
+     'live': live_command, 'change': change_command,
+     'calibration': calibration_command}[args.command](args)
 
 
 if __name__ == '__main__':

@@ -6,15 +6,15 @@ ends), ``STEADY`` a bag of the sea after the change from the start (the same see
 the same waves at the new heading). Both are driven through the node's ``LiveForecaster`` with
 their samples (``feed.drive``, what the node does), and scored on the same span: from ``after``
 seconds (20) after the change ends to the end of the run. Beside the RMSE, their ratio and the
-band's coverage per step, the settling times, in seconds after the change ends (on 10 s windows
-moved by 1 s; None: not within the run):
+band's coverage per step, the settling times, in seconds after the change ends (on ``WINDOW``
+(20 s) windows moved by 1 s; None: not within the run):
 
 - ``mixture``: the windowed RMSE stays within ``RATIO`` (1.15) x the steady run's;
-- ``weights``: the mixture's mean weights stay within a total variation of ``WEIGHTS_TV`` (0.1)
-  of their mean over the last 30 s of the run;
+- ``weights``: the mixture's mean weights stay within a total variation of ``WEIGHTS_TV`` (0.2)
+  of their mean over the last ``FINAL`` (30) s of the run;
 - ``rls``: each in-situ RLS expert's windowed RMSE stays within ``RATIO`` x its own on the steady
   run (the slowest of them);
-- ``band``: the band's windowed mean width stays within ``WIDTH`` (10 %) of the steady run's.
+- ``band``: the band's windowed mean width stays within ``WIDTH`` (15 %) of the steady run's.
 """
 
 import numpy as np

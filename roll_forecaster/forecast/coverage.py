@@ -4,13 +4,14 @@ The band and the probabilities the live forecaster publishes, from one predictiv
 ``Band`` is the part of ``roll_forecaster.forecast.live.LiveForecaster`` that owns them
 (ROS-free). Every published forecast, static or adaptive, goes into
 ``roll_forecaster.forecast.predictive.HorizonErrors`` with the roll of every tick the grid
-serves; once ``interval_warmup`` whole-horizon error vectors have matured (of the newest
-``error_window`` kept), the band at ``interval_level`` and the exceedance probabilities of each
-of ``roll_limits`` come from them. Before that, the band is the artifact's split-conformal one
-(``roll_forecaster.forecast.conformal``: the calibrated level nearest ``interval_level``, with
-the calibration's scale), or nothing without a calibration; the probabilities wait for the
-distribution. The errors are not scaled: on fresh noisy runs the roll-RMS scale widened the band
-by 10-25 % at equal coverage (docs/node.md), so the in-situ band does without it.
+serves; once ``interval_warmup`` whole-horizon error vectors have matured, the band at
+``interval_level`` comes from the newest ``error_window`` kept and the exceedance probabilities
+of each of ``roll_limits`` from the newest ``probability_window`` of them. Before that, the band
+is the artifact's split-conformal one (``roll_forecaster.forecast.conformal``: the calibrated
+level nearest ``interval_level``, with the calibration's scale), or nothing without a
+calibration; the probabilities wait for the distribution. The errors are not scaled: on fresh
+noisy runs scaling them by the recent roll, the recent errors or the forecast's amplitude widened
+the band by 10-100 % at equal coverage (docs/adaptive.md), so the in-situ band does without it.
 """
 
 import numpy as np
@@ -31,7 +32,7 @@ class Band:
         s = settings
         self.settings, self.intervals = s, intervals
         self.errors = HorizonErrors(p, s.error_window, s.interval_warmup, s.interval_tracking,
-                                    s.interval_level)
+                                    s.interval_level, s.probability_window)
         self.limits = tuple(float(limit) for limit in s.roll_limits)
         self.exceedance_out = np.empty((len(self.limits), p + 1))
 
@@ -91,7 +92,8 @@ class Band:
         """Say where the band comes from (for the log and ``/diagnostics``)."""
         s = self.settings
         distribution = (f'the last {min(self.errors.count, s.error_window)} whole-horizon '
-                        f'errors, level={s.interval_level:g}'
+                        f'errors, level={s.interval_level:g}, probabilities from the newest '
+                        f'{min(self.errors.count, s.error_window, s.probability_window)}'
                         + (f', tails tracked (gain {s.interval_tracking:g})'
                            if s.interval_tracking else ''))
         if self.errors.ready:

@@ -75,8 +75,8 @@ class LiveForecaster:
         for name in ('runtime', 'gauge_names', 'channels', 'rls_forgetting', 'rls_ridge',
                      'mixture_discount', 'mixture_eta_scale', 'dt', 'horizon', 'lookback',
                      'gap_factor', 'input_settle', 'rls_warmup', 'interval_warmup',
-                     'error_window', 'interval_tracking', 'roll_limits', 'mixture_floor',
-                     'mixture_scale_discount', 'rls_restart_ratio'):
+                     'error_window', 'probability_window', 'interval_tracking', 'roll_limits',
+                     'mixture_floor', 'mixture_scale_discount', 'rls_restart_ratio'):
             reason = check_setting(name, getattr(settings, name))
             if reason:
                 raise UserError(reason)

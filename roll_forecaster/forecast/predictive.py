@@ -18,15 +18,18 @@ t+1..t+p, with the correlation between the steps' errors kept. From them:
   (1/2 + tracking) / (tracking T) of its target, whatever the errors do (their bound): the band
   keeps its level when the window's errors are not exchangeable with the next ones (errors
   correlated in time, a sea that changes);
-- ``exceedance``: for each limit L, P(|roll| > L) at each step and P(|roll| <= L at every step
-  of the horizon), each the midpoint (c + 1/2)/(n + 1) of the conformal bounds
-  [c/(n + 1), (c + 1)/(n + 1)] on the count c of the n trajectories with the event.
+- ``exceedance``: from the newest ``recent`` of the kept vectors (the recent sea: a calm
+  forecast is not spread by the errors of rough moments minutes ago), for each limit L,
+  P(|roll| > L) at each step and P(|roll| <= L at every step of the horizon), each the
+  midpoint (c + 1/2)/(n + 1) of the conformal bounds [c/(n + 1), (c + 1)/(n + 1)] on the count
+  c of the n trajectories with the event.
 
 The guarantee is split-conformal's: if the next error vector is exchangeable with the n kept
 (the sea, the ship and the forecaster's accuracy steady over the last n ticks), the band covers
 each step with probability >= level and each probability is within 1/(2(n + 1)) of a valid one.
 It holds marginally, over the forecasts, not for each forecast: docs/node.md says what that
-means on deck. Nothing is served before ``warmup`` vectors have matured. Every call is O(n p).
+means on deck. Nothing is served before ``warmup`` vectors have matured. Every call is
+O(n p log n).
 """
 
 import numpy as np
@@ -37,9 +40,12 @@ NO_TICK = np.iinfo(np.int64).min  # an empty slot of the rings: no grid tick is 
 class HorizonErrors:
     """The last ``size`` whole-horizon error vectors of a forecaster; their band, probabilities."""
 
-    def __init__(self, p, size=500, warmup=100, tracking=0.0, level=0.9):
+    def __init__(self, p, size=500, warmup=100, tracking=0.0, level=0.9, recent=None):
         if not 1 <= warmup <= size:
             raise ValueError(f'warmup {warmup} must be in 1..size ({size})')
+        self.recent = size if recent is None else int(recent)  # vectors of the probabilities
+        if self.recent < 1:
+            raise ValueError(f'recent {recent} must be at least 1')
         if not 0.0 <= tracking < 1.0:
             raise ValueError(f'tracking {tracking} must be in [0, 1)')
         self.p, self.size, self.warmup = int(p), int(size), int(warmup)
@@ -47,8 +53,8 @@ class HorizonErrors:
         self.tails = np.empty((2, self.p))  # tracked miscoverage of the lower and upper tail
         self.level = float(level)
         self.errors = np.zeros((self.p, self.size))  # a column per vector: rows are steps
-        self.scratch = np.empty((self.p, self.size))
-        self.peaks = np.empty(self.size)
+        self.scratch = np.empty((self.p, min(self.recent, self.size)))
+        self.peaks = np.empty(self.scratch.shape[1])
         ring = self.p + 1  # the forecasts of the last p ticks still wait for truths
         self.forecasts = np.zeros((ring, self.p))
         self.forecast_tick = np.full(ring, NO_TICK, dtype=np.int64)
@@ -81,6 +87,11 @@ class HorizonErrors:
     def vectors(self):
         """Return the kept error vectors [n, p] (rad), in no particular order."""
         return self.errors[:, :min(self.count, self.size)].T
+
+    def newest(self):
+        """Return the columns of the newest ``recent`` kept vectors (those of ``exceedance``)."""
+        m = min(self.count, self.size, self.recent)
+        return (self.count - 1 - np.arange(m)) % self.size
 
     def observe(self, tick, truth):
         """Take the roll [rad] at ``tick``; the vector of tick - p matures if it is whole."""
@@ -153,10 +164,11 @@ class HorizonErrors:
         """
         if not self.ready:
             return None
-        n = min(self.count, self.size)
+        columns = self.newest()
+        n = len(columns)
         trajectories, peaks = self.scratch[:, :n], self.peaks[:n]  # |roll|, [p, n] and [n]
-        np.add(self.errors[:, :n], np.asarray(forecast, dtype=np.float64)[:, None],
-               out=trajectories)
+        np.take(self.errors, columns, axis=1, out=trajectories)
+        trajectories += np.asarray(forecast, dtype=np.float64)[:, None]
         np.abs(trajectories, out=trajectories)
         trajectories.max(axis=0, out=peaks)
         if out is None:

@@ -62,12 +62,15 @@ class Settings:
     # ticks, 5 s: after a change the rate follows the new sea, not the old one's errors).
     mixture_scale_discount: float = 0.98
     # The predictive distribution (forecast.predictive): the newest error_window whole-horizon
-    # error vectors; it gives the band and the probabilities once interval_warmup have matured.
-    error_window: int = 200
+    # error vectors give the band, the newest probability_window of them the probabilities,
+    # once interval_warmup have matured (a long window steadies the band; the probabilities
+    # read the recent sea: issue 33, docs/adaptive.md).
+    error_window: int = 2000
+    probability_window: int = 200
     interval_warmup: int = 100
     # Each tail of the band tracks its miscoverage per step with this gain (0: the window's
     # plain conformal quantiles; forecast.predictive, docs/node.md).
-    interval_tracking: float = 0.0025
+    interval_tracking: float = 0.01
     roll_limits: tuple = (math.radians(5.0), math.radians(10.0))  # rad: exceedance limits
 
 
@@ -83,7 +86,7 @@ def check_setting(name, value, meta=None):
             return (f'channels {list(value)} must be distinct names from {list(ALL_CHANNELS)}, '
                     'roll among them')
     if name in ('horizon', 'lookback', 'rls_warmup', 'interval_warmup',
-                'error_window') and not value >= 1:
+                'error_window', 'probability_window') and not value >= 1:
         return f'{name} {value} must be at least 1'
     if name == 'interval_tracking' and not 0.0 <= value < 1.0:
         return f'interval_tracking {value} must be in [0, 1)'

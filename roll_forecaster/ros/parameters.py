@@ -34,7 +34,7 @@ SETTINGS = ('runtime', 'gauge_names', 'channels', 'dt', 'lookback', 'horizon', '
             'rls_long', 'rls_stacked', 'rls_forgetting', 'rls_ridge', 'rls_warmup',
             'mixture_discount', 'mixture_eta_scale', 'mixture_scale_free', 'mixture_warmup',
             'mixture_floor', 'mixture_scale_discount', 'rls_restart_ratio', 'error_window',
-            'interval_warmup', 'interval_tracking', 'roll_limits')
+            'probability_window', 'interval_warmup', 'interval_tracking', 'roll_limits')
 DEFAULT_EXPERTS = list(SHIPPED_EXPERTS)
 DEFAULT_ROLL_LIMITS = [math.radians(5.0), math.radians(10.0)]
 DEFAULTS = Settings()
@@ -118,8 +118,10 @@ PARAMETERS = {
         'an RLS expert whose recent mean squared error stays this many times the best '
         "member's for 50 ticks starts again from its prior (0: never)", low=0.0, high=100.0)),
     'error_window': (DEFAULTS.error_window, _descriptor(
-        'whole-horizon error vectors kept for the band and the exceedance probabilities (the '
-        'newest)')),
+        'whole-horizon error vectors kept (the newest): the band comes from them')),
+    'probability_window': (DEFAULTS.probability_window, _descriptor(
+        'the newest of the kept whole-horizon error vectors that the exceedance '
+        'probabilities come from')),
     'interval_tracking': (DEFAULTS.interval_tracking, _descriptor(
         'gain with which each tail of the band tracks its miscoverage per step (adaptive '
         "conformal: the band keeps interval_level where the window's errors drift); 0: the "

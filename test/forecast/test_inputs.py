@@ -77,8 +77,11 @@ def test_no_model_runs_the_rls_experts_alone_with_the_dt_lookback_and_horizon_gi
     bounded = [tick for tick in sorted(made) if made[tick] is not None]
     assert bounded and bounded == sorted(made)[len(made) - len(bounded):]
     assert bounded[0] == first + SETTINGS.interval_warmup - 1 + forecaster.p
-    assert forecaster.interval_source() == ('the last 200 whole-horizon errors, level=0.9, tails '
-                                            'tracked (gain 0.0025)')
+    kept = forecaster.band.errors.count
+    assert 200 < kept < SETTINGS.error_window
+    assert forecaster.interval_source() == (
+        f'the last {kept} whole-horizon errors, level=0.9, probabilities from the newest 200, '
+        'tails tracked (gain 0.01)')
 
 
 def test_without_a_model_or_an_rls_expert_there_is_nothing_to_forecast_with():

@@ -83,12 +83,34 @@ def test_the_table_is_per_step_exceedance_then_the_quiet_horizon():
     assert np.allclose(table * (n + 1) - 0.5, [[1, 1, 2], [1, 0, 3]])
 
 
+def test_the_probabilities_read_the_newest_recent_vectors_the_band_all_kept():
+    """A long window for the band, the recent sea for the probabilities (issue 33)."""
+    p, size, recent = 2, 8, 3
+    errors = HorizonErrors(p=p, size=size, warmup=1, recent=recent)
+    # Vectors of 5 (rough, old), then 0 (calm, newest); 11 of them: the ring wraps.
+    vectors = np.array([[5.0, 5.0]] * 8 + [[0.0, 0.0]] * 3)
+    for k, vector in enumerate(vectors):
+        base = k * (p + 1)
+        errors.issue(base, np.zeros(p))
+        for j in range(1, p + 1):
+            errors.observe(base + j, vector[j - 1])
+    assert errors.count == 11 and sorted(errors.newest()) == [0, 1, 2]  # slots 8 % 8 .. 10 % 8
+    table = errors.exceedance(np.zeros(p), [1.0])
+    assert np.allclose(table * (recent + 1) - 0.5, [[0, 0, 3]])  # only the calm three
+    lower, upper = errors.band(np.zeros(p), 0.5)
+    assert upper.max() == 5.0  # the band still reads every kept vector (5 of 8 are rough)
+    wide = HorizonErrors(p=p, size=size, warmup=1)  # recent: the whole window by default
+    assert wide.recent == size and len(wide.newest()) == 0
+    with pytest.raises(ValueError):
+        HorizonErrors(p=2, size=5, warmup=1, recent=0)
+
+
 @settings(max_examples=60, deadline=None)
 @given(st.lists(st.tuples(st.integers(-5, 200), st.floats(-1e6, 1e6), st.booleans()),
                 max_size=300))
 def test_any_tick_sequence_costs_one_bounded_step_and_stays_finite(events):
     """Ticks that jump, repeat or go back: each call does O(p) work, counts stay bounded."""
-    errors = HorizonErrors(p=4, size=16, warmup=2)
+    errors = HorizonErrors(p=4, size=16, warmup=2, recent=5)
     for tick, value, issue in events:
         before = errors.count
         errors.observe(tick, value)

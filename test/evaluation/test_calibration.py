@@ -1,0 +1,66 @@
+"""
+``evaluate calibration``: the band's coverage and width per run, P(quiet) pooled over the runs.
+
+Two short runs, the in-situ RLS experts alone (no model: fast), the settings given beside a
+``--compare`` variant; the pooled table holds every run's forecasts at both limits; a variant
+that names no setting, or a value the setting refuses, ends with one line.
+"""
+
+import json
+
+import numpy as np
+import pytest
+from roll_forecaster import evaluate
+from roll_forecaster.cli import UserError
+from roll_forecaster.evaluation import calibration_score
+from roll_forecaster.forecast.settings import Settings
+from simulated import simulate_in_process
+
+COMMON = ('--duration', 80, '--noise', 'sea', '--quiet')
+
+
+def test_evaluate_calibration_scores_each_run_and_pools_the_probabilities(tmp_path, capsys):
+    for heading, seed in ((90, 21), (150, 22)):
+        simulate_in_process(tmp_path, *COMMON, '--heading', heading, '--seed', seed,
+                            '--name', f'h{heading}')
+    bags = [str(tmp_path / 'h90'), str(tmp_path / 'h150')]
+    out = tmp_path / 'calibration.json'
+    evaluate.main(['calibration', *bags, '--no-experts', '--label', 'after', '--compare',
+                   'before:error_window=200,interval_tracking=0.0025', '--error-window', '400',
+                   '--interval-warmup', '50', '--json', str(out)])
+    printed = capsys.readouterr().out
+    assert '| run | after | before |' in printed and 'runs meeting all three' in printed
+    assert 'after: P(quiet horizon) pooled' in printed and 'before: P(quiet horizon)' in printed
+    results = json.loads(out.read_text())['results']
+    assert set(results) == {'after', 'before'}
+    for label, result in results.items():
+        runs = result['runs']
+        assert [r['bag'] for r in runs] == bags
+        for run in runs:
+            assert len(run['coverage_per_step']) == 20 and run['width_ratio'] > 0
+            assert run['coverage_mean'] == pytest.approx(np.mean(run['coverage_per_step']))
+            assert run['limits_deg'] == pytest.approx([run['roll_std_deg'],
+                                                       2 * run['roll_std_deg']])
+        # Every scored forecast of every run, at both limits, sits in one pooled bin.
+        rows = result['pooled']['reliability']
+        assert sum(row[2] for row in rows) == 2 * sum(r['forecasts'] for r in runs)
+        assert 0 < result['pooled']['brier_ratio'] < 1
+    # The variant changed what it named: the bands differ, the forecasts' count does not.
+    assert [r['forecasts'] for r in results['after']['runs']] == [
+        r['forecasts'] for r in results['before']['runs']]
+    assert [r['width_ratio'] for r in results['after']['runs']] != [
+        r['width_ratio'] for r in results['before']['runs']]
+
+
+def test_a_variant_is_label_and_settings_by_name_and_a_bad_one_is_one_line():
+    label, settings = calibration_score.parse_variant(
+        'before: error_window=200, interval_tracking=0.0025, rls_long=false', Settings())
+    assert label == 'before'
+    assert (settings.error_window, settings.interval_tracking, settings.rls_long) == (
+        200, 0.0025, False)
+    assert settings.probability_window == Settings().probability_window
+    for text, message in (('before', 'expected LABEL'), ('x:no_such=1', 'not NAME=VALUE'),
+                          ('x:error_window=many', 'takes int values'),
+                          ('x:interval_tracking=2', 'must be in')):
+        with pytest.raises(UserError, match=message):
+            calibration_score.parse_variant(text, Settings())
