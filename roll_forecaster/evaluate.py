@@ -103,7 +103,7 @@ def adaptive_setup(args):
         interval_level=args.interval_level, channels=tuple(args.channels.split(',')),
         dt=args.dt, lookback=args.lookback, horizon=args.horizon, gap_factor=args.gap_factor,
         max_input_staleness=args.max_gap, error_window=args.error_window,
-        probability_window=args.probability_window,
+        probability_window=args.probability_window, band_restart_ratio=args.band_restart_ratio,
         interval_warmup=args.interval_warmup, interval_tracking=args.interval_tracking,
         mixture_floor=args.mixture_floor, mixture_scale_discount=args.mixture_scale_discount,
         rls_restart_ratio=args.rls_restart_ratio,
@@ -212,6 +212,8 @@ def main(argv=None):
                          help='matured whole-horizon errors before it serves')
         sub.add_argument('--interval-tracking', type=float, default=Settings.interval_tracking,
                          help="the node's interval_tracking: gain of the band's tracked tails")
+        sub.add_argument('--band-restart-ratio', type=float, default=Settings.band_restart_ratio,
+                         help="the node's band_restart_ratio (0: never)")
         sub.add_argument('--mixture-floor', type=float, default=Settings.mixture_floor,
                          help="the node's mixture_floor (0: no floor)")
         sub.add_argument('--mixture-scale-discount', type=float,

@@ -32,7 +32,7 @@ class Band:
         s = settings
         self.settings, self.intervals = s, intervals
         self.errors = HorizonErrors(p, s.error_window, s.interval_warmup, s.interval_tracking,
-                                    s.interval_level, s.probability_window)
+                                    s.interval_level, s.probability_window, s.band_restart_ratio)
         self.limits = tuple(float(limit) for limit in s.roll_limits)
         self.exceedance_out = np.empty((len(self.limits), p + 1))
 
@@ -95,7 +95,9 @@ class Band:
                         f'errors, level={s.interval_level:g}, probabilities from the newest '
                         f'{min(self.errors.count, s.error_window, s.probability_window)}'
                         + (f', tails tracked (gain {s.interval_tracking:g})'
-                           if s.interval_tracking else ''))
+                           if s.interval_tracking else '')
+                        + (f', started again {self.errors.restarts} times on a change of the '
+                           "errors' scale" if self.errors.restarts else ''))
         if self.errors.ready:
             return distribution
         waiting = (f'{self.errors.count}/{s.interval_warmup} whole-horizon errors so far, then '

@@ -22,7 +22,13 @@ t+1..t+p, with the correlation between the steps' errors kept. From them:
   forecast is not spread by the errors of rough moments minutes ago), for each limit L,
   P(|roll| > L) at each step and P(|roll| <= L at every step of the horizon), each the
   midpoint (c + 1/2)/(n + 1) of the conformal bounds [c/(n + 1), (c + 1)/(n + 1)] on the count
-  c of the n trajectories with the event.
+  c of the n trajectories with the event;
+- a sea that changes (``restart_ratio`` > 1): when the mean squared error of the newest
+  ``recent`` vectors is more than ``restart_ratio`` times that of the older kept ones, or less
+  than 1/``restart_ratio`` of it, the window starts again from the newest ``recent`` (and the
+  tails from (1 - level)/2): after a turn the band reads the new sea's errors within ``recent``
+  ticks of the change instead of ``size``. Checked once ``2 recent`` vectors are kept, so a
+  restart never leaves fewer than ``recent``.
 
 The guarantee is split-conformal's: if the next error vector is exchangeable with the n kept
 (the sea, the ship and the forecaster's accuracy steady over the last n ticks), the band covers
@@ -40,12 +46,17 @@ NO_TICK = np.iinfo(np.int64).min  # an empty slot of the rings: no grid tick is 
 class HorizonErrors:
     """The last ``size`` whole-horizon error vectors of a forecaster; their band, probabilities."""
 
-    def __init__(self, p, size=500, warmup=100, tracking=0.0, level=0.9, recent=None):
+    def __init__(self, p, size=500, warmup=100, tracking=0.0, level=0.9, recent=None,
+                 restart_ratio=0.0):
         if not 1 <= warmup <= size:
             raise ValueError(f'warmup {warmup} must be in 1..size ({size})')
         self.recent = size if recent is None else int(recent)  # vectors of the probabilities
         if self.recent < 1:
             raise ValueError(f'recent {recent} must be at least 1')
+        if restart_ratio and not restart_ratio > 1.0:
+            raise ValueError(f'restart_ratio {restart_ratio} must be 0 (never) or above 1')
+        self.restart_ratio = float(restart_ratio)
+        self.restarts = 0  # times the window started again from the newest ``recent``
         if not 0.0 <= tracking < 1.0:
             raise ValueError(f'tracking {tracking} must be in [0, 1)')
         self.p, self.size, self.warmup = int(p), int(size), int(warmup)
@@ -53,6 +64,7 @@ class HorizonErrors:
         self.tails = np.empty((2, self.p))  # tracked miscoverage of the lower and upper tail
         self.level = float(level)
         self.errors = np.zeros((self.p, self.size))  # a column per vector: rows are steps
+        self.energy = np.zeros(self.size)  # each kept vector's mean squared error
         self.scratch = np.empty((self.p, min(self.recent, self.size)))
         self.peaks = np.empty(self.scratch.shape[1])
         ring = self.p + 1  # the forecasts of the last p ticks still wait for truths
@@ -108,8 +120,27 @@ class HorizonErrors:
             if self.tracking and self.banded[slot]:
                 self._track(error, self.issued[slot])
             self.errors[:, self.count % self.size] = error
+            self.energy[self.count % self.size] = np.dot(error, error) / self.p
             self.count += 1
+            if self.restart_ratio:
+                self._restart_on_change()
         self.forecast_tick[slot] = NO_TICK
+
+    def _restart_on_change(self):
+        """Start the window again from the newest ``recent`` if their scale departs (O(n))."""
+        n, m = min(self.count, self.size), self.recent
+        if n < 2 * m:
+            return
+        newest = self.newest()
+        recent = self.energy[newest].mean()
+        older = (self.energy[:n].sum() - recent * m) / (n - m)
+        if older * self.restart_ratio >= recent >= older / self.restart_ratio:
+            return
+        order = newest[::-1]  # oldest first: they fill columns 0..m-1, the next goes to m
+        self.errors[:, :m], self.energy[:m] = self.errors[:, order], self.energy[order]
+        self.count = m
+        self.tails[:] = (1.0 - self.level) / 2.0
+        self.restarts += 1
 
     def issue(self, tick, forecast):
         """Keep the published forecast [p] of ``tick`` until its truths have come."""

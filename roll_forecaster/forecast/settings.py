@@ -71,6 +71,9 @@ class Settings:
     # Each tail of the band tracks its miscoverage per step with this gain (0: the window's
     # plain conformal quantiles; forecast.predictive, docs/node.md).
     interval_tracking: float = 0.01
+    # The band's window starts again from the newest probability_window errors when their mean
+    # squared error departs from the older ones' by more than this factor (0: never).
+    band_restart_ratio: float = 4.0
     roll_limits: tuple = (math.radians(5.0), math.radians(10.0))  # rad: exceedance limits
 
 
@@ -88,6 +91,8 @@ def check_setting(name, value, meta=None):
     if name in ('horizon', 'lookback', 'rls_warmup', 'interval_warmup',
                 'error_window', 'probability_window') and not value >= 1:
         return f'{name} {value} must be at least 1'
+    if name == 'band_restart_ratio' and not (value == 0.0 or value > 1.0):
+        return f'band_restart_ratio {value} must be 0 (never) or above 1'
     if name == 'interval_tracking' and not 0.0 <= value < 1.0:
         return f'interval_tracking {value} must be in [0, 1)'
     if name == 'roll_limits':

@@ -34,7 +34,8 @@ SETTINGS = ('runtime', 'gauge_names', 'channels', 'dt', 'lookback', 'horizon', '
             'rls_long', 'rls_stacked', 'rls_forgetting', 'rls_ridge', 'rls_warmup',
             'mixture_discount', 'mixture_eta_scale', 'mixture_scale_free', 'mixture_warmup',
             'mixture_floor', 'mixture_scale_discount', 'rls_restart_ratio', 'error_window',
-            'probability_window', 'interval_warmup', 'interval_tracking', 'roll_limits')
+            'probability_window', 'interval_warmup', 'interval_tracking', 'band_restart_ratio',
+            'roll_limits')
 DEFAULT_EXPERTS = list(SHIPPED_EXPERTS)
 DEFAULT_ROLL_LIMITS = [math.radians(5.0), math.radians(10.0)]
 DEFAULTS = Settings()
@@ -126,6 +127,10 @@ PARAMETERS = {
         'gain with which each tail of the band tracks its miscoverage per step (adaptive '
         "conformal: the band keeps interval_level where the window's errors drift); 0: the "
         "window's plain conformal quantiles", low=0.0, high=0.5)),
+    'band_restart_ratio': (DEFAULTS.band_restart_ratio, _descriptor(
+        "the band's window starts again from the newest probability_window errors when their "
+        "mean squared error is more than this many times the older kept ones' or less than its "
+        'inverse (a turn, a sea that builds); 0: never', low=0.0, high=100.0)),
     'runtime': ('auto', _descriptor(
         "inference runtime: auto (ONNX Runtime on the file's ONNX graph when it reproduces "
         'the outputs stored with it, else TorchScript through torch), onnxruntime or '

@@ -105,12 +105,34 @@ def test_the_probabilities_read_the_newest_recent_vectors_the_band_all_kept():
         HorizonErrors(p=2, size=5, warmup=1, recent=0)
 
 
+def test_the_window_starts_again_from_the_recent_errors_when_their_scale_departs():
+    """A turn (issue 33): 4x calmer errors restart the band from the newest; a steady sea not."""
+    rng = np.random.default_rng(5)
+    p, size, recent = 2, 400, 50
+    steady = HorizonErrors(p=p, size=size, warmup=10, recent=recent, restart_ratio=4.0)
+    turned = HorizonErrors(p=p, size=size, warmup=10, recent=recent, restart_ratio=4.0)
+    never = HorizonErrors(p=p, size=size, warmup=10, recent=recent)
+    for tick in range(600):
+        for errors, scale in ((steady, 1.0), (turned, 1.0 if tick < 400 else 0.2),
+                              (never, 1.0 if tick < 400 else 0.2)):
+            errors.observe(tick, scale * rng.standard_normal())
+            errors.issue(tick, np.zeros(p))
+    assert steady.restarts == 0 and never.restarts == 0 and turned.restarts >= 1
+    # The restarted window holds the calm sea's errors only: a band about 5x narrower.
+    calm = np.ptp(turned.band(np.zeros(p), 0.9), axis=0)
+    old = np.ptp(never.band(np.zeros(p), 0.9), axis=0)
+    assert (calm < 0.5 * old).all(), (calm, old)
+    assert turned.count <= 600 - 400 and np.abs(turned.vectors()).max() < 1.5
+    with pytest.raises(ValueError):
+        HorizonErrors(p=2, size=5, warmup=1, restart_ratio=0.5)
+
+
 @settings(max_examples=60, deadline=None)
 @given(st.lists(st.tuples(st.integers(-5, 200), st.floats(-1e6, 1e6), st.booleans()),
                 max_size=300))
 def test_any_tick_sequence_costs_one_bounded_step_and_stays_finite(events):
     """Ticks that jump, repeat or go back: each call does O(p) work, counts stay bounded."""
-    errors = HorizonErrors(p=4, size=16, warmup=2, recent=5)
+    errors = HorizonErrors(p=4, size=16, warmup=2, recent=5, restart_ratio=2.0)
     for tick, value, issue in events:
         before = errors.count
         errors.observe(tick, value)
