@@ -76,7 +76,8 @@ class LiveForecaster:
                      'mixture_discount', 'mixture_eta_scale', 'dt', 'horizon', 'lookback',
                      'gap_factor', 'input_settle', 'rls_warmup', 'interval_warmup',
                      'error_window', 'probability_window', 'interval_tracking', 'roll_limits',
-                     'band_restart_ratio', 'mixture_floor', 'mixture_scale_discount', 'rls_restart_ratio'):
+                     'band_restart_ratio', 'mixture_floor', 'mixture_scale_discount',
+                     'rls_restart_ratio'):
             reason = check_setting(name, getattr(settings, name))
             if reason:
                 raise UserError(reason)
