@@ -91,7 +91,8 @@ def score_change(changed_bag, steady_bag, model_paths, settings):
     last = max((k - first) * dt for k in record)
     start = end + AFTER
     result = {'change': change, 'score_from_s': start, 'experts': list(fc.names),
-              'restarts': fc.mixture.restarts if fc.mixture is not None else 0}
+              'restarts': fc.mixture.restarts if fc.mixture is not None else 0,
+              'band_restarts': fc.band.errors.restarts}
     spans = {}
     for name, (_, rec, tru, fir) in runs.items():
         ticks = _span(rec, tru, fir, dt, p, start, last + dt)
@@ -169,4 +170,4 @@ def report(result):
         f"band width {changed['band_width_deg']:.3f} deg (steady {steady['band_width_deg']:.3f})",
         f"settling after the change ends: mixture {seconds(s['mixture'])}, weights "
         f"{seconds(s['weights'])}, RLS experts {seconds(s['rls'])}, band {seconds(s['band'])}; "
-        f"RLS restarts {result['restarts']}"]
+        f"RLS restarts {result['restarts']}, band restarts {result['band_restarts']}"]

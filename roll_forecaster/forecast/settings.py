@@ -73,7 +73,7 @@ class Settings:
     interval_tracking: float = 0.01
     # The band's window starts again from the newest probability_window errors when their mean
     # squared error departs from the older ones' by more than this factor (0: never).
-    band_restart_ratio: float = 4.0
+    band_restart_ratio: float = 3.0
     roll_limits: tuple = (math.radians(5.0), math.radians(10.0))  # rad: exceedance limits
 
 

@@ -36,6 +36,7 @@ def test_evaluate_change_scores_the_span_after_the_change_and_the_settling(tmp_p
     assert result['ratio'] == pytest.approx(result['changed']['rmse_deg']
                                             / result['steady']['rmse_deg'])
     assert set(result['settling_s']) == {'mixture', 'weights', 'rls', 'band'}
+    assert result['band_restarts'] >= 0 and 'band restarts' in printed
     assert result['experts'] == ['rls', 'rls_long', 'rls_stacked'][:len(result['experts'])]
     with pytest.raises(UserError, match='no sea change'):
         change_score.score_change(tmp_path / 'steady', tmp_path / 'steady', [],
