@@ -134,7 +134,8 @@ class HorizonErrors:
         newest = self.newest()
         recent = self.energy[newest].mean()
         older = (self.energy[:n].sum() - recent * m) / (n - m)
-        if older * self.restart_ratio >= recent >= older / self.restart_ratio:
+        if not np.isfinite(recent + older) or (
+                older * self.restart_ratio >= recent >= older / self.restart_ratio):
             return
         order = newest[::-1]  # oldest first: they fill columns 0..m-1, the next goes to m
         self.errors[:, :m], self.energy[:m] = self.errors[:, order], self.energy[order]

@@ -468,4 +468,4 @@ def test_without_calibration_the_band_waits_for_the_errors_and_diagnostics_say_s
     # The band of a model without a calibration comes from the forecasts' own matured errors
     # (forecast.predictive), once there are interval_warmup of them; until then none.
     assert _model_values(diagnostics[-1])['intervals'] == (
-        'none until 0/100 whole-horizon errors so far, then the newest 200')
+        'none until 0/100 whole-horizon errors so far, then the newest 2000')

@@ -10,6 +10,7 @@ every window without a dropout from its first forecast on, equals its offline mi
 which inputs it chose, which experts it left out and that it was warming up.
 """
 import dataclasses
+import re
 import subprocess
 import sys
 
@@ -102,7 +103,8 @@ def test_no_model_on_an_imu_only_ship(colcon_install, runs, probe, tmp_path):
     assert np.all(np.abs(coverage - 0.9) <= 0.1), coverage  # a short run: a loose check
     values = {kv.key: kv.value for kv in model[-1].values}
     assert values['arch'] == 'rls' and values['inputs_present'] == 'roll'
-    assert values['intervals'].startswith('the last 200 whole-horizon errors')
+    assert re.match(r'the last \d+ whole-horizon errors, level=0.9, probabilities from the '
+                    r'newest 200, tails tracked', values['intervals']), values['intervals']
 
 
 @pytest.mark.parametrize('value, message', [
@@ -150,4 +152,4 @@ def test_the_node_publishes_the_intervals_of_a_model_train_wrote(
     # The model's calibration gives the band until the forecasts' own errors do (12 s in).
     intervals = [{kv.key: kv.value for kv in m.values}['intervals'] for m in model]
     assert 'on train validation slice (' in intervals[0], intervals[0]
-    assert intervals[-1].startswith('the last 200 whole-horizon errors'), intervals[-1]
+    assert re.match(r'the last \d+ whole-horizon errors, level=0.9', intervals[-1]), intervals[-1]
