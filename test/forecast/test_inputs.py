@@ -122,3 +122,13 @@ def test_a_warmup_longer_than_the_error_window_is_refused_at_construction():
     settings = dataclasses.replace(SETTINGS, interval_warmup=300, error_window=200)
     with pytest.raises(UserError, match='interval_warmup 300 exceeds error_window 200'):
         live.LiveForecaster([], settings)
+
+
+@pytest.mark.parametrize('name, value, message', [
+    ('band_restart_ratio', 0.5, 'band_restart_ratio 0.5 must be 0 \\(never\\) or above 1'),
+    ('probability_window', 0, 'probability_window 0 must be at least 1'),
+    ('error_window', 0, 'error_window 0 must be at least 1')])
+def test_the_bands_windows_and_restart_ratio_are_checked_at_construction(name, value, message):
+    settings = dataclasses.replace(SETTINGS, **{name: value})
+    with pytest.raises(UserError, match=message):
+        live.LiveForecaster([], settings)
