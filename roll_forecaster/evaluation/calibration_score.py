@@ -8,7 +8,9 @@ run's own roll standard deviation (on the grid, the whole run), and scored on it
 steps, its mean width over the narrowest constant band in hindsight
 (``probability_score.band_sharpness``); the quiet-horizon probabilities of every run and limit
 are pooled into one reliability table, with their Brier score over climatology's (per run and
-limit, the frequency of a quiet horizon in the first half). Each variant (settings changed by
+limit, the frequency of a quiet horizon in the first half) and, per bin, the gap's chance
+spread (a block bootstrap: consecutive forecasts share their horizons, so a bin of a few hundred
+forecasts holds only a few dozen independent outcomes). Each variant (settings changed by
 name, ``parse_variant``) is scored on the same bags beside the others, so that one command
 prints a before and an after. ``GOALS`` are issue 33's.
 """
@@ -24,6 +26,7 @@ from roll_forecaster.forecast.settings import check_setting
 
 GOALS = {'step': 0.03, 'mean': 0.01, 'width': 1.10, 'bin': 0.05, 'brier': 0.4}
 MIN_POOLED = 100  # forecasts in a pooled reliability bin before its gap counts
+BLOCK_HORIZONS = 2  # the chance spread's blocks: this many horizons of consecutive forecasts
 
 
 def parse_variant(text, settings):
@@ -85,7 +88,8 @@ def score_run(bag, model_paths, settings, factors=(1.0, 2.0)):
     _, quiet = probability_score.outcomes(actual, limits)
     _, quiet_before = probability_score.outcomes(
         [[truth[k + j] for j in range(1, p + 1)] for k in first], limits)
-    return {'bag': str(bag), 'forecasts': len(scored), 'roll_std_deg': math.degrees(std),
+    return {'bag': str(bag), 'forecasts': len(scored), 'horizon': p,
+            'roll_std_deg': math.degrees(std),
             'limits_deg': [math.degrees(limit) for limit in limits],
             'coverage_per_step': sharpness['coverage_per_step'],
             'coverage_mean': float(np.mean(sharpness['coverage_per_step'])),
@@ -95,14 +99,25 @@ def score_run(bag, model_paths, settings, factors=(1.0, 2.0)):
 
 
 def pooled(runs):
-    """Return the pooled reliability rows and the Brier ratio of the runs' quiet horizons."""
+    """
+    Return the pooled reliability rows, the Brier ratio and each bin's chance spread.
+
+    ``spread`` [BINS] is ``probability_score.gap_spread`` of the runs' quiet horizons, each run
+    and limit a series cut into blocks of ``BLOCK_HORIZONS`` horizons: how far each bin's gap
+    would move by chance over forecasts this many and this correlated.
+    """
     probability = np.concatenate([r['quiet_probability'].ravel() for r in runs])
     outcome = np.concatenate([r['quiet'].ravel() for r in runs])
     climate = np.concatenate([np.broadcast_to(r['climatology'], r['quiet'].shape).ravel()
                               for r in runs])
     brier = probability_score.brier(probability, outcome)
     climate_brier = probability_score.brier(climate, outcome)
+    series = [(r['quiet_probability'][:, i], r['quiet'][:, i])
+              for r in runs for i in range(r['quiet'].shape[1])]
+    block = BLOCK_HORIZONS * max(r['horizon'] for r in runs)
     return {'reliability': probability_score.reliability(probability, outcome),
+            'spread': probability_score.gap_spread(series, block).tolist(),
+            'block_forecasts': block,
             'brier': brier, 'brier_climatology': climate_brier,
             'brier_ratio': brier / climate_brier if climate_brier > 0 else float('nan')}
 
@@ -164,14 +179,19 @@ def report(results, level=0.9):
         f"{sum(map(_meets, results[label]['runs']))} of {len(bags)}" for label in labels) + ' |')
     for label in labels:
         table = results[label]['pooled']
-        gaps = [abs(mean - freq) for _, _, count, mean, freq in table['reliability']
-                if count >= MIN_POOLED]
+        spread = table['spread']
+        counted = [(abs(mean - freq), spread[round(low * len(spread))])
+                   for low, _, count, mean, freq in table['reliability'] if count >= MIN_POOLED]
+        gap, chance = max(counted, default=(float('nan'), float('nan')))
         lines += ['', f'{label}: P(quiet horizon) pooled over the runs and limits '
                   f"(Brier {table['brier']:.4f}, climatology {table['brier_climatology']:.4f}, "
                   f"ratio {table['brier_ratio']:.3f}; largest gap of a bin of >= {MIN_POOLED} "
-                  f"forecasts {max(gaps, default=float('nan')):.3f})", '',
-                  '| bin | forecasts | mean probability | frequency | gap |',
-                  '|---|---|---|---|---|']
+                  f'forecasts {gap:.3f}, its chance spread {chance:.3f}: the standard deviation '
+                  'of the gap over a block bootstrap of the forecasts, blocks of '
+                  f"{table['block_forecasts']} consecutive forecasts)", '',
+                  '| bin | forecasts | mean probability | frequency | gap | chance spread |',
+                  '|---|---|---|---|---|---|']
         lines += [f'| {low:.1f}-{high:.1f} | {count} | {mean:.3f} | {freq:.3f} | '
-                  f'{mean - freq:+.3f} |' for low, high, count, mean, freq in table['reliability']]
+                  f'{mean - freq:+.3f} | {spread[round(low * len(spread))]:.3f} |'
+                  for low, high, count, mean, freq in table['reliability']]
     return lines

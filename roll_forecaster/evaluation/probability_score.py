@@ -46,6 +46,41 @@ def reliability(probability, outcome, bins=BINS):
     return rows
 
 
+def gap_spread(series, block, draws=400, seed=0, bins=BINS):
+    """
+    Return [bins]: a block bootstrap's standard deviation of each bin's frequency - mean P.
+
+    ``series`` holds (probability [n], outcome [n]) pairs, each a run's forecasts at one limit in
+    time order. Consecutive forecasts share most of their horizon, so their outcomes are not
+    independent draws: each series is cut into blocks of ``block`` forecasts (longer than the
+    horizon), and ``draws`` resamples of all the blocks, with replacement, give how far a bin's
+    gap moves by chance alone (NaN where a bin is empty in every draw). Seeded: the same
+    forecasts give the same spread.
+    """
+    blocks = []
+    for probability, outcome in series:
+        probability = np.asarray(probability, dtype=np.float64)
+        outcome = np.asarray(outcome, dtype=np.float64)
+        index = np.minimum((probability * bins).astype(int), bins - 1)
+        for start in range(0, len(probability), block):
+            part = slice(start, start + block)
+            blocks.append((np.bincount(index[part], minlength=bins),
+                           np.bincount(index[part], probability[part], minlength=bins),
+                           np.bincount(index[part], outcome[part], minlength=bins)))
+    if not blocks:
+        return np.full(bins, np.nan)
+    counts, probabilities, hits = (np.array(part) for part in zip(*blocks))  # [blocks, bins]
+    picks = np.random.default_rng(seed).integers(0, len(blocks), (draws, len(blocks)))
+    held = counts[picks].sum(axis=1)  # [draws, bins]
+    with np.errstate(invalid='ignore', divide='ignore'):
+        gaps = (hits[picks].sum(axis=1) - probabilities[picks].sum(axis=1)) / held
+    gaps[held == 0] = np.nan
+    spread = np.full(bins, np.nan)
+    filled = np.isfinite(gaps).sum(axis=0) > 1
+    spread[filled] = np.nanstd(gaps[:, filled], axis=0)
+    return spread
+
+
 def score_probabilities(table, actual, limits, first_half):
     """
     Score ``table`` [n, L, p + 1] (the ``exceedance`` output) against ``actual`` [n, p].

@@ -3,7 +3,9 @@
 
 Two short runs, the in-situ RLS experts alone (no model: fast), the settings given beside a
 ``--compare`` variant; the pooled table holds every run's forecasts at both limits; a variant
-that names no setting, or a value the setting refuses, ends with one line.
+that names no setting, or a value the setting refuses, ends with one line. The pooled gaps'
+chance spread: independent outcomes give the binomial standard error, outcomes that come in runs
+(a horizon's worth of forecasts sharing one) a wider one, and the same forecasts the same spread.
 """
 
 import json
@@ -31,6 +33,7 @@ def test_evaluate_calibration_scores_each_run_and_pools_the_probabilities(tmp_pa
     printed = capsys.readouterr().out
     assert '| run | after | before |' in printed and 'runs meeting all three' in printed
     assert 'after: P(quiet horizon) pooled' in printed and 'before: P(quiet horizon)' in printed
+    assert '| gap | chance spread |' in printed and 'its chance spread' in printed
     results = json.loads(out.read_text())['results']
     assert set(results) == {'after', 'before'}
     for label, result in results.items():
@@ -45,6 +48,10 @@ def test_evaluate_calibration_scores_each_run_and_pools_the_probabilities(tmp_pa
         rows = result['pooled']['reliability']
         assert sum(row[2] for row in rows) == 2 * sum(r['forecasts'] for r in runs)
         assert 0 < result['pooled']['brier_ratio'] < 1
+        # Each bin held has a chance spread; blocks are two horizons of forecasts.
+        spread = result['pooled']['spread']
+        assert len(spread) == 10 and result['pooled']['block_forecasts'] == 40
+        assert all(spread[round(row[0] * 10)] >= 0 for row in rows if row[2] > 40)
     # The variant changed what it named: the bands differ, the forecasts' count does not.
     assert [r['forecasts'] for r in results['after']['runs']] == [
         r['forecasts'] for r in results['before']['runs']]
@@ -64,3 +71,27 @@ def test_a_variant_is_label_and_settings_by_name_and_a_bad_one_is_one_line():
                           ('x:interval_tracking=2', 'must be in')):
         with pytest.raises(UserError, match=message):
             calibration_score.parse_variant(text, Settings())
+
+
+def _calibrated_series(rng, runs, length, repeat):
+    """Series of probabilities and outcomes drawn from them, each outcome held ``repeat`` times."""
+    series = []
+    for _ in range(runs):
+        probability = np.repeat(rng.uniform(0.3, 0.4, length // repeat), repeat)
+        outcome = np.repeat(rng.uniform(size=length // repeat), repeat) < probability
+        series.append((probability, outcome))
+    return series
+
+
+def test_the_chance_spread_of_a_bin_grows_with_outcomes_that_come_in_runs():
+    from roll_forecaster.evaluation import probability_score
+    rng = np.random.default_rng(5)
+    independent = _calibrated_series(rng, 4, 2000, 1)
+    spread = probability_score.gap_spread(independent, block=40)
+    binomial = np.sqrt(0.35 * 0.65 / 8000)
+    assert spread[3] == pytest.approx(binomial, rel=0.25)
+    assert np.isnan(spread[[0, 1, 2, 4, 9]]).all()  # no forecast there in any draw
+    in_runs = _calibrated_series(rng, 4, 2000, 20)  # 20 forecasts share each outcome
+    wide = probability_score.gap_spread(in_runs, block=40)[3]
+    assert wide == pytest.approx(binomial * np.sqrt(20), rel=0.3)
+    assert probability_score.gap_spread(in_runs, block=40)[3] == wide  # seeded
