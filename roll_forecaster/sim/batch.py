@@ -14,6 +14,7 @@ import multiprocessing
 import pathlib
 import shutil
 import sys
+import tempfile
 import time
 
 import numpy as np
@@ -24,13 +25,17 @@ from roll_forecaster.sim import scenarios, timing
 
 
 def check_out(out):
-    """Create the output directory and check it is writable (else UserError); return its path."""
+    """
+    Create the output directory and check it is writable (else UserError); return its path.
+
+    The probe is a file of a name of its own, so runs started at once into one directory do not
+    remove each other's.
+    """
     out = pathlib.Path(out)
     try:
         out.mkdir(parents=True, exist_ok=True)
-        probe = out / '.simulate_write_test'
-        probe.write_text('')
-        probe.unlink()
+        with tempfile.TemporaryFile(dir=out, prefix='.simulate_write_test'):
+            pass
     except OSError as error:
         raise UserError(f'{out}: output directory is not writable ({error.strerror})') from None
     return out

@@ -114,3 +114,12 @@ def test_unwritable_output_is_one_line(tmp_path):
     assert result.returncode != 0
     assert len(result.stderr.strip().splitlines()) == 1
     assert 'not writable' in result.stderr
+
+
+def test_the_write_check_leaves_another_runs_probe_alone(tmp_path):
+    # Two runs started at once into one new directory: each checks with a probe of its own
+    # (the probe of a shared name was removed by the other run, and one of them failed).
+    from roll_forecaster.sim import batch
+    (tmp_path / '.simulate_write_test').mkdir()  # a name the check must not depend on
+    assert batch.check_out(tmp_path) == tmp_path
+    assert sorted(p.name for p in tmp_path.iterdir()) == ['.simulate_write_test']
