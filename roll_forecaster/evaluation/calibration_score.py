@@ -5,7 +5,7 @@ Each bag is driven through the node's ``LiveForecaster`` (``scoring.run_live_for
 samples as the node takes them) with its exceedance limits at ``factors`` (1 and 2) times the
 run's own roll standard deviation (on the grid, the whole run), and scored on its second half
 (the forecasts whose whole horizon has truth): the band's coverage per step, its mean over the
-steps, its mean width over the narrowest constant band in hindsight
+steps with its chance spread, its mean width over the narrowest constant band in hindsight
 (``probability_score.band_sharpness``); the quiet-horizon probabilities of every run and limit
 are pooled into one reliability table, with their Brier score over climatology's (per run and
 limit, the frequency of a quiet horizon in the first half) and, per bin, the gap's chance
@@ -93,6 +93,8 @@ def score_run(bag, model_paths, settings, factors=(1.0, 2.0)):
             'limits_deg': [math.degrees(limit) for limit in limits],
             'coverage_per_step': sharpness['coverage_per_step'],
             'coverage_mean': float(np.mean(sharpness['coverage_per_step'])),
+            'coverage_mean_spread': probability_score.mean_spread(
+                ((actual >= lower) & (actual <= upper)).mean(axis=1), BLOCK_HORIZONS * p),
             'width_ratio': sharpness['width_ratio_to_narrowest_constant'],
             'quiet_probability': np.array([made[k][3][:, -1] for k in scored]),  # [n, limits]
             'quiet': quiet, 'climatology': quiet_before.mean(axis=0)}
@@ -163,7 +165,8 @@ def report(results, level=0.9):
     labels = list(results)
     bags = [run['bag'] for run in results[labels[0]]['runs']]
     lines = [f'band at {level:g}, second half of each run: lowest-highest step coverage, mean '
-             'over steps, mean width / the narrowest constant band in hindsight (* all three '
+             'over steps (its chance spread: a block bootstrap of the forecasts), mean width / '
+             'the narrowest constant band in hindsight (* all three '
              f"goals met: every step within {GOALS['step']:g}, the mean within "
              f"{GOALS['mean']:g}, the width at most {GOALS['width']:g}x)", '',
              '| run | ' + ' | '.join(labels) + ' |', '|---' * (len(labels) + 1) + '|']
@@ -172,7 +175,8 @@ def report(results, level=0.9):
         for label in labels:
             run = results[label]['runs'][i]
             steps = run['coverage_per_step']
-            cells.append(f"{min(steps):.3f}-{max(steps):.3f}, {run['coverage_mean']:.3f}, "
+            cells.append(f"{min(steps):.3f}-{max(steps):.3f}, {run['coverage_mean']:.3f} "
+                         f"(±{run['coverage_mean_spread']:.3f}), "
                          f"{run['width_ratio']:.3f}{' *' if _meets(run) else ''}")
         lines.append(f'| {bag} | ' + ' | '.join(cells) + ' |')
     lines.append('| runs meeting all three | ' + ' | '.join(

@@ -81,6 +81,23 @@ def gap_spread(series, block, draws=400, seed=0, bins=BINS):
     return spread
 
 
+def mean_spread(values, block, draws=400, seed=0):
+    """
+    Return a block bootstrap's standard deviation of the mean of ``values`` [n] (time order).
+
+    As ``gap_spread``: blocks of ``block`` consecutive values, resampled ``draws`` times with
+    replacement (seeded); for a band's coverage, how far its mean over a run moves by chance.
+    """
+    values = np.asarray(values, dtype=np.float64)
+    starts = range(0, len(values), block)
+    sums = np.array([values[start:start + block].sum() for start in starts])
+    sizes = np.array([len(values[start:start + block]) for start in starts])
+    if len(sums) < 2:
+        return float('nan')
+    picks = np.random.default_rng(seed).integers(0, len(sums), (draws, len(sums)))
+    return float(np.std(sums[picks].sum(axis=1) / sizes[picks].sum(axis=1)))
+
+
 def score_probabilities(table, actual, limits, first_half):
     """
     Score ``table`` [n, L, p + 1] (the ``exceedance`` output) against ``actual`` [n, p].

@@ -42,6 +42,7 @@ def test_evaluate_calibration_scores_each_run_and_pools_the_probabilities(tmp_pa
         for run in runs:
             assert len(run['coverage_per_step']) == 20 and run['width_ratio'] > 0
             assert run['coverage_mean'] == pytest.approx(np.mean(run['coverage_per_step']))
+            assert 0 < run['coverage_mean_spread'] < 0.2
             assert run['limits_deg'] == pytest.approx([run['roll_std_deg'],
                                                        2 * run['roll_std_deg']])
         # Every scored forecast of every run, at both limits, sits in one pooled bin.
@@ -83,7 +84,7 @@ def _calibrated_series(rng, runs, length, repeat):
     return series
 
 
-def test_the_chance_spread_of_a_bin_grows_with_outcomes_that_come_in_runs():
+def test_the_chance_spreads_grow_with_outcomes_that_come_in_runs():
     from roll_forecaster.evaluation import probability_score
     rng = np.random.default_rng(5)
     independent = _calibrated_series(rng, 4, 2000, 1)
@@ -95,3 +96,9 @@ def test_the_chance_spread_of_a_bin_grows_with_outcomes_that_come_in_runs():
     wide = probability_score.gap_spread(in_runs, block=40)[3]
     assert wide == pytest.approx(binomial * np.sqrt(20), rel=0.3)
     assert probability_score.gap_spread(in_runs, block=40)[3] == wide  # seeded
+    # A run's mean coverage: held 90 % of the time independently, or in runs of 20 forecasts.
+    hits = rng.uniform(size=4000) < 0.9
+    assert probability_score.mean_spread(hits, 40) == pytest.approx(
+        np.sqrt(0.09 / 4000), rel=0.25)
+    assert probability_score.mean_spread(np.repeat(hits[:200], 20), 40) == pytest.approx(
+        np.sqrt(0.09 / 200), rel=0.3)
