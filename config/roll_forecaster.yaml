@@ -18,6 +18,7 @@
     mixture_floor: 0.001            # no weight below this fraction of the best's (a new best takes over fast)
     mixture_scale_discount: 0.98    # the learning rate reads the best expert's recent (5 s) error
     rls_restart_ratio: 4.0          # an RLS expert 4x the best member's recent MSE for 5 s starts again
+    rls_level_ticks: 100            # RLS samples weighed by the roll's long mean square over its last 10 s'
     error_window: 2000              # whole-horizon error vectors kept: the band's (200 s at dt 0.1 s)
     probability_window: 200         # the newest of them: the exceedance probabilities' (20 s)
     interval_warmup: 100            # of them matured before the band and probabilities use them

@@ -106,7 +106,7 @@ def adaptive_setup(args):
         probability_window=args.probability_window, band_restart_ratio=args.band_restart_ratio,
         interval_warmup=args.interval_warmup, interval_tracking=args.interval_tracking,
         mixture_floor=args.mixture_floor, mixture_scale_discount=args.mixture_scale_discount,
-        rls_restart_ratio=args.rls_restart_ratio,
+        rls_restart_ratio=args.rls_restart_ratio, rls_level_ticks=args.rls_level_ticks,
         roll_limits=tuple(float(v) for v in args.roll_limits.split(',')))
     return experts, settings
 
@@ -221,6 +221,8 @@ def main(argv=None):
                          help="the node's mixture_scale_discount")
         sub.add_argument('--rls-restart-ratio', type=float, default=Settings.rls_restart_ratio,
                          help="the node's rls_restart_ratio (0: never)")
+        sub.add_argument('--rls-level-ticks', type=int, default=Settings.rls_level_ticks,
+                         help="the node's rls_level_ticks (0: the learners weigh samples alike)")
         sub.add_argument('--json', help='also write the scores here')
     args = parser.parse_args(argv)
     torch.set_num_threads(1)

@@ -23,6 +23,7 @@ from roll_forecaster.forecast import online
 TIMINGS_KEPT = 10000  # learn durations held between two take_latencies calls, at most
 RESTART_HOLD = 50  # ticks a learner must stay far behind the best member before it restarts
 RESTART_AFTER = 10  # x rls_warmup: updates a learner needs before it may restart (again)
+LEVEL_WEIGHT_LIMIT = 10.0  # the learners' sample weights stay within [1/this, this]
 
 
 class AdaptiveMixture:
@@ -41,6 +42,11 @@ class AdaptiveMixture:
         self.expert_set, self.m, self.names, self.p, self.d = expert_set, m, names, p, d
         self.roll_column, self.long, self.rls_warmup = roll_column, long, s.rls_warmup
         self.restart_ratio = s.rls_restart_ratio
+        # The learners' sample weights: the roll's mean square over the learners' memory (its
+        # discount, rls_forgetting) over that of the last rls_level_ticks (0: every sample 1).
+        self.level_gains = ((1.0 - s.rls_forgetting, 1.0 / s.rls_level_ticks)
+                            if s.rls_level_ticks else None)
+        self.levels = None  # the two mean squares [rad^2], from the first truth on
         window_features = d * channels
         # The in-situ least-squares experts, as (index in the mixture, RLS, kind): one on the
         # window (the ARX, 'window'), one on the window of tick k - d and that of k back to
@@ -138,6 +144,7 @@ class AdaptiveMixture:
         elif matured.any():
             slots, columns = slots[matured], self.steps[matured] - 1
             self.weighting.score_steps(columns, self.ring_predictions[slots, :, columns].T, truth)
+        weight = self._sample_weight(truth) if self.level_gains else 1.0
         slot = (tick - self.p) % size
         if self.learners and self.ring_valid[slot] and self.ring_tick[slot] == tick - self.p:
             target = roll[-self.p:]
@@ -145,11 +152,11 @@ class AdaptiveMixture:
                 if kind == 'long':
                     if not self.ring_long_valid[slot]:
                         continue
-                    learner.update(self.ring_long[slot], target)
+                    learner.update(self.ring_long[slot], target, weight)
                 else:
                     learner.update(self._learner_features(
                         self.ring_features[slot], self.ring_predictions[slot],
-                        kind == 'stacked'), target)
+                        kind == 'stacked'), target, weight)
                 if learner.updates == self.rls_warmup:
                     self.weighting.join(index)
                 elif learner.updates == 0:  # it reset: out until it has warmed up again
@@ -157,6 +164,31 @@ class AdaptiveMixture:
         if self.restart_ratio and self.learners:
             self._restart_the_stale()
         self.latencies.append(time.perf_counter() - start)
+
+    def _sample_weight(self, truth):
+        """
+        Return the weight of the sample that matures now: the roll's long mean square / recent.
+
+        Least squares weighs each sample by its square, so after the sea eases the rougher sea
+        before rules the fit for as long as the learners remember it; weighted by the long
+        level over the recent one (each mean square discounted per tick, the long one as the
+        learners forget; each the plain mean of the samples until it holds as many as its
+        memory), every sea counts by its samples, not by their size. In a steady sea the weight
+        stays near 1. Kept within [1/``LEVEL_WEIGHT_LIMIT``,
+        ``LEVEL_WEIGHT_LIMIT``]; a non-finite roll leaves the levels as they were.
+        """
+        square = truth * truth
+        if not math.isfinite(square):
+            return 1.0
+        if self.levels is None:
+            self.levels, self.level_count = np.zeros(2), 0
+        self.level_count += 1  # the plain mean until as many samples as each memory holds
+        self.levels += np.maximum(self.level_gains, 1.0 / self.level_count) * (
+            square - self.levels)
+        slow, fast = self.levels
+        if not fast > 0.0:
+            return LEVEL_WEIGHT_LIMIT if slow > 0.0 else 1.0
+        return min(max(slow / fast, 1.0 / LEVEL_WEIGHT_LIMIT), LEVEL_WEIGHT_LIMIT)
 
     def _restart_the_stale(self):
         """

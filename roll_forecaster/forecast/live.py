@@ -77,7 +77,7 @@ class LiveForecaster:
                      'gap_factor', 'input_settle', 'rls_warmup', 'interval_warmup',
                      'error_window', 'probability_window', 'interval_tracking', 'roll_limits',
                      'band_restart_ratio', 'mixture_floor', 'mixture_scale_discount',
-                     'rls_restart_ratio'):
+                     'rls_restart_ratio', 'rls_level_ticks'):
             reason = check_setting(name, getattr(settings, name))
             if reason:
                 raise UserError(reason)

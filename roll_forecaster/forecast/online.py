@@ -64,25 +64,29 @@ class RecursiveLeastSquares:
         """Forecast [p] from the flattened window."""
         return self._features(window_features) @ self.weights
 
-    def update(self, window_features, target):
+    def update(self, window_features, target, weight=1.0):
         """
-        Take one matured (window, truth [p]) pair.
+        Take one matured (window, truth [p]) pair, its squared error weighted by ``weight``.
 
-        P <- (P - P x x^T P / (f + x^T P x)) / f. P is held as ``scale`` times Q, of which
-        BLAS reads and updates the upper triangle in one pass each (``blas``): P x by
-        ``dsymv``, Q <- Q - (P x)(P x)^T / (scale (f + x^T P x)) by ``dsyr``, and the forgetting
+        P <- (P - w P x x^T P / (f + w x^T P x)) / f (the weighted least squares of the
+        discounted samples: x and the error scaled by sqrt(w)). P is held as ``scale`` times
+        Q, of which BLAS reads and updates the upper triangle in one pass each (``blas``): P x
+        by ``dsymv``, Q <- Q - (P x)(P x)^T / (scale (f + x^T P x)) by ``dsyr``, and the forgetting
         divides ``scale`` alone (Q is multiplied back in when ``scale`` passes ``RLS_RESCALE``).
         A non-finite sample or state, or trace(P) beyond ``RLS_RESET_TRACE`` times the prior's,
         resets to the prior.
         """
         x = self._features(window_features)
+        error = target - x @ self.weights
+        root = math.sqrt(weight) if weight != 1.0 else 1.0
+        if root != 1.0:
+            x *= root  # the scratch vector: the next update fills it again
         px = self._dsymv(self._scale, self._q, x)
         denominator = self.forgetting + float(x @ px)
-        error = target - x @ self.weights
         if not (math.isfinite(denominator) and denominator > 0.0 and np.isfinite(error).all()):
             self._reset_counted()
             return
-        self.weights += np.outer(px / denominator, error)
+        self.weights += np.outer(px * (root / denominator), error)
         self._q = self._dsyr(-1.0 / (denominator * self._scale), px, a=self._q,
                              overwrite_a=1)
         self._scale /= self.forgetting

@@ -51,6 +51,10 @@ class Settings:
     # A learner whose recent MSE stays this many times the best member's starts again (the
     # sea it learnt is gone; 0: never).
     rls_restart_ratio: float = 4.0
+    # The learners weigh each sample by the roll's mean square over their memory over that of
+    # the last rls_level_ticks (0: every sample alike): after the sea eases, the calmer sea
+    # counts as much per sample as the rougher one before it.
+    rls_level_ticks: int = 100
     mixture_discount: float = 0.999
     mixture_eta_scale: float = 1.0
     mixture_scale_free: bool = True  # eta per step from the best expert's mean squared error
@@ -88,6 +92,8 @@ def check_setting(name, value, meta=None):
         if unknown or len(set(value)) != len(value) or 'roll' not in value:
             return (f'channels {list(value)} must be distinct names from {list(ALL_CHANNELS)}, '
                     'roll among them')
+    if name == 'rls_level_ticks' and not (isinstance(value, int) and value >= 0):
+        return f'rls_level_ticks {value} must be 0 (off) or a number of ticks'
     if name in ('horizon', 'lookback', 'rls_warmup', 'interval_warmup',
                 'error_window', 'probability_window') and not value >= 1:
         return f'{name} {value} must be at least 1'

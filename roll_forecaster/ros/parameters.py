@@ -33,9 +33,9 @@ SETTINGS = ('runtime', 'gauge_names', 'channels', 'dt', 'lookback', 'horizon', '
             'gauge_frozen_after', 'interval_level', 'max_future_stamp', 'rls_expert',
             'rls_long', 'rls_stacked', 'rls_forgetting', 'rls_ridge', 'rls_warmup',
             'mixture_discount', 'mixture_eta_scale', 'mixture_scale_free', 'mixture_warmup',
-            'mixture_floor', 'mixture_scale_discount', 'rls_restart_ratio', 'error_window',
-            'probability_window', 'interval_warmup', 'interval_tracking', 'band_restart_ratio',
-            'roll_limits')
+            'mixture_floor', 'mixture_scale_discount', 'rls_restart_ratio', 'rls_level_ticks',
+            'error_window', 'probability_window', 'interval_warmup', 'interval_tracking',
+            'band_restart_ratio', 'roll_limits')
 DEFAULT_EXPERTS = list(SHIPPED_EXPERTS)
 DEFAULT_ROLL_LIMITS = [math.radians(5.0), math.radians(10.0)]
 DEFAULTS = Settings()
@@ -118,6 +118,10 @@ PARAMETERS = {
     'rls_restart_ratio': (DEFAULTS.rls_restart_ratio, _descriptor(
         'an RLS expert whose recent mean squared error stays this many times the best '
         "member's for 50 ticks starts again from its prior (0: never)", low=0.0, high=100.0)),
+    'rls_level_ticks': (DEFAULTS.rls_level_ticks, _descriptor(
+        "the RLS experts weigh each sample by the roll's mean square over their memory over "
+        'that of the last this many ticks, within [1/10, 10] (after the sea eases the calmer '
+        'sea counts as much per sample as the rougher one); 0: every sample alike')),
     'error_window': (DEFAULTS.error_window, _descriptor(
         'whole-horizon error vectors kept (the newest): the band comes from them')),
     'probability_window': (DEFAULTS.probability_window, _descriptor(

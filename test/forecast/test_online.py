@@ -276,3 +276,32 @@ def test_an_rls_expert_that_learnt_a_sea_gone_starts_again_once_and_rejoins():
     assert 2000 < updates < 3000 and weight > 0.5  # it rejoined and leads again
     never = Settings(rls_restart_ratio=0.0)
     assert never.rls_restart_ratio == 0.0
+
+
+def test_weighted_rls_without_forgetting_reaches_the_weighted_least_squares_solution():
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=(400, 5))
+    y = np.hstack([x, np.ones((400, 1))]) @ rng.normal(size=(6, 2)) + rng.normal(size=(400, 2))
+    weights = rng.uniform(0.1, 10.0, size=400)
+    rls = online.RecursiveLeastSquares(5, 2, forgetting=1.0, ridge=1e-6)
+    for xi, yi, wi in zip(x, y, weights):
+        rls.update(xi, yi, wi)
+    root = np.sqrt(weights)[:, None]
+    exact = np.linalg.lstsq(np.hstack([x, np.ones((400, 1))]) * root, y * root, rcond=None)[0]
+    assert np.allclose(rls.weights, exact, atol=1e-4)
+    unweighted = np.linalg.lstsq(np.hstack([x, np.ones((400, 1))]), y, rcond=None)[0]
+    assert not np.allclose(rls.weights, unweighted, atol=1e-2)  # the weights counted
+
+
+def test_the_learners_weigh_a_calmer_sea_up_and_a_steady_one_alike():
+    mixture = adaptive.AdaptiveMixture.__new__(adaptive.AdaptiveMixture)
+    mixture.level_gains, mixture.levels = (1e-4, 1.0 / 100), None
+    rng = np.random.default_rng(4)
+    steady = [mixture._sample_weight(v) for v in 0.2 * rng.normal(size=3000)]
+    assert 0.7 < np.mean(steady[500:]) < 1.3
+    eased = [mixture._sample_weight(v) for v in 0.05 * rng.normal(size=1000)]
+    assert np.mean(eased[500:]) > 8  # 16x calmer in mean square: weighted up, bounded
+    assert max(steady + eased) <= adaptive.LEVEL_WEIGHT_LIMIT
+    assert mixture._sample_weight(float('nan')) == 1.0 and np.isfinite(mixture.levels).all()
+    flat = [mixture._sample_weight(0.0) for _ in range(2000)]  # a frozen roll: bounded
+    assert max(flat) <= adaptive.LEVEL_WEIGHT_LIMIT
