@@ -30,6 +30,7 @@ the settings are ``settings.Settings``.
 """
 
 import collections
+import dataclasses
 import math
 import pathlib
 import time
@@ -72,12 +73,7 @@ class LiveForecaster:
 
     def __init__(self, model_paths, settings=None):
         self.settings = settings = settings or Settings()
-        for name in ('runtime', 'gauge_names', 'channels', 'rls_forgetting', 'rls_ridge',
-                     'mixture_discount', 'mixture_eta_scale', 'dt', 'horizon', 'lookback',
-                     'gap_factor', 'input_settle', 'rls_warmup', 'interval_warmup',
-                     'error_window', 'probability_window', 'interval_tracking', 'roll_limits',
-                     'band_restart_ratio', 'mixture_floor', 'mixture_scale_discount',
-                     'rls_restart_ratio', 'rls_level_ticks'):
+        for name in (field.name for field in dataclasses.fields(settings)):
             reason = check_setting(name, getattr(settings, name))
             if reason:
                 raise UserError(reason)
