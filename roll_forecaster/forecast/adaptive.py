@@ -239,6 +239,7 @@ class AdaptiveMixture:
             self.ring_long_valid[:] = False
         for _, learner, _ in self.learners:
             learner.reset()
+        self.levels = None  # the learners' sample weights start again with them
         self.weighting.reset()
 
     @property

@@ -172,13 +172,14 @@ def test_a_restart_of_the_grid_restarts_the_learning(tmp_path):
     forecaster = live.LiveForecaster(models, Settings(rls_expert=True, rls_stacked=True))
     feed.drive(forecaster, _samples(20.0))
     before = forecaster.mixture.rls.updates
-    assert before > 100
+    assert before > 100 and forecaster.mixture.level_count > 100  # the sample weights' means
     forecaster.push_roll(1.0, 0.0)  # back in time by far more than a grid step
     assert forecaster.intake.assembler.restarts == 1
     feed.drive(forecaster, {c: (s[s > 1.0], v[s > 1.0]) for c, (s, v) in _samples(4.0).items()})
     # 3 s of new data: at most 30 ticks, less d - 1 + p before the first truth has matured
     assert 0 < forecaster.mixture.rls.updates <= 30 - 9 - 5 < before
     assert forecaster.mixture.learners[1][1].updates == forecaster.mixture.rls.updates
+    assert forecaster.mixture.level_count <= 30  # the weights' means started again with them
     weighting = forecaster.mixture.weighting
     assert weighting.scored.max() <= 30 - 9 and not math.isnan(weighting.range)
 
