@@ -70,15 +70,7 @@ def gap_spread(series, block, draws=400, seed=0, bins=BINS):
     if not blocks:
         return np.full(bins, np.nan)
     counts, probabilities, hits = (np.array(part) for part in zip(*blocks))  # [blocks, bins]
-    picks = np.random.default_rng(seed).integers(0, len(blocks), (draws, len(blocks)))
-    held = counts[picks].sum(axis=1)  # [draws, bins]
-    with np.errstate(invalid='ignore', divide='ignore'):
-        gaps = (hits[picks].sum(axis=1) - probabilities[picks].sum(axis=1)) / held
-    gaps[held == 0] = np.nan
-    spread = np.full(bins, np.nan)
-    filled = np.isfinite(gaps).sum(axis=0) > 1
-    spread[filled] = np.nanstd(gaps[:, filled], axis=0)
-    return spread
+    return _ratio_spread(hits - probabilities, counts, draws, seed)
 
 
 def mean_spread(values, block, draws=400, seed=0):
@@ -89,13 +81,30 @@ def mean_spread(values, block, draws=400, seed=0):
     replacement (seeded); for a band's coverage, how far its mean over a run moves by chance.
     """
     values = np.asarray(values, dtype=np.float64)
-    starts = range(0, len(values), block)
-    sums = np.array([values[start:start + block].sum() for start in starts])
-    sizes = np.array([len(values[start:start + block]) for start in starts])
-    if len(sums) < 2:
+    starts = np.arange(0, len(values), block)
+    if len(starts) < 2:
         return float('nan')
-    picks = np.random.default_rng(seed).integers(0, len(sums), (draws, len(sums)))
-    return float(np.std(sums[picks].sum(axis=1) / sizes[picks].sum(axis=1)))
+    sums = np.add.reduceat(values, starts)[:, None]
+    sizes = np.diff(np.append(starts, len(values))).astype(np.float64)[:, None]
+    return float(_ratio_spread(sums, sizes, draws, seed)[0])
+
+
+def _ratio_spread(numerators, denominators, draws, seed):
+    """
+    Return per column the standard deviation of sum(numerators) / sum(denominators) over blocks.
+
+    ``numerators`` and ``denominators`` are [blocks, k]; ``draws`` resamples of the blocks with
+    replacement (seeded); NaN where fewer than two draws hold a denominator.
+    """
+    picks = np.random.default_rng(seed).integers(0, len(numerators), (draws, len(numerators)))
+    held = denominators[picks].sum(axis=1)  # [draws, k]
+    with np.errstate(invalid='ignore', divide='ignore'):
+        ratios = numerators[picks].sum(axis=1) / held
+    ratios[held == 0] = np.nan
+    spread = np.full(ratios.shape[1], np.nan)
+    filled = np.isfinite(ratios).sum(axis=0) > 1
+    spread[filled] = np.nanstd(ratios[:, filled], axis=0)
+    return spread
 
 
 def score_probabilities(table, actual, limits, first_half):

@@ -46,7 +46,8 @@ class AdaptiveMixture:
         # discount, rls_forgetting) over that of the last rls_level_ticks (0: every sample 1).
         self.level_gains = ((1.0 - s.rls_forgetting, 1.0 / s.rls_level_ticks)
                             if s.rls_level_ticks else None)
-        self.levels = None  # the two mean squares [rad^2], from the first truth on
+        self.slow_level = self.fast_level = 0.0  # the two mean squares [rad^2]
+        self.level_count = 0  # truths they hold (each the plain mean until its memory is full)
         window_features = d * channels
         # The in-situ least-squares experts, as (index in the mixture, RLS, kind): one on the
         # window (the ARX, 'window'), one on the window of tick k - d and that of k back to
@@ -180,12 +181,12 @@ class AdaptiveMixture:
         square = truth * truth
         if not math.isfinite(square):
             return 1.0
-        if self.levels is None:
-            self.levels, self.level_count = np.zeros(2), 0
-        self.level_count += 1  # the plain mean until as many samples as each memory holds
-        self.levels += np.maximum(self.level_gains, 1.0 / self.level_count) * (
-            square - self.levels)
-        slow, fast = self.levels
+        self.level_count += 1
+        plain = 1.0 / self.level_count
+        slow_gain, fast_gain = self.level_gains
+        self.slow_level += max(slow_gain, plain) * (square - self.slow_level)
+        self.fast_level += max(fast_gain, plain) * (square - self.fast_level)
+        slow, fast = self.slow_level, self.fast_level
         if not fast > 0.0:
             return LEVEL_WEIGHT_LIMIT if slow > 0.0 else 1.0
         return min(max(slow / fast, 1.0 / LEVEL_WEIGHT_LIMIT), LEVEL_WEIGHT_LIMIT)
@@ -239,7 +240,8 @@ class AdaptiveMixture:
             self.ring_long_valid[:] = False
         for _, learner, _ in self.learners:
             learner.reset()
-        self.levels = None  # the learners' sample weights start again with them
+        self.slow_level = self.fast_level = 0.0  # the sample weights start again with them
+        self.level_count = 0
         self.weighting.reset()
 
     @property

@@ -78,8 +78,9 @@ class RecursiveLeastSquares:
         """
         x = self._features(window_features)
         error = target - x @ self.weights
-        root = math.sqrt(weight) if weight != 1.0 else 1.0
-        if root != 1.0:
+        root = 1.0
+        if weight != 1.0:
+            root = math.sqrt(weight)
             x *= root  # the scratch vector: the next update fills it again
         px = self._dsymv(self._scale, self._q, x)
         denominator = self.forgetting + float(x @ px)

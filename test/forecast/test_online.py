@@ -296,13 +296,15 @@ def test_weighted_rls_without_forgetting_reaches_the_weighted_least_squares_solu
 
 def test_the_learners_weigh_a_calmer_sea_up_and_a_steady_one_alike():
     mixture = adaptive.AdaptiveMixture.__new__(adaptive.AdaptiveMixture)
-    mixture.level_gains, mixture.levels = (1e-4, 1.0 / 100), None
+    mixture.level_gains, mixture.level_count = (1e-4, 1.0 / 100), 0
+    mixture.slow_level = mixture.fast_level = 0.0
     rng = np.random.default_rng(4)
     steady = [mixture._sample_weight(v) for v in 0.2 * rng.normal(size=3000)]
     assert 0.7 < np.mean(steady[500:]) < 1.3
     eased = [mixture._sample_weight(v) for v in 0.05 * rng.normal(size=1000)]
     assert np.mean(eased[500:]) > 8  # 16x calmer in mean square: weighted up, bounded
     assert max(steady + eased) <= adaptive.LEVEL_WEIGHT_LIMIT
-    assert mixture._sample_weight(float('nan')) == 1.0 and np.isfinite(mixture.levels).all()
+    assert mixture._sample_weight(float('nan')) == 1.0
+    assert np.isfinite([mixture.slow_level, mixture.fast_level]).all()
     flat = [mixture._sample_weight(0.0) for _ in range(2000)]  # a frozen roll: bounded
     assert max(flat) <= adaptive.LEVEL_WEIGHT_LIMIT
