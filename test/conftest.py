@@ -171,11 +171,16 @@ def spinning_node(name):
     node = rclpy.create_node(name, context=context)
     executor = SingleThreadedExecutor(context=context)
     executor.add_node(node)
-    threading.Thread(target=executor.spin, daemon=True).start()
+    spinner = threading.Thread(target=executor.spin, daemon=True)
+    spinner.start()
     try:
         yield node
     finally:
+        # The spin thread ends before the node goes: a node released by the thread that last
+        # used it is destroyed there, holding the GIL while Fast DDS waits on its discovery
+        # listener (one run hung in rmw_destroy_node in that thread, 2026-12-23).
         executor.shutdown(timeout_sec=2)
+        spinner.join(timeout=5)
         node.destroy_node()
         rclpy.shutdown(context=context)
 
