@@ -105,6 +105,7 @@ def adaptive_setup(args):
         max_input_staleness=args.max_gap, error_window=args.error_window,
         probability_window=args.probability_window, band_restart_ratio=args.band_restart_ratio,
         interval_warmup=args.interval_warmup, interval_tracking=args.interval_tracking,
+        interval_margin=args.interval_margin,
         mixture_floor=args.mixture_floor, mixture_scale_discount=args.mixture_scale_discount,
         rls_restart_ratio=args.rls_restart_ratio, rls_level_ticks=args.rls_level_ticks,
         roll_limits=tuple(float(v) for v in args.roll_limits.split(',')))
@@ -212,6 +213,9 @@ def main(argv=None):
                          help='matured whole-horizon errors before it serves')
         sub.add_argument('--interval-tracking', type=float, default=Settings.interval_tracking,
                          help="the node's interval_tracking: gain of the band's tracked tails")
+        sub.add_argument('--interval-margin', type=float, default=Settings.interval_margin,
+                         help="the node's interval_margin: the tracked tails aim at the level "
+                         'plus this')
         sub.add_argument('--band-restart-ratio', type=float, default=Settings.band_restart_ratio,
                          help="the node's band_restart_ratio (0: never)")
         sub.add_argument('--mixture-floor', type=float, default=Settings.mixture_floor,

@@ -2,8 +2,10 @@
 The node through a sea that changes: ``evaluate change CHANGED STEADY``.
 
 ``CHANGED`` is a bag of ``simulate --change-at`` (its scenario says when the change starts and
-ends), ``STEADY`` a bag of the sea after the change from the start (the same seed: for a turn,
-the same waves at the new heading). Both are driven through the node's ``LiveForecaster`` with
+ends), ``STEADY`` a bag of the sea after the change from the start with the same waves: for a
+turn the steady run of the same seed at the new heading, for a ramp of Hs and Tp the changed
+run's options with ``--change-from-start`` (a steady run of the new Tp draws other components,
+another wave train: the report says so). Both are driven through the node's ``LiveForecaster`` with
 their samples (``feed.drive``, what the node does), and scored on the same span: from ``after``
 seconds (20) after the change ends to the end of the run. Beside the RMSE, their ratio and the
 band's coverage per step, the settling times, in seconds after the change ends (on ``WINDOW``
@@ -80,8 +82,14 @@ def _settled(times, ok):
 def score_change(changed_bag, steady_bag, model_paths, settings):
     """Score the forecaster on the changed and the steady bag; return the result dict."""
     change = bagio.read_bag(changed_bag).scenario.get('change')
-    if change is None:
-        raise UserError(f'{changed_bag}: no sea change in its scenario (simulate --change-at)')
+    if change is None or change.get('from_start'):
+        raise UserError(f'{changed_bag}: no sea change in its scenario (simulate --change-at '
+                        'without --change-from-start)')
+    reference = bagio.read_bag(steady_bag).scenario.get('change')
+    if reference is not None and not (reference.get('from_start')
+                                      and reference['to'] == change['to']):
+        raise UserError(f"{steady_bag}: not a run of the changed run's sea after the change "
+                        '(a steady run, or simulate --change-from-start with the same options)')
     end = change['at_s'] + change['duration_s']
     runs = {}
     for name, bag in (('changed', changed_bag), ('steady', steady_bag)):
@@ -89,6 +97,11 @@ def score_change(changed_bag, steady_bag, model_paths, settings):
     fc, record, truth, first = runs['changed']
     p, dt = fc.p, fc.dt
     last = max((k - first) * dt for k in record)
+    _, s_record, _, s_first = runs['steady']
+    s_last = max((k - s_first) * dt for k in s_record)
+    if s_last < last:
+        raise UserError(f'{steady_bag}: its forecasts end at {s_last:g} s, before the changed '
+                        f"run's ({last:g} s): simulate it as long")
     start = end + AFTER
     result = {'change': change, 'score_from_s': start, 'experts': list(fc.names),
               'restarts': fc.mixture.restarts if fc.mixture is not None else 0,
@@ -107,10 +120,15 @@ def score_change(changed_bag, steady_bag, model_paths, settings):
         width = _mean_width(rec, ticks)
         result[name] = {
             'rmse_deg': _rmse_deg(forecasts, actual),
+            'roll_std_deg': float(np.degrees(actual[:, 0].std())),
             'coverage_per_step': covered.mean(axis=0).round(4).tolist() if len(covered) else [],
             'band_width_deg': None if width is None else float(np.degrees(width)),
             'forecasts': len(ticks)}
     result['ratio'] = result['changed']['rmse_deg'] / result['steady']['rmse_deg']
+    # the same waves on the span: a turn's steady run at the new heading, or a run of the sea
+    # after the change from the start; a steady run of a new Tp draws other components
+    result['same_waves'] = bool(reference is not None
+                                or change['to']['tp'] == change['from']['tp'])
     result['settling_s'] = _settling(runs, end, last, p, dt)
     return result
 
@@ -158,6 +176,9 @@ def report(result):
 
     def seconds(value):
         return 'not within the run' if value is None else f'{value:.0f} s'
+    other = '' if result['same_waves'] else (
+        ' (another wave train: Tp ramps, so the steady run of the new sea draws other '
+        'components; simulate --change-from-start makes the one with the same waves)')
     return [
         f"change: heading {c['from']['heading_deg']:g} -> {c['to']['heading_deg']:g} deg, "
         f"Hs {c['from']['hs']:g} -> {c['to']['hs']:g} m, Tp {c['from']['tp']:g} -> "
@@ -170,4 +191,6 @@ def report(result):
         f"band width {changed['band_width_deg']:.3f} deg (steady {steady['band_width_deg']:.3f})",
         f"settling after the change ends: mixture {seconds(s['mixture'])}, weights "
         f"{seconds(s['weights'])}, RLS experts {seconds(s['rls'])}, band {seconds(s['band'])}; "
-        f"RLS restarts {result['restarts']}, band restarts {result['band_restarts']}"]
+        f"RLS restarts {result['restarts']}, band restarts {result['band_restarts']}",
+        f"roll std on the span: changed {changed['roll_std_deg']:.3f} deg, steady "
+        f"{steady['roll_std_deg']:.3f} deg{other}"]

@@ -32,7 +32,8 @@ class Band:
         s = settings
         self.settings, self.intervals = s, intervals
         self.errors = HorizonErrors(p, s.error_window, s.interval_warmup, s.interval_tracking,
-                                    s.interval_level, s.probability_window, s.band_restart_ratio)
+                                    s.interval_level, s.probability_window, s.band_restart_ratio,
+                                    s.interval_margin)
         self.limits = tuple(float(limit) for limit in s.roll_limits)
         self.exceedance_out = np.empty((len(self.limits), p + 1))
 
@@ -94,7 +95,8 @@ class Band:
         distribution = (f'the last {min(self.errors.count, s.error_window)} whole-horizon '
                         f'errors, level={s.interval_level:g}, probabilities from the newest '
                         f'{min(self.errors.count, s.error_window, s.probability_window)}'
-                        + (f', tails tracked (gain {s.interval_tracking:g})'
+                        + (f', tails tracked (gain {s.interval_tracking:g}, aiming at '
+                           f'{s.interval_level + s.interval_margin:g})'
                            if s.interval_tracking else '')
                         + (f', started again {self.errors.restarts} times on a change of the '
                            "errors' scale" if self.errors.restarts else ''))

@@ -12,12 +12,15 @@ t+1..t+p, with the correlation between the steps' errors kept. From them:
   with ``tracking`` > 0 each tail's miscoverage per step is tracked instead (adaptive conformal
   inference, Gibbs and Candes 2021): each issued forecast keeps the band it was issued with (the
   kept errors' order statistics at each step's tracked tails); when its vector matures, each
-  tail moves by ``tracking`` x (its target (1 - level)/2 minus 1 if the error fell beyond that
-  tail, else 0), kept within [0, 1/2] (the kept errors' whole range .. their median). While a
-  tail stays inside those limits, its miss frequency over any T matured vectors is within
-  (1/2 + tracking) / (tracking T) of its target, whatever the errors do (their bound): the band
-  keeps its level when the window's errors are not exchangeable with the next ones (errors
-  correlated in time, a sea that changes);
+  tail moves by ``tracking`` x (its target (1 - level - margin)/2 minus 1 if the error fell
+  beyond that tail, else 0), kept within [0, 1/2] (the kept errors' whole range .. their
+  median). While a tail stays inside those limits, its miss frequency over any T matured vectors
+  is within (1/2 + tracking) / (tracking T) of its target, whatever the errors do (their bound):
+  the band keeps its level when the window's errors are not exchangeable with the next ones
+  (errors correlated in time, a sea that changes). A tail held at 0 (a burst of misses beyond
+  the kept errors' range) forgets the misses the limit cuts off, so the band covers less than
+  its target in the long run; ``margin`` (a fraction of coverage, 0.005 in the node) makes up
+  for them: the tails aim at level + margin;
 - ``exceedance``: from the newest ``recent`` of the kept vectors (the recent sea: a calm
   forecast is not spread by the errors of rough moments minutes ago), for each limit L,
   P(|roll| > L) at each step and P(|roll| <= L at every step of the horizon), each the
@@ -26,7 +29,7 @@ t+1..t+p, with the correlation between the steps' errors kept. From them:
 - a sea that changes (``restart_ratio`` > 1): when the mean squared error of the newest
   ``recent`` vectors is more than ``restart_ratio`` times that of the older kept ones, or less
   than 1/``restart_ratio`` of it, the window starts again from the newest ``recent`` (and the
-  tails from (1 - level)/2): after a turn the band reads the new sea's errors within ``recent``
+  tails from their target): after a turn the band reads the new sea's errors within ``recent``
   ticks of the change instead of ``size``. Checked once ``2 recent`` vectors are kept, so a
   restart never leaves fewer than ``recent``.
 
@@ -47,7 +50,7 @@ class HorizonErrors:
     """The last ``size`` whole-horizon error vectors of a forecaster; their band, probabilities."""
 
     def __init__(self, p, size=500, warmup=100, tracking=0.0, level=0.9, recent=None,
-                 restart_ratio=0.0):
+                 restart_ratio=0.0, margin=0.0):
         if not 1 <= warmup <= size:
             raise ValueError(f'warmup {warmup} must be in 1..size ({size})')
         self.recent = size if recent is None else int(recent)  # vectors of the probabilities
@@ -61,6 +64,9 @@ class HorizonErrors:
             raise ValueError(f'tracking {tracking} must be in [0, 1)')
         self.p, self.size, self.warmup = int(p), int(size), int(warmup)
         self.tracking = float(tracking)
+        if not 0.0 <= margin < 1.0:
+            raise ValueError(f'margin {margin} must be in [0, 1)')
+        self.margin = float(margin)
         self.tails = np.empty((2, self.p))  # tracked miscoverage of the lower and upper tail
         self.level = float(level)
         self.errors = np.zeros((self.p, self.size))  # a column per vector: rows are steps
@@ -81,15 +87,20 @@ class HorizonErrors:
     def reset(self):
         """Forget every error and every forecast waiting for its truths (a restarted grid)."""
         self.count = 0  # vectors matured since the reset (the newest ``size`` are kept)
-        self.tails[:] = (1.0 - self.level) / 2.0
+        self.tails[:] = self.target
         self.forecast_tick[:] = NO_TICK
         self.truth_tick[:] = NO_TICK
         self.banded[:] = False
 
     def set_level(self, level):
-        """Set the band's level; the tracked tails start again from its (1 - level) / 2."""
+        """Set the band's level; the tracked tails start again from their target."""
         self.level = float(level)
-        self.tails[:] = (1.0 - self.level) / 2.0
+        self.tails[:] = self.target
+
+    @property
+    def target(self):
+        """Return each tracked tail's target miscoverage, (1 - level - margin) / 2 (>= 0)."""
+        return max(0.0, (1.0 - self.level - self.margin) / 2.0)
 
     @property
     def ready(self):
@@ -140,7 +151,7 @@ class HorizonErrors:
         order = newest[::-1]  # oldest first: they fill columns 0..m-1, the next goes to m
         self.errors[:, :m], self.energy[:m] = self.errors[:, order], self.energy[order]
         self.count = m
-        self.tails[:] = (1.0 - self.level) / 2.0
+        self.tails[:] = self.target
         self.restarts += 1
 
     def issue(self, tick, forecast):
@@ -173,7 +184,7 @@ class HorizonErrors:
 
     def _track(self, error, issued):
         """Move each step's tracked tails by whether the band ``issued`` held ``error``."""
-        target = (1.0 - self.level) / 2.0
+        target = self.target
         self.tails[0] += self.tracking * (target - (error < issued[0]))
         self.tails[1] += self.tracking * (target - (error > issued[1]))
         np.clip(self.tails, 0.0, 0.5, out=self.tails)  # the kept errors' range .. the median

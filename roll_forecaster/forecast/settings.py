@@ -20,6 +20,7 @@ from roll_forecaster.forecast import runtime
 SHIPPED_EXPERTS = ('convlstmpnet_d20_p20.pt', 'convlstmpnet_d20_p20_h150.pt',
                    'convlstmpnet_d20_p20_h120.pt', 'convlstmpnet_d20_p20_h090.pt')
 MAX_ROLL_LIMITS = 8  # limits of the exceedance output, at most
+MAX_INTERVAL_MARGIN = 0.05  # of coverage: the band's tracked tails aim at most this far above
 
 
 @dataclass
@@ -75,6 +76,9 @@ class Settings:
     # Each tail of the band tracks its miscoverage per step with this gain (0: the window's
     # plain conformal quantiles; forecast.predictive, docs/node.md).
     interval_tracking: float = 0.01
+    # The tracked tails aim at interval_level + interval_margin: a tail held at the kept
+    # errors' range forgets the misses beyond it, and the band would cover less than it says.
+    interval_margin: float = 0.005
     # The band's window starts again from the newest probability_window errors when their mean
     # squared error departs from the older ones' by more than this factor (0: never).
     band_restart_ratio: float = 3.0
@@ -101,6 +105,8 @@ def check_setting(name, value, meta=None):
         return f'band_restart_ratio {value} must be 0 (never) or above 1'
     if name == 'interval_tracking' and not 0.0 <= value < 1.0:
         return f'interval_tracking {value} must be in [0, 1)'
+    if name == 'interval_margin' and not 0.0 <= value <= MAX_INTERVAL_MARGIN:
+        return f'interval_margin {value} must be in [0, {MAX_INTERVAL_MARGIN}]'
     if name == 'roll_limits':
         values = list(value)
         if not 1 <= len(values) <= MAX_ROLL_LIMITS or len(set(values)) != len(values) or not all(

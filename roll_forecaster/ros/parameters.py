@@ -23,7 +23,8 @@ from rclpy.validate_topic_name import validate_topic_name
 from roll_forecaster import ALL_CHANNELS, CHANNELS, cli, GAUGES
 from roll_forecaster.data import input_checks
 from roll_forecaster.data.gaps import DEFAULT_MAX_GAP
-from roll_forecaster.forecast.settings import check_setting, Settings, SHIPPED_EXPERTS
+from roll_forecaster.forecast.settings import (check_setting, MAX_INTERVAL_MARGIN, Settings,
+                                               SHIPPED_EXPERTS)
 from roll_forecaster.ros import install
 
 DEFAULT_MODEL = 'convlstmpnet_d20_p20.pt'
@@ -35,7 +36,7 @@ SETTINGS = ('runtime', 'gauge_names', 'channels', 'dt', 'lookback', 'horizon', '
             'mixture_discount', 'mixture_eta_scale', 'mixture_scale_free', 'mixture_warmup',
             'mixture_floor', 'mixture_scale_discount', 'rls_restart_ratio', 'rls_level_ticks',
             'error_window', 'probability_window', 'interval_warmup', 'interval_tracking',
-            'band_restart_ratio', 'roll_limits')
+            'interval_margin', 'band_restart_ratio', 'roll_limits')
 DEFAULT_EXPERTS = list(SHIPPED_EXPERTS)
 DEFAULT_ROLL_LIMITS = [math.radians(5.0), math.radians(10.0)]
 DEFAULTS = Settings()
@@ -131,6 +132,10 @@ PARAMETERS = {
         'gain with which each tail of the band tracks its miscoverage per step (adaptive '
         "conformal: the band keeps interval_level where the window's errors drift); 0: the "
         "window's plain conformal quantiles", low=0.0, high=0.5)),
+    'interval_margin': (DEFAULTS.interval_margin, _descriptor(
+        "the band's tracked tails aim at interval_level plus this (a fraction of coverage): "
+        "a tail held at the kept errors' range forgets the misses beyond it, so without it "
+        'the band covers less than interval_level', low=0.0, high=MAX_INTERVAL_MARGIN)),
     'band_restart_ratio': (DEFAULTS.band_restart_ratio, _descriptor(
         "the band's window starts again from the newest probability_window errors when their "
         "mean squared error is more than this many times the older kept ones' or less than its "

@@ -15,6 +15,13 @@ elevation) is linear in the field, so it is synthesised for a few knots along th
 every ``KNOT_DEG`` of turn, at least ``SEA_KNOTS`` for a ramp) and interpolated linearly between
 the two knots around the fraction in force: the quasi-steady response to the instantaneous
 heading and spectrum, interpolated over at most 10 degrees (``ChangingSea.parts``).
+
+``--change-from-start`` makes the run to set beside it: the sea after the change from the start
+of the record, on the change's own components (its last knot only). For a turn that is the
+steady run of the same seed at the new heading; for a ramp of Tp it is not: the steady run's
+components span one peak period's band, the change's both, so the steady run of the new Hs and
+Tp is another wave train (on the tuning ease of issue 33 its roll std over the scored span was
+0.76x the changed run's; the run from the start matched it within 0.04 deg rms).
 """
 
 from dataclasses import dataclass, replace
@@ -45,24 +52,34 @@ def add_arguments(parser):
                    help='the peak period ramps to this, s')
     g.add_argument('--ramp', type=float, default=DEFAULT_RAMP, metavar='S',
                    help='duration of the Hs / Tp ramp, s')
+    g.add_argument('--change-from-start', action='store_true',
+                   help="the sea after the change from the start, on the change's own wave "
+                   'components: the steady run for `evaluate change` (same seed and options)')
 
 
 def from_args(args):
     """Make the scenario's ``change`` entry from ``simulate``'s options (None: none given)."""
     targets = (args.change_heading, args.change_hs, args.change_tp)
     if args.change_at is None:
-        if any(value is not None for value in targets):
-            raise UserError('--change-heading, --change-hs and --change-tp need --change-at')
+        if any(value is not None for value in targets) or getattr(
+                args, 'change_from_start', False):
+            raise UserError('--change-heading, --change-hs, --change-tp and --change-from-start '
+                            'need --change-at')
         return None
     if getattr(args, 'preset', None):
         raise UserError('--change-at applies to a single scenario, not to --preset')
     return make_change(args.change_at, args.heading, args.hs, args.tp, args.change_heading,
-                       args.change_hs, args.change_tp, args.turn_rate, args.ramp)
+                       args.change_hs, args.change_tp, args.turn_rate, args.ramp,
+                       getattr(args, 'change_from_start', False))
 
 
 def make_change(at, heading, hs, tp, to_heading=None, to_hs=None, to_tp=None,
-                turn_rate=DEFAULT_TURN_RATE, ramp=DEFAULT_RAMP):
-    """Return the JSON-serialisable ``change`` entry of a scenario; a bad value: UserError."""
+                turn_rate=DEFAULT_TURN_RATE, ramp=DEFAULT_RAMP, from_start=False):
+    """
+    Return the JSON-serialisable ``change`` entry of a scenario; a bad value: UserError.
+
+    ``from_start``: the entry of the run that has the sea after the change from the start.
+    """
     to_heading = heading if to_heading is None else float(to_heading)
     to_hs = hs if to_hs is None else float(to_hs)
     to_tp = tp if to_tp is None else float(to_tp)
@@ -79,14 +96,19 @@ def make_change(at, heading, hs, tp, to_heading=None, to_hs=None, to_tp=None,
         raise UserError('--change-at: nothing changes (give --change-heading, --change-hs or '
                         "--change-tp other than the run's)")
     duration = max(turn / turn_rate if turn else 0.0, ramp if sea else 0.0)
-    return {'at_s': float(at), 'duration_s': float(duration),
-            'from': {'heading_deg': float(heading), 'hs': float(hs), 'tp': float(tp)},
-            'to': {'heading_deg': to_heading, 'hs': to_hs, 'tp': to_tp},
-            'turn_rate_dps': float(turn_rate) if turn else None,
-            'ramp_s': float(ramp) if sea else None,
-            'knots': knot_count(turn, sea),
-            'meaning': 'the change starts at at_s s of the record and ends at at_s + duration_s; '
-                       'heading, Hs and Tp go linearly from "from" to "to" in that time'}
+    entry = {'at_s': float(at), 'duration_s': float(duration),
+             'from': {'heading_deg': float(heading), 'hs': float(hs), 'tp': float(tp)},
+             'to': {'heading_deg': to_heading, 'hs': to_hs, 'tp': to_tp},
+             'turn_rate_dps': float(turn_rate) if turn else None,
+             'ramp_s': float(ramp) if sea else None,
+             'knots': knot_count(turn, sea),
+             'meaning': 'the change starts at at_s s of the record and ends at at_s + '
+                        'duration_s; heading, Hs and Tp go linearly from "from" to "to" in '
+                        'that time'}
+    if from_start:
+        entry.update(from_start=True, meaning='the sea of "to" from the start of the record, on '
+                     "the components of this change's sea (nothing changes in this run)")
+    return entry
 
 
 def knot_count(turn_deg, sea_changes):
@@ -177,4 +199,6 @@ def make_sea(field_of, scenario):
         amplitude = np.sqrt(2.0 * waves.pm_spectrum(base.omega, hs, tp) * base.d_omega)
         knots.append(replace(base, amplitude=amplitude, mu=np.deg2rad(heading) + offsets,
                              hs=float(hs), tp=float(tp)))
+    if change.get('from_start'):  # the sea after the change, throughout
+        return ChangingSea(knots[-1:], 0.0, 0.0)
     return ChangingSea(knots, float(change['at_s']), float(change['duration_s']))

@@ -38,6 +38,34 @@ def test_evaluate_change_scores_the_span_after_the_change_and_the_settling(tmp_p
     assert set(result['settling_s']) == {'mixture', 'weights', 'rls', 'band'}
     assert result['band_restarts'] >= 0 and 'band restarts' in printed
     assert result['experts'] == ['rls', 'rls_long', 'rls_stacked'][:len(result['experts'])]
+    assert result['same_waves'] and result['steady']['roll_std_deg'] > 0  # a turn: same waves
+    assert 'roll std on the span' in printed and 'another wave train' not in printed
     with pytest.raises(UserError, match='no sea change'):
         change_score.score_change(tmp_path / 'steady', tmp_path / 'steady', [],
                                   evaluate.Settings(rls_expert=True))
+
+
+def test_a_ramp_of_tp_is_scored_beside_its_sea_from_the_start(tmp_path, capsys):
+    """A ramp of Tp: the steady run of the new sea is another wave train, the report says so."""
+    ramp = ('--heading', 120, '--change-at', 10, '--change-hs', 0.12, '--change-tp', 1.8,
+            '--ramp', 10, '--duration', 120)  # scored from 40 s: the rougher sea's roll decays
+    simulate_in_process(tmp_path, *COMMON, *ramp, '--name', 'ease')
+    simulate_in_process(tmp_path, *COMMON, *ramp, '--change-from-start', '--name', 'from_start')
+    simulate_in_process(tmp_path, *COMMON, '--heading', 120, '--hs', 0.12, '--tp', 1.8,
+                        '--duration', 120, '--name', 'steady')
+    simulate_in_process(tmp_path, *COMMON, '--heading', 120, '--hs', 0.12, '--tp', 1.8,
+                        '--name', 'short')
+    settings = evaluate.Settings(rls_expert=True)
+    same = change_score.score_change(tmp_path / 'ease', tmp_path / 'from_start', [], settings)
+    other = change_score.score_change(tmp_path / 'ease', tmp_path / 'steady', [], settings)
+    assert same['same_waves'] and not other['same_waves']
+    assert 'another wave train' in '\n'.join(change_score.report(other))
+    # the same waves on the span: the roll matches the changed run's, the other run's does not
+    changed_std = same['changed']['roll_std_deg']
+    assert same['steady']['roll_std_deg'] == pytest.approx(changed_std, rel=0.05)
+    with pytest.raises(UserError, match='no sea change'):  # the reference is not a change
+        change_score.score_change(tmp_path / 'from_start', tmp_path / 'ease', [], settings)
+    with pytest.raises(UserError, match="end at 60 s, before the changed run's"):
+        change_score.score_change(tmp_path / 'ease', tmp_path / 'short', [], settings)
+    with pytest.raises(UserError, match="not a run of the changed run's sea"):
+        change_score.score_change(tmp_path / 'ease', tmp_path / 'ease', [], settings)

@@ -128,7 +128,8 @@ def test_a_warmup_longer_than_the_error_window_is_refused_at_construction():
     ('band_restart_ratio', 0.5, 'band_restart_ratio 0.5 must be 0 \\(never\\) or above 1'),
     ('probability_window', 0, 'probability_window 0 must be at least 1'),
     ('error_window', 0, 'error_window 0 must be at least 1'),
-    ('rls_level_ticks', -1, 'rls_level_ticks -1 must be 0 \\(off\\) or a number of ticks')])
+    ('rls_level_ticks', -1, 'rls_level_ticks -1 must be 0 \\(off\\) or a number of ticks'),
+    ('interval_margin', 0.2, 'interval_margin 0.2 must be in \\[0, 0.05\\]')])
 def test_the_bands_windows_and_restart_ratio_are_checked_at_construction(name, value, message):
     settings = dataclasses.replace(SETTINGS, **{name: value})
     with pytest.raises(UserError, match=message):

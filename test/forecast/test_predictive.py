@@ -4,6 +4,7 @@ from hypothesis import given, settings, strategies as st
 import numpy as np
 import pytest
 from roll_forecaster.forecast.predictive import HorizonErrors
+import scipy.signal
 
 
 def test_a_vector_matures_whole_p_ticks_later_and_a_missing_tick_leaves_it_out():
@@ -170,14 +171,15 @@ def test_scores_of_the_probabilities_and_the_band():
     assert band['coverage_per_step'] == [1.0, 1.0] and band['narrowest_constant_width_deg'] == 0
 
 
-def _coverage_under_drifting_volatility(tracking, ticks=6000, p=3, seed=5):
+def _coverage_under_drifting_volatility(tracking, ticks=6000, p=3, seed=5, margin=0.0):
     """Band coverage per step when the error scale wanders (volatility clusters, a growing sea)."""
     rng = np.random.default_rng(seed)
     log_scale = np.zeros(ticks)
     for k in range(1, ticks):  # AR(1) log-volatility plus a slow build-up: not exchangeable
         log_scale[k] = 0.995 * log_scale[k - 1] + 0.1 * rng.standard_normal()
     truth = np.exp(log_scale + np.linspace(0.0, 1.5, ticks)) * rng.standard_normal(ticks)
-    errors = HorizonErrors(p=p, size=200, warmup=100, tracking=tracking, level=0.9)
+    errors = HorizonErrors(p=p, size=200, warmup=100, tracking=tracking, level=0.9,
+                           margin=margin)
     forecast, bands = np.zeros(p), {}
     for tick in range(ticks):
         errors.observe(tick, truth[tick])
@@ -198,6 +200,58 @@ def test_tracked_tails_keep_the_level_where_the_windows_errors_drift():
     assert np.all(np.abs(tracked - 0.9) <= 0.01), tracked
     assert np.abs(tracked - 0.9).max() < np.abs(plain - 0.9).max()
     assert np.all((errors.tails >= 0) & (errors.tails <= 0.5))
+
+
+def _tracked_coverage(truth, margin, p=2):
+    """Return the tracked band's coverage per step on the roll ``truth`` (forecast 0)."""
+    errors = HorizonErrors(p=p, size=200, warmup=100, tracking=0.01, level=0.9, margin=margin)
+    hits, pending = np.zeros(p), {}
+    for tick, value in enumerate(truth):
+        errors.observe(tick, value)
+        band = pending.pop(tick - p, None)
+        if band is not None:
+            hits += (band[0] <= truth[tick - p + 1:tick + 1]) & (truth[tick - p + 1:tick + 1]
+                                                                 <= band[1])
+        errors.issue(tick, np.zeros(p))
+        band = errors.band(np.zeros(p), 0.9)
+        if band is not None:
+            pending[tick] = band
+    served = len(truth) - p - (errors.warmup + p)
+    return hits / served, errors
+
+
+def test_the_margin_aims_the_tails_above_the_level():
+    """interval_margin (issue 33): the tails aim at level + margin, from the start and restarts."""
+    errors = HorizonErrors(p=2, size=50, warmup=10, tracking=0.02, level=0.9, margin=0.01)
+    assert errors.target == pytest.approx(0.045) and np.allclose(errors.tails, 0.045)
+    errors.set_level(0.8)
+    assert np.allclose(errors.tails, 0.095)
+    assert HorizonErrors(p=2, size=5, warmup=1, level=0.99, margin=0.02).target == 0.0
+    with pytest.raises(ValueError):
+        HorizonErrors(p=2, size=5, warmup=1, margin=-0.01)
+    # exchangeable errors: over 20,000 forecasts the long-run bound puts each tail's misses
+    # within 0.0026 of its target, so the band covers 0.91 with the margin and 0.90 without
+    truth = np.random.default_rng(3).standard_normal(20000)
+    plain, _ = _tracked_coverage(truth, 0.0)
+    aimed, _ = _tracked_coverage(truth, 0.01)
+    assert np.all(np.abs(plain - 0.90) <= 0.006), plain
+    assert np.all(np.abs(aimed - 0.91) <= 0.006), aimed
+
+
+def test_the_margin_makes_up_for_misses_beyond_the_kept_errors():
+    """A roll whose errors come in runs: a tail held at 0 loses misses; the margin restores."""
+    rng = np.random.default_rng(8)
+    resonance = 2.0 * 0.97 * np.cos(2.0 * np.pi / 10.0)  # a narrow-band roll, 10-tick period
+    roll = scipy.signal.lfilter([1.0], [1.0, -resonance, 0.97 ** 2], rng.standard_normal(20000))
+    scale = np.ones(20000)
+    for start in rng.choice(19900, 40, replace=False):  # 40 bursts of 5x the sea, 5-15 s each
+        scale[start:start + rng.integers(50, 150)] = 5.0
+    truth = scale * roll / roll.std()
+    plain, _ = _tracked_coverage(truth, 0.0, p=5)
+    aimed, _ = _tracked_coverage(truth, 0.01, p=5)
+    assert plain.mean() < 0.896  # each forecast's misses count p ticks late, past the clip
+    assert aimed.mean() > plain.mean() + 0.005
+    assert abs(aimed.mean() - 0.9) < abs(plain.mean() - 0.9)
 
 
 def test_tracking_off_is_the_plain_band_and_a_new_level_starts_the_tails_again():

@@ -93,6 +93,28 @@ def test_a_ramp_of_hs_and_tp_ends_in_the_new_sea(tmp_path):
     assert bow[after].std() / bow[before].std() == pytest.approx(0.12 / s['hs'], rel=0.25)
 
 
+def test_the_sea_after_a_ramp_from_the_start_is_the_changed_runs_wave_train(tmp_path):
+    """``--change-from-start``: after the ramp the changed run's waves are its waves."""
+    ramp = ('--heading', 120, '--change-at', 20, '--change-hs', 0.12, '--change-tp', 1.8,
+            '--ramp', 20)
+    scenario, changed = run_of(tmp_path, 'ease', *ramp)
+    reference, start = run_of(tmp_path, 'from_start', *ramp, '--change-from-start')
+    _, plain = run_of(tmp_path, 'steady', '--heading', 120, '--hs', 0.12, '--tp', 1.8)
+    assert reference['change']['from_start'] and 'from_start' not in scenario['change']
+    after = changed['gauge_t'] > 40.0
+    for name in scenarios.GAUGE_NAMES:
+        np.testing.assert_allclose(changed['gauges'][name][after], start['gauges'][name][after],
+                                   rtol=0, atol=1e-9)
+    # the plain steady run of the new Hs and Tp draws other components: another wave train
+    bow = plain['gauges']['bow'][after] - changed['gauges']['bow'][after]
+    assert np.sqrt(np.mean(bow ** 2)) > 0.5 * changed['gauges']['bow'][after].std()
+    late = changed['imu_t'] > 70.0  # the roll's memory of the rougher sea decays (30 s on)
+
+    def gap(run):
+        return np.sqrt(np.mean((changed['roll'][late] - run['roll'][late]) ** 2))
+    assert gap(start) < 0.1 * start['roll'][late].std() < 0.2 * gap(plain)
+
+
 def test_the_knots_weights_interpolate_two_at_a_time():
     knots = [waves.make_field(0.2, 2.0, 90.0 + 10 * j, 0.0, n_components=16, seed=1)
              for j in range(7)]
@@ -130,6 +152,7 @@ def test_the_change_is_stored_with_the_bag_and_its_hardware_streams_follow_it(tm
 
 @pytest.mark.parametrize('argv, message', [
     (('--change-heading', 150), 'need --change-at'),
+    (('--change-from-start',), 'need --change-at'),
     (('--change-at', 10), 'nothing changes'),
     (('--change-at', -1, '--change-heading', 150), 'non-negative'),
     (('--change-at', 10, '--change-heading', 150, '--turn-rate', 0), 'positive'),
