@@ -33,8 +33,12 @@ WIDTH = 0.15  # the band's relative width difference that counts as settled
 FINAL = 30.0  # s at the end of the run whose mean weights are the final ones
 
 
-def drive(bag_path, model_paths, settings):
-    """Drive a ``LiveForecaster`` over a bag; return (forecaster, record, truth, first tick)."""
+def drive(bag_path, model_paths, settings, bag=None):
+    """
+    Drive a ``LiveForecaster`` over a bag; return (forecaster, record, truth, first tick).
+
+    ``bag`` is the bag at ``bag_path`` already read (``bagio.read_bag``), or None.
+    """
     forecaster = live.LiveForecaster(model_paths, settings)
     record = {}
 
@@ -44,7 +48,8 @@ def drive(bag_path, model_paths, settings):
         members = fc.mixture.predictions.copy() if fc.mixture is not None else None
         record[fc.tick] = (np.array(fc.roll), None if bounds is None else np.array(bounds),
                            None if weights is None else weights.mean(axis=1), members)
-    feed.drive(forecaster, bagio.read_bag(bag_path).channels, keep)
+    bag = bagio.read_bag(bag_path) if bag is None else bag
+    feed.drive(forecaster, bag.channels, keep)
     if not record:
         raise UserError(f'{bag_path}: the forecaster made no forecast')
     truth = scoring.roll_on_grid(bag_path, forecaster.dt)
@@ -81,27 +86,27 @@ def _settled(times, ok):
 
 def score_change(changed_bag, steady_bag, model_paths, settings):
     """Score the forecaster on the changed and the steady bag; return the result dict."""
-    change = bagio.read_bag(changed_bag).scenario.get('change')
+    changed, steady = bagio.read_bag(changed_bag), bagio.read_bag(steady_bag)
+    change = changed.scenario.get('change')
     if change is None or change.get('from_start'):
         raise UserError(f'{changed_bag}: no sea change in its scenario (simulate --change-at '
                         'without --change-from-start)')
-    reference = bagio.read_bag(steady_bag).scenario.get('change')
+    reference = steady.scenario.get('change')
     if reference is not None and not (reference.get('from_start')
                                       and reference['to'] == change['to']):
         raise UserError(f"{steady_bag}: not a run of the changed run's sea after the change "
                         '(a steady run, or simulate --change-from-start with the same options)')
+    ends = [bag.channels['roll'][0][-1] - bag.channels['roll'][0][0] for bag in (changed, steady)]
+    if ends[1] < ends[0] - 1.0:  # s: the steady run must cover the changed run's span
+        raise UserError(f'{steady_bag}: its roll ends {ends[1]:.0f} s in, before the changed '
+                        f"run's ({ends[0]:.0f} s): simulate it as long")
     end = change['at_s'] + change['duration_s']
     runs = {}
-    for name, bag in (('changed', changed_bag), ('steady', steady_bag)):
-        runs[name] = drive(bag, model_paths, settings)
+    for name, path, bag in (('changed', changed_bag, changed), ('steady', steady_bag, steady)):
+        runs[name] = drive(path, model_paths, settings, bag)
     fc, record, truth, first = runs['changed']
     p, dt = fc.p, fc.dt
     last = max((k - first) * dt for k in record)
-    _, s_record, _, s_first = runs['steady']
-    s_last = max((k - s_first) * dt for k in s_record)
-    if s_last < last:
-        raise UserError(f'{steady_bag}: its forecasts end at {s_last:g} s, before the changed '
-                        f"run's ({last:g} s): simulate it as long")
     start = end + AFTER
     result = {'change': change, 'score_from_s': start, 'experts': list(fc.names),
               'restarts': fc.mixture.restarts if fc.mixture is not None else 0,

@@ -65,7 +65,7 @@ def test_a_ramp_of_tp_is_scored_beside_its_sea_from_the_start(tmp_path, capsys):
     assert same['steady']['roll_std_deg'] == pytest.approx(changed_std, rel=0.05)
     with pytest.raises(UserError, match='no sea change'):  # the reference is not a change
         change_score.score_change(tmp_path / 'from_start', tmp_path / 'ease', [], settings)
-    with pytest.raises(UserError, match="end at 60 s, before the changed run's"):
+    with pytest.raises(UserError, match="ends 60 s in, before the changed run's"):
         change_score.score_change(tmp_path / 'ease', tmp_path / 'short', [], settings)
     with pytest.raises(UserError, match="not a run of the changed run's sea"):
         change_score.score_change(tmp_path / 'ease', tmp_path / 'ease', [], settings)
