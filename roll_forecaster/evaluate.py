@@ -172,7 +172,8 @@ def main(argv=None):
         'RMSE from 20 s after the change ends beside a run of the new sea from the start, the '
         "band's coverage and the settling times", formatter_class=parser.formatter_class)
     change.add_argument('changed', help='bag of simulate --change-at')
-    change.add_argument('steady', help='bag of the sea after the change from the start')
+    change.add_argument('steady', help='bag of the sea after the change from the start, the '
+                        'same waves: simulate with the same options and --change-from-start')
     calibration = commands.add_parser(
         'calibration', help="the band's coverage and width and the pooled reliability of "
         "P(quiet horizon) over many bags (limits at multiples of each run's roll std), each "
