@@ -187,6 +187,9 @@ def make_scenario(name, heading, seed, duration, noise, hs, tp, speed, kg, compo
         scenario['hardware'] = hardware
     if change is not None:
         scenario['change'] = change
+        if change.get('from_start'):  # labelled with the sea in force (the components: "from")
+            scenario.update(heading_deg=change['to']['heading_deg'], hs=change['to']['hs'],
+                            tp=change['to']['tp'])
     return scenario
 
 

@@ -101,6 +101,9 @@ def test_the_sea_after_a_ramp_from_the_start_is_the_changed_runs_wave_train(tmp_
     reference, start = run_of(tmp_path, 'from_start', *ramp, '--change-from-start')
     _, plain = run_of(tmp_path, 'steady', '--heading', 120, '--hs', 0.12, '--tp', 1.8)
     assert reference['change']['from_start'] and 'from_start' not in scenario['change']
+    # labelled with the sea in force (what a training set or a heading calibration reads)
+    assert (reference['hs'], reference['tp'], reference['heading_deg']) == (0.12, 1.8, 120.0)
+    assert reference['components'] == scenario['components']
     after = changed['gauge_t'] > 40.0
     for name in scenarios.GAUGE_NAMES:
         np.testing.assert_allclose(changed['gauges'][name][after], start['gauges'][name][after],
