@@ -105,7 +105,7 @@ def adaptive_setup(args):
         max_input_staleness=args.max_gap, error_window=args.error_window,
         probability_window=args.probability_window, band_restart_ratio=args.band_restart_ratio,
         interval_warmup=args.interval_warmup, interval_tracking=args.interval_tracking,
-        interval_margin=args.interval_margin,
+        interval_margin=args.interval_margin, interval_tail_floor=args.interval_tail_floor,
         mixture_floor=args.mixture_floor, mixture_scale_discount=args.mixture_scale_discount,
         rls_restart_ratio=args.rls_restart_ratio, rls_level_ticks=args.rls_level_ticks,
         roll_limits=tuple(float(v) for v in args.roll_limits.split(',')))
@@ -217,6 +217,10 @@ def main(argv=None):
         sub.add_argument('--interval-margin', type=float, default=Settings.interval_margin,
                          help="the node's interval_margin: the tracked tails aim at the level "
                          'plus this')
+        sub.add_argument('--interval-tail-floor', type=float,
+                         default=Settings.interval_tail_floor,
+                         help="the node's interval_tail_floor: no tracked tail goes below this "
+                         'fraction of its target')
         sub.add_argument('--band-restart-ratio', type=float, default=Settings.band_restart_ratio,
                          help="the node's band_restart_ratio (0: never)")
         sub.add_argument('--mixture-floor', type=float, default=Settings.mixture_floor,

@@ -33,7 +33,7 @@ class Band:
         self.settings, self.intervals = s, intervals
         self.errors = HorizonErrors(p, s.error_window, s.interval_warmup, s.interval_tracking,
                                     s.interval_level, s.probability_window, s.band_restart_ratio,
-                                    s.interval_margin)
+                                    s.interval_margin, s.interval_tail_floor)
         self.limits = tuple(float(limit) for limit in s.roll_limits)
         self.exceedance_out = np.empty((len(self.limits), p + 1))
 

@@ -13,14 +13,17 @@ t+1..t+p, with the correlation between the steps' errors kept. From them:
   inference, Gibbs and Candes 2021): each issued forecast keeps the band it was issued with (the
   kept errors' order statistics at each step's tracked tails); when its vector matures, each
   tail moves by ``tracking`` x (its target (1 - level - margin)/2 minus 1 if the error fell
-  beyond that tail, else 0), kept within [0, 1/2] (the kept errors' whole range .. their
-  median). While a tail stays inside those limits, its miss frequency over any T matured vectors
-  is within (1/2 + tracking) / (tracking T) of its target, whatever the errors do (their bound):
-  the band keeps its level when the window's errors are not exchangeable with the next ones
-  (errors correlated in time, a sea that changes). A tail held at 0 (a burst of misses beyond
-  the kept errors' range) forgets the misses the limit cuts off, so the band covers less than
-  its target in the long run; ``margin`` (a fraction of coverage, 0.005 in the node) makes up
-  for them: the tails aim at level + margin;
+  beyond that tail, else 0), kept within [``floor`` x target, 1/2] (a floor of 0: the kept
+  errors' whole range; 0.1 in the node: at 90 % their 0.46 % and 99.54 % quantiles .. their
+  median). While a tail stays inside those limits, its miss frequency over any T matured
+  vectors is within (1/2 + tracking) / (tracking T) of its target, whatever the errors do
+  (their bound): the band keeps its level when the window's errors are not exchangeable with
+  the next ones (errors correlated in time, a sea that changes). A tail held at its floor (a
+  burst of misses) forgets the misses the limit cuts off, so the band covers less than its
+  target in the long run; ``margin`` (a fraction of coverage, 0.0075 in the node) makes up for
+  them: the tails aim at level + margin. The floor keeps a burst from driving a tail to the kept
+  errors' extreme, which widened the band for the minutes it took to come back (issue 33,
+  docs/adaptive.md);
 - ``exceedance``: from the newest ``recent`` of the kept vectors (the recent sea: a calm
   forecast is not spread by the errors of rough moments minutes ago), for each limit L,
   P(|roll| > L) at each step and P(|roll| <= L at every step of the horizon), each the
@@ -50,7 +53,7 @@ class HorizonErrors:
     """The last ``size`` whole-horizon error vectors of a forecaster; their band, probabilities."""
 
     def __init__(self, p, size=500, warmup=100, tracking=0.0, level=0.9, recent=None,
-                 restart_ratio=0.0, margin=0.0):
+                 restart_ratio=0.0, margin=0.0, floor=0.0):
         if not 1 <= warmup <= size:
             raise ValueError(f'warmup {warmup} must be in 1..size ({size})')
         self.recent = size if recent is None else int(recent)  # vectors of the probabilities
@@ -67,6 +70,9 @@ class HorizonErrors:
         if not 0.0 <= margin < 1.0:
             raise ValueError(f'margin {margin} must be in [0, 1)')
         self.margin = float(margin)
+        if not 0.0 <= floor < 1.0:
+            raise ValueError(f'floor {floor} must be in [0, 1) (a fraction of the target)')
+        self.floor = float(floor)
         self.tails = np.empty((2, self.p))  # tracked miscoverage of the lower and upper tail
         self.level = float(level)
         self.errors = np.zeros((self.p, self.size))  # a column per vector: rows are steps
@@ -187,7 +193,7 @@ class HorizonErrors:
         target = self.target
         self.tails[0] += self.tracking * (target - (error < issued[0]))
         self.tails[1] += self.tracking * (target - (error > issued[1]))
-        np.clip(self.tails, 0.0, 0.5, out=self.tails)  # the kept errors' range .. the median
+        np.clip(self.tails, self.floor * target, 0.5, out=self.tails)  # the floor .. the median
 
     def band(self, forecast, level):
         """Return (lower, upper), [p] each, around ``forecast`` at ``level``; None before ready."""

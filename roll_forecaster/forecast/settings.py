@@ -78,7 +78,10 @@ class Settings:
     interval_tracking: float = 0.01
     # The tracked tails aim at interval_level + interval_margin: a tail held at the kept
     # errors' range forgets the misses beyond it, and the band would cover less than it says.
-    interval_margin: float = 0.005
+    interval_margin: float = 0.0075
+    # No tracked tail goes below this fraction of its target: after a burst of misses the band
+    # stops at the kept errors' 0.46 % / 99.54 % quantiles (at 90 %), not at their extremes.
+    interval_tail_floor: float = 0.1
     # The band's window starts again from the newest probability_window errors when their mean
     # squared error departs from the older ones' by more than this factor (0: never).
     band_restart_ratio: float = 3.0
@@ -107,6 +110,8 @@ def check_setting(name, value, meta=None):
         return f'interval_tracking {value} must be in [0, 1)'
     if name == 'interval_margin' and not 0.0 <= value <= MAX_INTERVAL_MARGIN:
         return f'interval_margin {value} must be in [0, {MAX_INTERVAL_MARGIN}]'
+    if name == 'interval_tail_floor' and not 0.0 <= value < 1.0:
+        return f'interval_tail_floor {value} must be in [0, 1) (a fraction of the target)'
     if name == 'roll_limits':
         values = list(value)
         if not 1 <= len(values) <= MAX_ROLL_LIMITS or len(set(values)) != len(values) or not all(

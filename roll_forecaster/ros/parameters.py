@@ -36,7 +36,7 @@ SETTINGS = ('runtime', 'gauge_names', 'channels', 'dt', 'lookback', 'horizon', '
             'mixture_discount', 'mixture_eta_scale', 'mixture_scale_free', 'mixture_warmup',
             'mixture_floor', 'mixture_scale_discount', 'rls_restart_ratio', 'rls_level_ticks',
             'error_window', 'probability_window', 'interval_warmup', 'interval_tracking',
-            'interval_margin', 'band_restart_ratio', 'roll_limits')
+            'interval_margin', 'interval_tail_floor', 'band_restart_ratio', 'roll_limits')
 DEFAULT_EXPERTS = list(SHIPPED_EXPERTS)
 DEFAULT_ROLL_LIMITS = [math.radians(5.0), math.radians(10.0)]
 DEFAULTS = Settings()
@@ -136,6 +136,10 @@ PARAMETERS = {
         "the band's tracked tails aim at interval_level plus this (a fraction of coverage): "
         "a tail held at the kept errors' range forgets the misses beyond it, so without it "
         'the band covers less than interval_level', low=0.0, high=MAX_INTERVAL_MARGIN)),
+    'interval_tail_floor': (DEFAULTS.interval_tail_floor, _descriptor(
+        'no tracked tail of the band goes below this fraction of its target miscoverage: '
+        "after a burst of misses the band stops short of the kept errors' extremes; 0: it "
+        'may reach them', low=0.0, high=0.99)),
     'band_restart_ratio': (DEFAULTS.band_restart_ratio, _descriptor(
         "the band's window starts again from the newest probability_window errors when their "
         "mean squared error is more than this many times the older kept ones' or less than its "

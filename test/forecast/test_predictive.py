@@ -202,9 +202,10 @@ def test_tracked_tails_keep_the_level_where_the_windows_errors_drift():
     assert np.all((errors.tails >= 0) & (errors.tails <= 0.5))
 
 
-def _tracked_coverage(truth, margin, p=2):
+def _tracked_coverage(truth, margin, p=2, floor=0.0, seen=None):
     """Return the tracked band's coverage per step on the roll ``truth`` (forecast 0)."""
-    errors = HorizonErrors(p=p, size=200, warmup=100, tracking=0.01, level=0.9, margin=margin)
+    errors = HorizonErrors(p=p, size=200, warmup=100, tracking=0.01, level=0.9, margin=margin,
+                           floor=floor)
     hits, pending = np.zeros(p), {}
     for tick, value in enumerate(truth):
         errors.observe(tick, value)
@@ -216,6 +217,8 @@ def _tracked_coverage(truth, margin, p=2):
         band = errors.band(np.zeros(p), 0.9)
         if band is not None:
             pending[tick] = band
+            if seen is not None:  # each band's mean width and the lowest tail so far
+                seen.append(((band[1] - band[0]).mean(), errors.tails.min()))
     served = len(truth) - p - (errors.warmup + p)
     return hits / served, errors
 
@@ -252,6 +255,27 @@ def test_the_margin_makes_up_for_misses_beyond_the_kept_errors():
     assert plain.mean() < 0.896  # each forecast's misses count p ticks late, past the clip
     assert aimed.mean() > plain.mean() + 0.005
     assert abs(aimed.mean() - 0.9) < abs(plain.mean() - 0.9)
+
+
+def test_the_floor_keeps_a_burst_from_driving_the_band_to_the_kept_errors_extremes():
+    """interval_tail_floor (issue 33): no tail below floor x target; a narrower band for it."""
+    rng = np.random.default_rng(8)
+    resonance = 2.0 * 0.97 * np.cos(2.0 * np.pi / 10.0)
+    roll = scipy.signal.lfilter([1.0], [1.0, -resonance, 0.97 ** 2], rng.standard_normal(20000))
+    scale = np.ones(20000)
+    for start in rng.choice(19900, 40, replace=False):
+        scale[start:start + rng.integers(50, 150)] = 5.0
+    truth = scale * roll / roll.std()
+    free, floored = [], []
+    _tracked_coverage(truth, 0.0075, p=5, seen=free)
+    covered, errors = _tracked_coverage(truth, 0.0075, p=5, floor=0.1, seen=floored)
+    assert errors.floor == 0.1 and errors.target == pytest.approx(0.04625)
+    assert min(t for _, t in free) == 0.0  # a burst drove a tail to the kept errors' extreme
+    assert min(t for _, t in floored) >= 0.1 * errors.target - 1e-12
+    assert np.mean([w for w, _ in floored]) < 0.98 * np.mean([w for w, _ in free])
+    assert abs(covered.mean() - 0.9) < 0.01, covered
+    with pytest.raises(ValueError, match='floor 1.0 must be in'):
+        HorizonErrors(p=2, size=5, warmup=1, floor=1.0)
 
 
 def test_tracking_off_is_the_plain_band_and_a_new_level_starts_the_tails_again():
