@@ -157,10 +157,12 @@ def band_sharpness(lower, upper, actual, forecast, level):
     narrowest = np.array([shortest_interval(errors[:, step], level)
                           for step in range(errors.shape[1])])
     width = (upper - lower).mean(axis=0)
+    # Errors that are all equal (a perfect forecast) need no width: any band is infinitely wider.
+    ratio = width.mean() / narrowest.mean() if narrowest.mean() > 0 else math.inf
     return {'coverage_per_step': ((actual >= lower) & (actual <= upper)).mean(axis=0).tolist(),
             'mean_width_deg': math.degrees(float(width.mean())),
             'narrowest_constant_width_deg': math.degrees(float(narrowest.mean())),
-            'width_ratio_to_narrowest_constant': float(width.mean() / narrowest.mean())}
+            'width_ratio_to_narrowest_constant': float(ratio)}
 
 
 def probability_lines(scores):

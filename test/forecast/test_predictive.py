@@ -1,5 +1,7 @@
 """The predictive distribution of whole-horizon errors: maturity, band, probabilities."""
 
+import math
+
 from hypothesis import given, settings, strategies as st
 import numpy as np
 import pytest
@@ -169,6 +171,7 @@ def test_scores_of_the_probabilities_and_the_band():
     assert np.isnan(scores[1]['brier_ratio'])  # always quiet: climatology is perfect too
     band = ps.band_sharpness(actual - 0.3, actual + 0.3, actual, actual, 0.9)
     assert band['coverage_per_step'] == [1.0, 1.0] and band['narrowest_constant_width_deg'] == 0
+    assert band['width_ratio_to_narrowest_constant'] == math.inf
 
 
 def _coverage_under_drifting_volatility(tracking, ticks=6000, p=3, seed=5, margin=0.0):
