@@ -76,8 +76,8 @@ class Settings:
     # Each tail of the band tracks its miscoverage per step with this gain (0: the window's
     # plain conformal quantiles; forecast.predictive, docs/node.md).
     interval_tracking: float = 0.01
-    # The tracked tails aim at interval_level + interval_margin: a tail held at the kept
-    # errors' range forgets the misses beyond it, and the band would cover less than it says.
+    # The tracked tails aim at interval_level + interval_margin: a tail held at its floor
+    # forgets the misses beyond it, and the band would cover less than it says.
     interval_margin: float = 0.0075
     # No tracked tail goes below this fraction of its target: after a burst of misses the band
     # stops at the kept errors' 0.46 % / 99.54 % quantiles (at 90 %), not at their extremes.

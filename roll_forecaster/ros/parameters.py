@@ -134,8 +134,9 @@ PARAMETERS = {
         "window's plain conformal quantiles", low=0.0, high=0.5)),
     'interval_margin': (DEFAULTS.interval_margin, _descriptor(
         "the band's tracked tails aim at interval_level plus this (a fraction of coverage): "
-        "a tail held at the kept errors' range forgets the misses beyond it, so without it "
-        'the band covers less than interval_level', low=0.0, high=MAX_INTERVAL_MARGIN)),
+        'a tail held at its floor (interval_tail_floor) forgets the misses beyond it, so '
+        'without it the band covers less than interval_level', low=0.0,
+        high=MAX_INTERVAL_MARGIN)),
     'interval_tail_floor': (DEFAULTS.interval_tail_floor, _descriptor(
         'no tracked tail of the band goes below this fraction of its target miscoverage: '
         "after a burst of misses the band stops short of the kept errors' extremes; 0: it "
