@@ -244,15 +244,20 @@ def test_the_margin_aims_the_tails_above_the_level():
     assert np.all(np.abs(aimed - 0.91) <= 0.006), aimed
 
 
+def _bursty_roll(n=20000, seed=8):
+    """Return a narrow-band roll (10-tick period) with 40 bursts of 5x the sea, 5-15 s each."""
+    rng = np.random.default_rng(seed)
+    resonance = 2.0 * 0.97 * np.cos(2.0 * np.pi / 10.0)
+    roll = scipy.signal.lfilter([1.0], [1.0, -resonance, 0.97 ** 2], rng.standard_normal(n))
+    scale = np.ones(n)
+    for start in rng.choice(n - 100, 40, replace=False):
+        scale[start:start + rng.integers(50, 150)] = 5.0
+    return scale * roll / roll.std()
+
+
 def test_the_margin_makes_up_for_misses_beyond_the_kept_errors():
     """A roll whose errors come in runs: a tail held at 0 loses misses; the margin restores."""
-    rng = np.random.default_rng(8)
-    resonance = 2.0 * 0.97 * np.cos(2.0 * np.pi / 10.0)  # a narrow-band roll, 10-tick period
-    roll = scipy.signal.lfilter([1.0], [1.0, -resonance, 0.97 ** 2], rng.standard_normal(20000))
-    scale = np.ones(20000)
-    for start in rng.choice(19900, 40, replace=False):  # 40 bursts of 5x the sea, 5-15 s each
-        scale[start:start + rng.integers(50, 150)] = 5.0
-    truth = scale * roll / roll.std()
+    truth = _bursty_roll()
     plain, _ = _tracked_coverage(truth, 0.0, p=5)
     aimed, _ = _tracked_coverage(truth, 0.01, p=5)
     assert plain.mean() < 0.896  # each forecast's misses count p ticks late, past the clip
@@ -262,13 +267,7 @@ def test_the_margin_makes_up_for_misses_beyond_the_kept_errors():
 
 def test_the_floor_keeps_a_burst_from_driving_the_band_to_the_kept_errors_extremes():
     """interval_tail_floor (issue 33): no tail below floor x target; a narrower band for it."""
-    rng = np.random.default_rng(8)
-    resonance = 2.0 * 0.97 * np.cos(2.0 * np.pi / 10.0)
-    roll = scipy.signal.lfilter([1.0], [1.0, -resonance, 0.97 ** 2], rng.standard_normal(20000))
-    scale = np.ones(20000)
-    for start in rng.choice(19900, 40, replace=False):
-        scale[start:start + rng.integers(50, 150)] = 5.0
-    truth = scale * roll / roll.std()
+    truth = _bursty_roll()
     free, floored = [], []
     _tracked_coverage(truth, 0.0075, p=5, seen=free)
     covered, errors = _tracked_coverage(truth, 0.0075, p=5, floor=0.1, seen=floored)
