@@ -106,6 +106,7 @@ def adaptive_setup(args):
         probability_window=args.probability_window, band_restart_ratio=args.band_restart_ratio,
         interval_warmup=args.interval_warmup, interval_tracking=args.interval_tracking,
         interval_margin=args.interval_margin, interval_tail_floor=args.interval_tail_floor,
+        interval_scale_power=args.interval_scale_power,
         mixture_floor=args.mixture_floor, mixture_scale_discount=args.mixture_scale_discount,
         rls_restart_ratio=args.rls_restart_ratio, rls_level_ticks=args.rls_level_ticks,
         roll_limits=tuple(float(v) for v in args.roll_limits.split(',')))
@@ -221,6 +222,10 @@ def main(argv=None):
                          default=Settings.interval_tail_floor,
                          help="the node's interval_tail_floor: no tracked tail goes below this "
                          'fraction of its target')
+        sub.add_argument('--interval-scale-power', type=float,
+                         default=Settings.interval_scale_power,
+                         help="the node's interval_scale_power: the errors are scaled by the "
+                         "roll's level plus its mean to this power (0: raw errors)")
         sub.add_argument('--band-restart-ratio', type=float, default=Settings.band_restart_ratio,
                          help="the node's band_restart_ratio (0: never)")
         sub.add_argument('--mixture-floor', type=float, default=Settings.mixture_floor,

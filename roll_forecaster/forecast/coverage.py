@@ -9,9 +9,11 @@ serves; once ``interval_warmup`` whole-horizon error vectors have matured, the b
 of each of ``roll_limits`` from the newest ``probability_window`` of them. Before that, the band
 is the artifact's split-conformal one (``roll_forecaster.forecast.conformal``: the calibrated
 level nearest ``interval_level``, with the calibration's scale), or nothing without a
-calibration; the probabilities wait for the distribution. The errors are not scaled: on fresh
-noisy runs scaling them by the recent roll, the recent errors or the forecast's amplitude widened
-the band by 10-100 % at equal coverage (docs/adaptive.md), so the in-situ band does without it.
+calibration; the probabilities wait for the distribution. The errors are kept scaled by the
+roll's level around each forecast's issue, gently (``interval_scale_power`` 0.5 of the level
+plus its running mean: forecast.predictive); scaling them by the recent roll in full, by the
+recent errors or by the forecast's amplitude widened the band by 10-100 % at equal coverage on
+fresh noisy runs (docs/adaptive.md).
 """
 
 import numpy as np
@@ -33,7 +35,8 @@ class Band:
         self.settings, self.intervals = s, intervals
         self.errors = HorizonErrors(p, s.error_window, s.interval_warmup, s.interval_tracking,
                                     s.interval_level, s.probability_window, s.band_restart_ratio,
-                                    s.interval_margin, s.interval_tail_floor)
+                                    s.interval_margin, s.interval_tail_floor,
+                                    s.interval_scale_power)
         self.limits = tuple(float(limit) for limit in s.roll_limits)
         self.exceedance_out = np.empty((len(self.limits), p + 1))
 
@@ -98,6 +101,8 @@ class Band:
                         + (f', tails tracked (gain {s.interval_tracking:g}, aiming at '
                            f'{s.interval_level + s.interval_margin:g})'
                            if s.interval_tracking else '')
+                        + (f", scaled by the roll's level to the power {s.interval_scale_power:g}"
+                           if s.interval_scale_power else '')
                         + (f', started again {self.errors.restarts} times on a change of the '
                            "errors' scale" if self.errors.restarts else ''))
         if self.errors.ready:

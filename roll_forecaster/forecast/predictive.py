@@ -20,10 +20,20 @@ t+1..t+p, with the correlation between the steps' errors kept. From them:
   (their bound): the band keeps its level when the window's errors are not exchangeable with
   the next ones (errors correlated in time, a sea that changes). A tail held at its floor (a
   burst of misses) forgets the misses the limit cuts off, so the band covers less than its
-  target in the long run; ``margin`` (a fraction of coverage, 0.0075 in the node) makes up for
+  target in the long run; ``margin`` (a fraction of coverage, 0.005 in the node) makes up for
   them: the tails aim at level + margin. The floor keeps a burst from driving a tail to the kept
   errors' extreme, which widened the band for the minutes it took to come back (issue 33,
   docs/adaptive.md);
+- scaled by the roll's level (``scale_power`` > 0, 0.5 in the node; locally weighted
+  conformal): each vector is kept divided by s = (L + Lbar) ** ``scale_power``, L the RMS of the
+  roll over the p ticks before its issue and of its forecast (4 s at 10 Hz, whatever the
+  phase), Lbar the running mean of L over the last ~1000 issues; the band and the probabilities
+  multiply the kept vectors by the s of the forecast they serve. The forecast's errors grow with
+  the wave groups (on a 120 deg run their RMS went from 0.5 deg at 3 deg of roll to 1.5 deg at
+  13 deg), so a band of raw errors misses in bursts in the groups and is wider than it need be
+  between them; at a power of 0.5 with Lbar added, s moves as L to the power 0.25 about the
+  mean level (a full L, power 1, widened the band: docs/adaptive.md "A band scaled by the
+  roll's level"). The tracked tails count the raw misses, so the tracking's bound holds;
 - ``exceedance``: from the newest ``recent`` of the kept vectors (the recent sea: a calm
   forecast is not spread by the errors of rough moments minutes ago), for each limit L,
   P(|roll| > L) at each step and P(|roll| <= L at every step of the horizon), each the
@@ -44,16 +54,20 @@ means on deck. Nothing is served before ``warmup`` vectors have matured. Every c
 O(n p log n).
 """
 
+import math
+
 import numpy as np
 
 NO_TICK = np.iinfo(np.int64).min  # an empty slot of the rings: no grid tick is this
+LEVEL_MEMORY = 0.999  # the running mean level Lbar: discounted by this per issued forecast
+LEVEL_FLOOR = 1e-4  # rad: s never divides by less than this (a roll of exactly zero)
 
 
 class HorizonErrors:
     """The last ``size`` whole-horizon error vectors of a forecaster; their band, probabilities."""
 
     def __init__(self, p, size=500, warmup=100, tracking=0.0, level=0.9, recent=None,
-                 restart_ratio=0.0, margin=0.0, floor=0.0):
+                 restart_ratio=0.0, margin=0.0, floor=0.0, scale_power=0.0):
         if not 1 <= warmup <= size:
             raise ValueError(f'warmup {warmup} must be in 1..size ({size})')
         self.recent = size if recent is None else int(recent)  # vectors of the probabilities
@@ -73,6 +87,9 @@ class HorizonErrors:
         if not 0.0 <= floor < 1.0:
             raise ValueError(f'floor {floor} must be in [0, 1) (a fraction of the target)')
         self.floor = float(floor)
+        if not 0.0 <= scale_power <= 2.0:
+            raise ValueError(f'scale_power {scale_power} must be in [0, 2]')
+        self.scale_power = float(scale_power)
         self.tails = np.empty((2, self.p))  # tracked miscoverage of the lower and upper tail
         self.level = float(level)
         self.errors = np.zeros((self.p, self.size))  # a column per vector: rows are steps
@@ -84,6 +101,7 @@ class HorizonErrors:
         self.forecast_tick = np.full(ring, NO_TICK, dtype=np.int64)
         self.truths = np.zeros(ring)
         self.issued = np.zeros((ring, 2, self.p))  # tracked: the band offsets each was issued with
+        self.scales = np.ones(ring)  # the roll level's scale s each forecast was issued with
         self.banded = np.zeros(ring, dtype=bool)  # ... if the band served when it was issued
         self.last_slot = 0
         self.truth_tick = np.full(ring, NO_TICK, dtype=np.int64)
@@ -93,6 +111,8 @@ class HorizonErrors:
     def reset(self):
         """Forget every error and every forecast waiting for its truths (a restarted grid)."""
         self.count = 0  # vectors matured since the reset (the newest ``size`` are kept)
+        self.scale_now = 1.0  # s of the last issued forecast (the band and probabilities use it)
+        self.mean_level = None  # Lbar: none before the first issue
         self.tails[:] = self.target
         self.forecast_tick[:] = NO_TICK
         self.truth_tick[:] = NO_TICK
@@ -136,7 +156,7 @@ class HorizonErrors:
             error = self.truths[slots] - self.forecasts[slot]
             if self.tracking and self.banded[slot]:
                 self._track(error, self.issued[slot])
-            self.errors[:, self.count % self.size] = error
+            self.errors[:, self.count % self.size] = error / self.scales[slot]
             self.energy[self.count % self.size] = np.dot(error, error) / self.p
             self.count += 1
             if self.restart_ratio:
@@ -166,9 +186,24 @@ class HorizonErrors:
         self.forecasts[slot] = forecast
         self.forecast_tick[slot] = tick
         self.last_slot = slot
+        if self.scale_power:
+            self.scale_now = self.scales[slot] = self._scale(tick, self.forecasts[slot])
         self.banded[slot] = bool(self.tracking) and self.ready
         if self.banded[slot]:  # the band this forecast is issued with, at the tracked tails
             self.issued[slot] = self._offsets(None)
+
+    def _scale(self, tick, forecast):
+        """Return s = (L + Lbar) ** scale_power of a forecast issued at ``tick`` (O(p))."""
+        ring = len(self.truths)
+        ticks = tick - np.arange(self.p)  # the p ticks up to the issue, those the grid served
+        past = self.truths[ticks % ring][self.truth_tick[ticks % ring] == ticks]
+        square = float(np.dot(forecast, forecast)) / self.p
+        if past.size:
+            square = 0.5 * (square + float(np.dot(past, past)) / past.size)
+        level = math.sqrt(square) if math.isfinite(square) else 0.0
+        self.mean_level = level if self.mean_level is None else (
+            LEVEL_MEMORY * self.mean_level + (1.0 - LEVEL_MEMORY) * level)
+        return max(level + self.mean_level, LEVEL_FLOOR) ** self.scale_power
 
     def _ranks(self, n, level=None):
         """Return the band's order statistics (1-based), [p] each: tracked, or at ``level``."""
@@ -186,7 +221,8 @@ class HorizonErrors:
         low, high = self._ranks(n, level)
         ordered = np.sort(self.errors[:, :n], axis=1)  # here faster than a partition
         steps = np.arange(self.p)
-        return np.stack((ordered[steps, low - 1], ordered[steps, high - 1]))
+        offsets = np.stack((ordered[steps, low - 1], ordered[steps, high - 1]))
+        return offsets * self.scale_now if self.scale_power else offsets
 
     def _track(self, error, issued):
         """Move each step's tracked tails by whether the band ``issued`` held ``error``."""
@@ -217,6 +253,8 @@ class HorizonErrors:
         n = len(columns)
         trajectories, peaks = self.scratch[:, :n], self.peaks[:n]  # |roll|, [p, n] and [n]
         np.take(self.errors, columns, axis=1, out=trajectories)
+        if self.scale_power:
+            trajectories *= self.scale_now
         trajectories += np.asarray(forecast, dtype=np.float64)[:, None]
         np.abs(trajectories, out=trajectories)
         trajectories.max(axis=0, out=peaks)

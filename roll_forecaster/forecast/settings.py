@@ -21,6 +21,7 @@ SHIPPED_EXPERTS = ('convlstmpnet_d20_p20.pt', 'convlstmpnet_d20_p20_h150.pt',
                    'convlstmpnet_d20_p20_h120.pt', 'convlstmpnet_d20_p20_h090.pt')
 MAX_ROLL_LIMITS = 8  # limits of the exceedance output, at most
 MAX_INTERVAL_MARGIN = 0.05  # of coverage: the band's tracked tails aim at most this far above
+MAX_SCALE_POWER = 2.0  # the errors' scale (L + Lbar) ** power: at most this power
 
 
 @dataclass
@@ -78,10 +79,14 @@ class Settings:
     interval_tracking: float = 0.01
     # The tracked tails aim at interval_level + interval_margin: a tail held at its floor
     # forgets the misses beyond it, and the band would cover less than it says.
-    interval_margin: float = 0.0075
+    interval_margin: float = 0.005
     # No tracked tail goes below this fraction of its target: after a burst of misses the band
     # stops at the kept errors' 0.46 % / 99.54 % quantiles (at 90 %), not at their extremes.
     interval_tail_floor: float = 0.1
+    # Each error vector is kept divided by (L + Lbar) ** this, L the roll's RMS over the p ticks
+    # before its issue and its forecast, Lbar its running mean; the band and the probabilities
+    # multiply back by the served forecast's (0: raw errors; forecast.predictive).
+    interval_scale_power: float = 0.5
     # The band's window starts again from the newest probability_window errors when their mean
     # squared error departs from the older ones' by more than this factor (0: never).
     band_restart_ratio: float = 3.0
@@ -110,6 +115,8 @@ def check_setting(name, value, meta=None):
         return f'interval_tracking {value} must be in [0, 1)'
     if name == 'interval_margin' and not 0.0 <= value <= MAX_INTERVAL_MARGIN:
         return f'interval_margin {value} must be in [0, {MAX_INTERVAL_MARGIN}]'
+    if name == 'interval_scale_power' and not 0.0 <= value <= MAX_SCALE_POWER:
+        return f'interval_scale_power {value} must be in [0, {MAX_SCALE_POWER:g}]'
     if name == 'interval_tail_floor' and not 0.0 <= value < 1.0:
         return f'interval_tail_floor {value} must be in [0, 1) (a fraction of the target)'
     if name == 'roll_limits':

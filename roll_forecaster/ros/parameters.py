@@ -23,8 +23,8 @@ from rclpy.validate_topic_name import validate_topic_name
 from roll_forecaster import ALL_CHANNELS, CHANNELS, cli, GAUGES
 from roll_forecaster.data import input_checks
 from roll_forecaster.data.gaps import DEFAULT_MAX_GAP
-from roll_forecaster.forecast.settings import (check_setting, MAX_INTERVAL_MARGIN, Settings,
-                                               SHIPPED_EXPERTS)
+from roll_forecaster.forecast.settings import (check_setting, MAX_INTERVAL_MARGIN,
+                                               MAX_SCALE_POWER, Settings, SHIPPED_EXPERTS)
 from roll_forecaster.ros import install
 
 DEFAULT_MODEL = 'convlstmpnet_d20_p20.pt'
@@ -36,7 +36,8 @@ SETTINGS = ('runtime', 'gauge_names', 'channels', 'dt', 'lookback', 'horizon', '
             'mixture_discount', 'mixture_eta_scale', 'mixture_scale_free', 'mixture_warmup',
             'mixture_floor', 'mixture_scale_discount', 'rls_restart_ratio', 'rls_level_ticks',
             'error_window', 'probability_window', 'interval_warmup', 'interval_tracking',
-            'interval_margin', 'interval_tail_floor', 'band_restart_ratio', 'roll_limits')
+            'interval_margin', 'interval_tail_floor', 'interval_scale_power',
+            'band_restart_ratio', 'roll_limits')
 DEFAULT_EXPERTS = list(SHIPPED_EXPERTS)
 DEFAULT_ROLL_LIMITS = [math.radians(5.0), math.radians(10.0)]
 DEFAULTS = Settings()
@@ -141,6 +142,11 @@ PARAMETERS = {
         'no tracked tail of the band goes below this fraction of its target miscoverage: '
         "after a burst of misses the band stops short of the kept errors' extremes; 0: it "
         'may reach them', low=0.0, high=0.99)),
+    'interval_scale_power': (DEFAULTS.interval_scale_power, _descriptor(
+        "the band's and the probabilities' error vectors are scaled by (L + Lbar) to this "
+        "power, L the roll's RMS over the horizon before each forecast and the forecast, Lbar "
+        'its running mean (the errors grow with the wave groups); 0: raw errors', low=0.0,
+        high=MAX_SCALE_POWER)),
     'band_restart_ratio': (DEFAULTS.band_restart_ratio, _descriptor(
         "the band's window starts again from the newest probability_window errors when their "
         "mean squared error is more than this many times the older kept ones' or less than its "

@@ -81,7 +81,7 @@ def test_no_model_runs_the_rls_experts_alone_with_the_dt_lookback_and_horizon_gi
     assert 200 < kept < SETTINGS.error_window
     assert forecaster.interval_source() == (
         f'the last {kept} whole-horizon errors, level=0.9, probabilities from the newest 200, '
-        'tails tracked (gain 0.01, aiming at 0.9075)')
+        "tails tracked (gain 0.01, aiming at 0.905), scaled by the roll's level to the power 0.5")
 
 
 def test_without_a_model_or_an_rls_expert_there_is_nothing_to_forecast_with():
@@ -130,7 +130,8 @@ def test_a_warmup_longer_than_the_error_window_is_refused_at_construction():
     ('error_window', 0, 'error_window 0 must be at least 1'),
     ('rls_level_ticks', -1, 'rls_level_ticks -1 must be 0 \\(off\\) or a number of ticks'),
     ('interval_margin', 0.2, 'interval_margin 0.2 must be in \\[0, 0.05\\]'),
-    ('interval_tail_floor', 1.0, 'interval_tail_floor 1.0 must be in \\[0, 1\\)')])
+    ('interval_tail_floor', 1.0, 'interval_tail_floor 1.0 must be in \\[0, 1\\)'),
+    ('interval_scale_power', 2.5, 'interval_scale_power 2.5 must be in \\[0, 2\\]')])
 def test_the_bands_windows_and_restart_ratio_are_checked_at_construction(name, value, message):
     settings = dataclasses.replace(SETTINGS, **{name: value})
     with pytest.raises(UserError, match=message):

@@ -205,17 +205,20 @@ def test_tracked_tails_keep_the_level_where_the_windows_errors_drift():
     assert np.all((errors.tails >= 0) & (errors.tails <= 0.5))
 
 
-def _tracked_coverage(truth, margin, p=2, floor=0.0, seen=None):
+def _tracked_coverage(truth, margin, p=2, floor=0.0, seen=None, scale_power=0.0, covered=None):
     """Return the tracked band's coverage per step on the roll ``truth`` (forecast 0)."""
     errors = HorizonErrors(p=p, size=200, warmup=100, tracking=0.01, level=0.9, margin=margin,
-                           floor=floor)
+                           floor=floor, scale_power=scale_power)
     hits, pending = np.zeros(p), {}
     for tick, value in enumerate(truth):
         errors.observe(tick, value)
         band = pending.pop(tick - p, None)
         if band is not None:
-            hits += (band[0] <= truth[tick - p + 1:tick + 1]) & (truth[tick - p + 1:tick + 1]
-                                                                 <= band[1])
+            held = (band[0] <= truth[tick - p + 1:tick + 1]) & (truth[tick - p + 1:tick + 1]
+                                                                <= band[1])
+            hits += held
+            if covered is not None:  # each served forecast's issue tick and steps held
+                covered.append((tick - p, held.mean()))
         errors.issue(tick, np.zeros(p))
         band = errors.band(np.zeros(p), 0.9)
         if band is not None:
@@ -244,7 +247,7 @@ def test_the_margin_aims_the_tails_above_the_level():
     assert np.all(np.abs(aimed - 0.91) <= 0.006), aimed
 
 
-def _bursty_roll(n=20000, seed=8):
+def _bursty_roll(n=20000, seed=8, bursts=False):
     """Return a narrow-band roll (10-tick period) with 40 bursts of 5x the sea, 5-15 s each."""
     rng = np.random.default_rng(seed)
     resonance = 2.0 * 0.97 * np.cos(2.0 * np.pi / 10.0)
@@ -252,7 +255,8 @@ def _bursty_roll(n=20000, seed=8):
     scale = np.ones(n)
     for start in rng.choice(n - 100, 40, replace=False):
         scale[start:start + rng.integers(50, 150)] = 5.0
-    return scale * roll / roll.std()
+    roll = scale * roll / roll.std()
+    return (roll, scale > 1.0) if bursts else roll
 
 
 def test_the_margin_makes_up_for_misses_beyond_the_kept_errors():
@@ -278,6 +282,35 @@ def test_the_floor_keeps_a_burst_from_driving_the_band_to_the_kept_errors_extrem
     assert abs(covered.mean() - 0.9) < 0.01, covered
     with pytest.raises(ValueError, match='floor 1.0 must be in'):
         HorizonErrors(p=2, size=5, warmup=1, floor=1.0)
+
+
+def test_errors_scaled_by_the_rolls_level_widen_the_band_in_the_bursts_and_narrow_it_between():
+    """interval_scale_power (issue 33): the band follows the roll's level, at its coverage."""
+    truth, burst = _bursty_roll(bursts=True)
+    raw, scaled, raw_held, scaled_held = [], [], [], []
+    plain, _ = _tracked_coverage(truth, 0.005, p=5, floor=0.1, seen=raw, covered=raw_held)
+    covered, errors = _tracked_coverage(truth, 0.005, p=5, floor=0.1, seen=scaled,
+                                        scale_power=0.5, covered=scaled_held)
+    assert errors.scale_power == 0.5 and errors.mean_level > 0
+    # a forecast issued in a burst (all 5 steps ahead inside it): covered more often when scaled
+    inside = [i for i, (tick, _) in enumerate(scaled_held) if burst[tick + 1:tick + 6].all()]
+    assert len(inside) > 2000
+    assert (np.mean([scaled_held[i][1] for i in inside])
+            > np.mean([raw_held[i][1] for i in inside]) + 0.02)
+    # between the bursts (no step of its horizon or of the 5 before it in one): as often
+    # covered and narrower; narrower on the whole (0.85x here), at the same mean coverage
+    between = [i for i, (tick, _) in enumerate(scaled_held) if not burst[tick - 5:tick + 6].any()]
+    assert abs(np.mean([scaled_held[i][1] for i in between])
+               - np.mean([raw_held[i][1] for i in between])) < 0.005
+    widths = np.array([w for w, _ in scaled]) / np.array([w for w, _ in raw])
+    assert np.median(widths[between]) < 0.95
+    assert np.mean([w for w, _ in scaled]) < 0.9 * np.mean([w for w, _ in raw])
+    assert abs(covered.mean() - 0.9) < 0.01 and abs(plain.mean() - 0.9) < 0.01, (covered, plain)
+    # a roll of exactly zero divides by the floor, not by zero; a power above 2 is refused
+    calm, _ = _tracked_coverage(np.zeros(400), 0.005, scale_power=0.5)
+    assert np.all(np.isfinite(calm))
+    with pytest.raises(ValueError, match='scale_power 2.5 must be in'):
+        HorizonErrors(p=2, size=5, warmup=1, scale_power=2.5)
 
 
 def test_tracking_off_is_the_plain_band_and_a_new_level_starts_the_tails_again():
