@@ -132,10 +132,11 @@ def test_the_window_starts_again_from_the_recent_errors_when_their_scale_departs
 
 @settings(max_examples=60, deadline=None)
 @given(st.lists(st.tuples(st.integers(-5, 200), st.floats(-1e6, 1e6), st.booleans()),
-                max_size=300))
-def test_any_tick_sequence_costs_one_bounded_step_and_stays_finite(events):
+                max_size=300), st.sampled_from([0.0, 0.5, 2.0]))
+def test_any_tick_sequence_costs_one_bounded_step_and_stays_finite(events, scale_power):
     """Ticks that jump, repeat or go back: each call does O(p) work, counts stay bounded."""
-    errors = HorizonErrors(p=4, size=16, warmup=2, recent=5, restart_ratio=2.0)
+    errors = HorizonErrors(p=4, size=16, warmup=2, recent=5, restart_ratio=2.0, tracking=0.05,
+                           floor=0.1, scale_power=scale_power)
     for tick, value, issue in events:
         before = errors.count
         errors.observe(tick, value)
@@ -144,6 +145,7 @@ def test_any_tick_sequence_costs_one_bounded_step_and_stays_finite(events):
         assert errors.count - before in (0, 1)
     assert errors.count <= len(events)
     assert np.isfinite(errors.vectors()).all()
+    assert math.isfinite(errors.scale_now) and errors.scale_now > 0
     if errors.ready:
         lower, upper = errors.band(np.zeros(4), 0.9)
         assert (lower <= upper).all()
