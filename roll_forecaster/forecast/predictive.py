@@ -26,7 +26,7 @@ t+1..t+p, with the correlation between the steps' errors kept. From them:
   docs/adaptive.md);
 - scaled by the roll's level (``scale_power`` > 0, 0.5 in the node; locally weighted
   conformal): each vector is kept divided by s = (L + Lbar) ** ``scale_power``, L the RMS of the
-  roll over the p ticks before its issue and of its forecast (4 s at 10 Hz, whatever the
+  roll over the p ticks before its issue and of its forecast (4 s at dt = 0.1 s, whatever the
   phase), Lbar the running mean of L over the last ~1000 issues; the band and the probabilities
   multiply the kept vectors by the s of the forecast they serve. The forecast's errors grow with
   the wave groups (on a 120 deg run their RMS went from 0.5 deg at 3 deg of roll to 1.5 deg at
