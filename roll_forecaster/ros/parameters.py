@@ -13,6 +13,7 @@ the transition with its reason; with ``autostart`` the process exits 2 with it),
 value set at run time.
 """
 
+import dataclasses
 import math
 import pathlib
 
@@ -28,16 +29,6 @@ from roll_forecaster.forecast.settings import (check_setting, MAX_INTERVAL_MARGI
 from roll_forecaster.ros import install
 
 DEFAULT_MODEL = 'convlstmpnet_d20_p20.pt'
-# Parameters that are settings of the ROS-free forecaster (roll_forecaster.forecast.settings).
-SETTINGS = ('runtime', 'gauge_names', 'channels', 'dt', 'lookback', 'horizon', 'input_settle',
-            'max_input_staleness', 'gap_factor', 'max_roll', 'max_wave_elevation',
-            'gauge_frozen_after', 'interval_level', 'max_future_stamp', 'rls_expert',
-            'rls_long', 'rls_stacked', 'rls_forgetting', 'rls_ridge', 'rls_warmup',
-            'mixture_discount', 'mixture_eta_scale', 'mixture_scale_free', 'mixture_warmup',
-            'mixture_floor', 'mixture_scale_discount', 'rls_restart_ratio', 'rls_level_ticks',
-            'error_window', 'probability_window', 'interval_warmup', 'interval_tracking',
-            'interval_margin', 'interval_tail_floor', 'interval_scale_power',
-            'band_restart_ratio', 'roll_limits')
 DEFAULT_EXPERTS = list(SHIPPED_EXPERTS)
 DEFAULT_ROLL_LIMITS = [math.radians(5.0), math.radians(10.0)]
 DEFAULTS = Settings()
@@ -196,6 +187,10 @@ PARAMETERS = {
     'diagnostics_period': (1.0, _descriptor(
         's between /diagnostics messages', read_only=False, low=0.1, high=60.0)),
 }
+# The parameters that are settings of the ROS-free forecaster (roll_forecaster.forecast.settings):
+# every field of Settings with a parameter of its name, so a new setting is named in Settings and
+# in PARAMETERS only.
+SETTINGS = tuple(field.name for field in dataclasses.fields(Settings) if field.name in PARAMETERS)
 
 
 def check_parameter(name, value, meta=None):
