@@ -61,6 +61,7 @@ import numpy as np
 NO_TICK = np.iinfo(np.int64).min  # an empty slot of the rings: no grid tick is this
 LEVEL_MEMORY = 0.999  # the running mean level Lbar: discounted by this per issued forecast
 LEVEL_FLOOR = 1e-4  # rad: s never divides by less than this (a roll of exactly zero)
+MAX_SCALE_POWER = 2.0  # the errors' scale (L + Lbar) ** power: at most this power
 
 
 class HorizonErrors:
@@ -87,8 +88,8 @@ class HorizonErrors:
         if not 0.0 <= floor < 1.0:
             raise ValueError(f'floor {floor} must be in [0, 1) (a fraction of the target)')
         self.floor = float(floor)
-        if not 0.0 <= scale_power <= 2.0:
-            raise ValueError(f'scale_power {scale_power} must be in [0, 2]')
+        if not 0.0 <= scale_power <= MAX_SCALE_POWER:
+            raise ValueError(f'scale_power {scale_power} must be in [0, {MAX_SCALE_POWER:g}]')
         self.scale_power = float(scale_power)
         self.tails = np.empty((2, self.p))  # tracked miscoverage of the lower and upper tail
         self.level = float(level)

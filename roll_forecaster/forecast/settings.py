@@ -14,6 +14,7 @@ from roll_forecaster import ALL_CHANNELS, CHANNELS, GAUGES
 from roll_forecaster.data import input_checks
 from roll_forecaster.data.gaps import DEFAULT_MAX_GAP, GAP_FACTOR
 from roll_forecaster.forecast import runtime
+from roll_forecaster.forecast.predictive import MAX_SCALE_POWER
 
 # The shipped expert set: the all-heading model (where the mixture starts) and the per-heading
 # ones (files under models/, installed to share/roll_forecaster/models/).
@@ -21,7 +22,6 @@ SHIPPED_EXPERTS = ('convlstmpnet_d20_p20.pt', 'convlstmpnet_d20_p20_h150.pt',
                    'convlstmpnet_d20_p20_h120.pt', 'convlstmpnet_d20_p20_h090.pt')
 MAX_ROLL_LIMITS = 8  # limits of the exceedance output, at most
 MAX_INTERVAL_MARGIN = 0.05  # of coverage: the band's tracked tails aim at most this far above
-MAX_SCALE_POWER = 2.0  # the errors' scale (L + Lbar) ** power: at most this power
 
 
 @dataclass
