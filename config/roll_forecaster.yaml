@@ -23,7 +23,7 @@
     probability_window: 200         # the newest of them: the exceedance probabilities' (20 s)
     interval_warmup: 100            # of them matured before the band and probabilities use them
     interval_tracking: 0.01         # gain of the band's tracked tails per step (0: plain window quantiles)
-    interval_margin: 0.005          # the tracked tails aim at interval_level + this
+    interval_margin: 0.004          # the tracked tails aim at interval_level + this
     interval_tail_floor: 0.1        # no tracked tail goes below this fraction of its target
     interval_scale_power: 0.5       # errors scaled by (roll level + its mean) ** this (0: raw)
     band_restart_ratio: 3.0         # the band starts again from the newest 200 errors if their MSE is 3x off

@@ -11,19 +11,21 @@ t+1..t+p, with the correlation between the steps' errors kept. From them:
   finite-sample conformal ranks floor((n + 1)(1 - level)/2) and ceil((n + 1)(1 + level)/2);
   with ``tracking`` > 0 each tail's miscoverage per step is tracked instead (adaptive conformal
   inference, Gibbs and Candes 2021): each issued forecast keeps the band it was issued with (the
-  kept errors' order statistics at each step's tracked tails); when its vector matures, each
-  tail moves by ``tracking`` x (its target (1 - level - margin)/2 minus 1 if the error fell
+  kept errors' order statistics at each step's tracked tails); when the truth of its step j
+  comes (j ticks after its issue, not p: the step's feedback as soon as it exists), the tails of
+  step j move by ``tracking`` x (their target (1 - level - margin)/2 minus 1 if the truth fell
   beyond that tail, else 0), kept within [``floor`` x target, 1/2] (a floor of 0: the kept
   errors' whole range; 0.1 in the node: at 90 % their 0.46 % and 99.54 % quantiles .. their
-  median). While a tail stays inside those limits, its miss frequency over any T matured
-  vectors is within (1/2 + tracking) / (tracking T) of its target, whatever the errors do
-  (their bound): the band keeps its level when the window's errors are not exchangeable with
-  the next ones (errors correlated in time, a sea that changes). A tail held at its floor (a
-  burst of misses) forgets the misses the limit cuts off, so the band covers less than its
-  target in the long run; ``margin`` (a fraction of coverage, 0.005 in the node) makes up for
-  them: the tails aim at level + margin. The floor keeps a burst from driving a tail to the kept
-  errors' extreme, which widened the band for the minutes it took to come back (issue 33,
-  docs/adaptive.md);
+  median). While a tail stays inside those limits, its miss frequency over any T forecasts
+  whose step's truth came is within (1/2 + tracking) / (tracking T) of its target, whatever the
+  errors do (their bound): the band keeps its level when the window's errors are not
+  exchangeable with the next ones (errors correlated in time, a sea that changes). A tail held
+  at its floor (a burst of misses) forgets the misses the limit cuts off, so the band covers
+  less than its target in the long run; ``margin`` (a fraction of coverage, 0.004 in the node)
+  makes up for them: the tails aim at level + margin. The floor keeps a burst from driving a
+  tail to the kept errors' extreme, which widened the band for the minutes it took to come back
+  (issue 33, docs/adaptive.md). Moving step j's tails j ticks after the issue instead of p, the
+  early steps answer a wave group while it lasts, and fewer misses reach a tail at its floor;
 - scaled by the roll's level (``scale_power`` > 0, 0.5 in the node; locally weighted
   conformal): each vector is kept divided by s = (L + Lbar) ** ``scale_power``, L the RMS of the
   roll over the p ticks before its issue and of its forecast (4 s at dt = 0.1 s, whatever the
@@ -146,7 +148,10 @@ class HorizonErrors:
     def observe(self, tick, truth):
         """Take the roll [rad] at ``tick``; the vector of tick - p matures if it is whole."""
         ring = len(self.truths)
+        again = self.truth_tick[tick % ring] == tick  # a tick served twice: its truth counted once
         self.truths[tick % ring], self.truth_tick[tick % ring] = truth, tick
+        if self.tracking and not again:
+            self._track(tick, truth)
         start = tick - self.p
         slot = start % ring
         if self.forecast_tick[slot] != start:
@@ -155,8 +160,6 @@ class HorizonErrors:
         slots = ticks % ring
         if (self.truth_tick[slots] == ticks).all():
             error = self.truths[slots] - self.forecasts[slot]
-            if self.tracking and self.banded[slot]:
-                self._track(error, self.issued[slot])
             self.errors[:, self.count % self.size] = error / self.scales[slot]
             self.energy[self.count % self.size] = np.dot(error, error) / self.p
             self.count += 1
@@ -225,11 +228,24 @@ class HorizonErrors:
         offsets = np.stack((ordered[steps, low - 1], ordered[steps, high - 1]))
         return offsets * self.scale_now if self.scale_power else offsets
 
-    def _track(self, error, issued):
-        """Move each step's tracked tails by whether the band ``issued`` held ``error``."""
+    def _track(self, tick, truth):
+        """
+        Move the tails of each step j whose truth is ``truth``: the forecast of tick - j's (O(p)).
+
+        Each forecast issued with the tracked band meets the truth of its step j once, at tick
+        + j; whether the band it was issued with held it moves that step's two tails.
+        """
+        ring = len(self.truths)
+        issued_at = tick - self.offsets  # step j of the forecast of tick - j is due now
+        slots = issued_at % ring
+        due = (self.forecast_tick[slots] == issued_at) & self.banded[slots]
+        if not due.any():
+            return
+        slots, steps = slots[due], self.offsets[due] - 1
+        error = truth - self.forecasts[slots, steps]
         target = self.target
-        self.tails[0] += self.tracking * (target - (error < issued[0]))
-        self.tails[1] += self.tracking * (target - (error > issued[1]))
+        self.tails[0, steps] += self.tracking * (target - (error < self.issued[slots, 0, steps]))
+        self.tails[1, steps] += self.tracking * (target - (error > self.issued[slots, 1, steps]))
         np.clip(self.tails, self.floor * target, 0.5, out=self.tails)  # the floor .. the median
 
     def band(self, forecast, level):

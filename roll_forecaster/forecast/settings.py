@@ -79,7 +79,7 @@ class Settings:
     interval_tracking: float = 0.01
     # The tracked tails aim at interval_level + interval_margin: a tail held at its floor
     # forgets the misses beyond it, and the band would cover less than it says.
-    interval_margin: float = 0.005
+    interval_margin: float = 0.004
     # No tracked tail goes below this fraction of its target: after a burst of misses the band
     # stops at the kept errors' 0.46 % / 99.54 % quantiles (at 90 %), not at their extremes.
     interval_tail_floor: float = 0.1

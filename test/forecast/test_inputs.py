@@ -81,7 +81,7 @@ def test_no_model_runs_the_rls_experts_alone_with_the_dt_lookback_and_horizon_gi
     assert 200 < kept < SETTINGS.error_window
     assert forecaster.interval_source() == (
         f'the last {kept} whole-horizon errors, level=0.9, probabilities from the newest 200, '
-        "tails tracked (gain 0.01, aiming at 0.905), scaled by the roll's level to the power 0.5")
+        "tails tracked (gain 0.01, aiming at 0.904), scaled by the roll's level to the power 0.5")
 
 
 def test_without_a_model_or_an_rls_expert_there_is_nothing_to_forecast_with():

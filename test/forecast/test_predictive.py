@@ -231,6 +231,25 @@ def _tracked_coverage(truth, margin, p=2, floor=0.0, seen=None, scale_power=0.0,
     return hits / served, errors
 
 
+def test_each_steps_tails_move_when_its_truth_comes_once():
+    """Step j's tails move j ticks after the issue (not p), once per forecast and step."""
+    errors = HorizonErrors(p=3, size=10, warmup=1, tracking=0.01, level=0.9)
+    for tick in range(5):  # errors of 0; the band serves from tick 3 on (one vector matured)
+        errors.observe(tick, 0.0)
+        errors.issue(tick, np.zeros(3))
+    start, target = errors.tails.copy(), errors.target
+    errors.observe(5, 1.0)  # above the band: step 1 of tick 4's, step 2 of tick 3's forecast
+    expected = start.copy()
+    expected[:, :2] += 0.01 * target
+    expected[1, :2] -= 0.01
+    np.testing.assert_allclose(errors.tails, expected)  # step 3's (tick 2's) had no band
+    errors.observe(5, 1.0)  # the same tick served again: its truth counts once
+    np.testing.assert_allclose(errors.tails, expected)
+    errors.issue(5, np.zeros(3))
+    errors.observe(6, 0.0)  # held by each band due (ticks 5, 4, 3): each tail rises
+    np.testing.assert_allclose(errors.tails, expected + 0.01 * target)
+
+
 def test_the_margin_aims_the_tails_above_the_level():
     """interval_margin (issue 33): the tails aim at level + margin, from the start and restarts."""
     errors = HorizonErrors(p=2, size=50, warmup=10, tracking=0.02, level=0.9, margin=0.01)
@@ -266,7 +285,7 @@ def test_the_margin_makes_up_for_misses_beyond_the_kept_errors():
     truth = _bursty_roll()
     plain, _ = _tracked_coverage(truth, 0.0, p=5)
     aimed, _ = _tracked_coverage(truth, 0.01, p=5)
-    assert plain.mean() < 0.896  # each forecast's misses count p ticks late, past the clip
+    assert plain.mean() < 0.896  # a run of misses drives a tail past its clip at 0
     assert aimed.mean() > plain.mean() + 0.005
     assert abs(aimed.mean() - 0.9) < abs(plain.mean() - 0.9)
 
