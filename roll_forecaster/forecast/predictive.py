@@ -25,7 +25,7 @@ t+1..t+p, with the correlation between the steps' errors kept. From them:
   makes up for them: the tails aim at level + margin. The floor keeps a burst from driving a
   tail to the kept errors' extreme, which widened the band for the minutes it took to come back
   (issue 33, docs/adaptive.md). Moving step j's tails j ticks after the issue instead of p, the
-  early steps answer a wave group while it lasts, and fewer misses reach a tail at its floor;
+  early steps answer a run of misses within j ticks, and fewer misses reach a tail at its floor;
 - scaled by the roll's level (``scale_power`` > 0, 0.5 in the node; locally weighted
   conformal): each vector is kept divided by s = (L + Lbar) ** ``scale_power``, L the RMS of the
   roll over the p ticks before its issue and of its forecast (4 s at dt = 0.1 s, whatever the
