@@ -15,7 +15,7 @@
     mixture_eta_scale: 1.0          # exponential weights' rate in units of 1/(8 s)
     mixture_scale_free: true        # s: best expert's mean squared error per step (false: R^2)
     mixture_warmup: 20
-    mixture_floor: 0.001            # no weight below this fraction of the best's (a new best takes over fast)
+    mixture_floor: 0.001            # no competing expert's weight below this fraction of the best's (a new best takes over fast; one held out has none)
     mixture_scale_discount: 0.98    # the learning rate reads the best expert's recent (5 s) error
     rls_restart_ratio: 4.0          # an RLS expert 4x the best member's recent MSE for 5 s starts again
     rls_level_ticks: 100            # RLS samples weighed by the roll's long mean square over its last 10 s'

@@ -124,8 +124,9 @@ class ExponentialWeights:
         self.held_out = tuple(held_out)  # experts that ``join`` later (a learner warming up)
         if not 0.0 <= floor < 1.0:
             raise ValueError(f'mixture floor {floor} is not in [0, 1)')
-        # The weight of an expert relative to the best's never falls below ``floor``: its lead
-        # in the losses the weights read is held at -ln(floor) / eta (0: no floor).
+        # The weight of a competing expert relative to the best's never falls below ``floor``:
+        # its lead in the losses the weights read is held at -ln(floor) / eta (0: no floor);
+        # one held out (``active`` False) has no weight.
         self.lead_cap = -math.log(floor) if floor > 0.0 else math.inf
         # The scale-free eta's MSE: discounted as the losses are, or faster (recent errors).
         self.scale_discount = self.discount if scale_discount is None else float(scale_discount)
@@ -199,6 +200,8 @@ class ExponentialWeights:
             over = excess > cap
             if over.any():
                 excess = np.minimum(excess, cap)
+                if not everyone:  # held out (warming up, restarted, non-finite): no weight
+                    excess[~self.active] = np.inf
                 self.lead[:, ready] = np.where(over & self.active[:, None],
                                                loss.min(axis=0) + cap, self.lead[:, ready])
         weights = np.exp(-eta * excess)

@@ -61,8 +61,8 @@ class Settings:
     mixture_eta_scale: float = 1.0
     mixture_scale_free: bool = True  # eta per step from the best expert's mean squared error
     mixture_warmup: int = 20  # matured truths per step before the weights move off the start
-    # No expert's weight falls below this fraction of the best's (0: none): when the sea
-    # changes, the expert that is best for the new one takes over within seconds.
+    # No competing expert's weight falls below this fraction of the best's (0: none; one held
+    # out has none): when the sea changes, the one best for the new sea takes over within seconds.
     mixture_floor: float = 1e-3
     # The scale-free eta reads the best expert's recent MSE, discounted per tick by this (50
     # ticks, 5 s: after a change the rate follows the new sea, not the old one's errors).

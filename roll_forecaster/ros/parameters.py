@@ -103,8 +103,9 @@ PARAMETERS = {
     'mixture_warmup': (DEFAULTS.mixture_warmup, _descriptor(
         'matured truths per step before the weights leave the first expert')),
     'mixture_floor': (DEFAULTS.mixture_floor, _descriptor(
-        "no expert's weight falls below this fraction of the best's (0: none); after a sea "
-        'change the expert best for the new sea takes over within seconds', low=0.0, high=0.1)),
+        "no competing expert's weight falls below this fraction of the best's (0: none; one "
+        'held out has none); after a sea change the expert best for the new sea takes over '
+        'within seconds', low=0.0, high=0.1)),
     'mixture_scale_discount': (DEFAULTS.mixture_scale_discount, _descriptor(
         "per-tick discount of the best expert's recent mean squared error that scales the "
         'learning rate (mixture_scale_free)', low=0.9, high=1.0)),

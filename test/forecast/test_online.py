@@ -224,6 +224,24 @@ def _ticks_until_the_new_best_leads(**options):
     return None
 
 
+def test_under_the_floor_a_held_out_or_non_finite_expert_still_has_no_weight():
+    """The floor holds the leads of the experts that compete; one held out is not among them."""
+    mixture = online.ExponentialWeights(4, 2, warmup=1, scale_free=True, held_out=(2,),
+                                        floor=1e-3, scale_discount=0.98)
+    rng = np.random.default_rng(3)
+    for tick in range(60):
+        truth = rng.normal()
+        broken = math.nan if tick == 30 else truth + 3.0  # expert 3 goes non-finite at 30
+        mixture.score_steps(None, np.array([[truth] * 2, [truth + 1.0] * 2, [5.0] * 2,
+                                            [broken] * 2]), truth)
+    assert mixture.weights[1] == pytest.approx(1e-3 * mixture.weights[0])  # floored, in
+    assert (mixture.weights[2:] == 0.0).all()  # warming up, and out since its NaN
+    assert mixture.combine(np.array([[1.0] * 2, [1.0] * 2, [7.0] * 2, [math.nan] * 2])) == (
+        pytest.approx([1.0, 1.0]))
+    mixture.join(2)
+    assert mixture.active[2] and mixture.weights[2, 0] == 0.0  # level, until it is scored
+
+
 def test_the_floor_lets_the_expert_best_for_a_new_sea_take_over_within_ticks():
     """Count the ticks: with the floor and the recent scale, a new best leads at once."""
     fast = _ticks_until_the_new_best_leads(floor=1e-3, scale_discount=0.98)
