@@ -19,6 +19,9 @@
     mixture_scale_discount: 0.98    # the learning rate reads the best expert's recent (5 s) error
     rls_restart_ratio: 4.0          # an RLS expert 4x the best member's recent MSE for 5 s starts again
     rls_level_ticks: 100            # RLS samples weighed by the roll's long mean square over its last 10 s'
+    rls_refit_ratio: 3.0            # the roll's long mean square 3x its last 30 s' (the sea eased): each RLS expert gets a copy
+    rls_refit_samples: 600          # fitted from its newest 600 samples (60 s), beside it in the mixture
+    rls_refit_ticks: 300            # the recent mean square's ticks (30 s)
     error_window: 2000              # whole-horizon error vectors kept: the band's (200 s at dt 0.1 s)
     probability_window: 200         # the newest of them: the exceedance probabilities' (20 s)
     interval_warmup: 100            # of them matured before the band and probabilities use them

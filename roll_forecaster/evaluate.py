@@ -109,6 +109,7 @@ def adaptive_setup(args):
         interval_scale_power=args.interval_scale_power,
         mixture_floor=args.mixture_floor, mixture_scale_discount=args.mixture_scale_discount,
         rls_restart_ratio=args.rls_restart_ratio, rls_level_ticks=args.rls_level_ticks,
+        rls_refit_ratio=args.rls_refit_ratio,
         roll_limits=tuple(float(v) for v in args.roll_limits.split(',')))
     return experts, settings
 
@@ -237,6 +238,8 @@ def main(argv=None):
                          help="the node's rls_restart_ratio (0: never)")
         sub.add_argument('--rls-level-ticks', type=int, default=Settings.rls_level_ticks,
                          help="the node's rls_level_ticks (0: the learners weigh samples alike)")
+        sub.add_argument('--rls-refit-ratio', type=float, default=Settings.rls_refit_ratio,
+                         help="the node's rls_refit_ratio (0: no copies of the learners)")
         sub.add_argument('--json', help='also write the scores here')
     args = parser.parse_args(argv)
     torch.set_num_threads(1)

@@ -96,6 +96,9 @@ def score_run(bag, model_paths, settings, factors=(1.0, 2.0)):
             'coverage_mean_spread': probability_score.mean_spread(
                 ((actual >= lower) & (actual <= upper)).mean(axis=1), BLOCK_HORIZONS * p),
             'width_ratio': sharpness['width_ratio_to_narrowest_constant'],
+            'rmse_deg': math.degrees(float(np.sqrt(np.mean((forecasts - actual) ** 2)))),
+            'refits': (forecaster.mixture.refit.fits  # the learners' copies fitted (an ease)
+                       if forecaster.mixture is not None and forecaster.mixture.refit else 0),
             'quiet_probability': np.array([made[k][3][:, -1] for k in scored]),  # [n, limits]
             'quiet': quiet, 'climatology': quiet_before.mean(axis=0)}
 
@@ -168,7 +171,9 @@ def report(results, level=0.9):
              'over steps (its chance spread: a block bootstrap of the forecasts), mean width / '
              'the narrowest constant band in hindsight (* all three '
              f"goals met: every step within {GOALS['step']:g}, the mean within "
-             f"{GOALS['mean']:g}, the width at most {GOALS['width']:g}x)", '',
+             f"{GOALS['mean']:g}, the width at most {GOALS['width']:g}x); the mixture's RMSE "
+             "over the same forecasts; how often the learners' copies were fitted (the sea "
+             'eased, or a deep lull: forecast.refit)', '',
              '| run | ' + ' | '.join(labels) + ' |', '|---' * (len(labels) + 1) + '|']
     for i, bag in enumerate(bags):
         cells = []
@@ -177,7 +182,9 @@ def report(results, level=0.9):
             steps = run['coverage_per_step']
             cells.append(f"{min(steps):.3f}-{max(steps):.3f}, {run['coverage_mean']:.3f} "
                          f"(±{run['coverage_mean_spread']:.3f}), "
-                         f"{run['width_ratio']:.3f}{' *' if _meets(run) else ''}")
+                         f"{run['width_ratio']:.3f}{' *' if _meets(run) else ''}; "
+                         f"RMSE {run['rmse_deg']:.4f} deg"
+                         + (f"; copies fitted {run['refits']}x" if run['refits'] else ''))
         lines.append(f'| {bag} | ' + ' | '.join(cells) + ' |')
     lines.append('| runs meeting all three | ' + ' | '.join(
         f"{sum(map(_meets, results[label]['runs']))} of {len(bags)}" for label in labels) + ' |')

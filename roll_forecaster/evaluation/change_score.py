@@ -24,6 +24,7 @@ from roll_forecaster.cli import UserError
 from roll_forecaster.data import bagio
 from roll_forecaster.evaluation import scoring
 from roll_forecaster.forecast import feed, live
+from roll_forecaster.forecast.inputs import REFIT_SUFFIX
 
 AFTER = 20.0  # s after the change ends: where the score starts
 WINDOW = 20.0  # s: the windows of the settling times
@@ -108,8 +109,13 @@ def score_change(changed_bag, steady_bag, model_paths, settings):
     p, dt = fc.p, fc.dt
     last = max((k - first) * dt for k in record)
     start = end + AFTER
+    mixture = fc.mixture
+    fitted = None if mixture is None else mixture.refit_tick
     result = {'change': change, 'score_from_s': start, 'experts': list(fc.names),
-              'restarts': fc.mixture.restarts if fc.mixture is not None else 0,
+              'restarts': mixture.restarts if mixture is not None else 0,
+              'refits': mixture.refit.fits if mixture is not None and mixture.refit else 0,
+              # s after the change ends (negative: before it ends) of the copies' last fit
+              'refit_s': None if fitted is None else (fitted - first) * dt - end,
               'band_restarts': fc.band.errors.restarts}
     spans = {}
     for name, (_, rec, tru, fir) in runs.items():
@@ -144,7 +150,8 @@ def _settling(runs, end, last, p, dt):
     _, s_record, s_truth, s_first = runs['steady']
     starts = np.arange(end, last - WINDOW + dt, 1.0)
     names = list(fc.names)
-    learners = [i for i, name in enumerate(names) if name.startswith('rls')]
+    learners = [i for i, name in enumerate(names)  # the learners; their copies are new
+                if name.startswith('rls') and not name.endswith(REFIT_SUFFIX)]
     final_ticks = [k for k in record if (k - first) * dt >= last - FINAL]
     final = np.mean([record[k][2] for k in final_ticks if record[k][2] is not None], axis=0)
     mixture_ok, weights_ok, rls_ok, band_ok = [], [], [], []
@@ -196,6 +203,9 @@ def report(result):
         f"band width {changed['band_width_deg']:.3f} deg (steady {steady['band_width_deg']:.3f})",
         f"settling after the change ends: mixture {seconds(s['mixture'])}, weights "
         f"{seconds(s['weights'])}, RLS experts {seconds(s['rls'])}, band {seconds(s['band'])}; "
-        f"RLS restarts {result['restarts']}, band restarts {result['band_restarts']}",
+        f"RLS restarts {result['restarts']}, band restarts {result['band_restarts']}; "
+        + ("the learners' copies not fitted" if result['refit_s'] is None else
+           f"the learners' copies fitted {result['refits']}x, last "
+           f"{result['refit_s']:.0f} s after the change ends"),
         f"roll std on the span: changed {changed['roll_std_deg']:.3f} deg, steady "
         f"{steady['roll_std_deg']:.3f} deg{other}"]

@@ -5,7 +5,8 @@ The adaptive mode's work at each tick: the experts, the in-situ learners and the
 once the inputs are chosen with more than one expert, or an RLS one (ROS-free). At tick k every
 expert forecasts from the window (``forecast``), the in-situ recursive-least-squares experts
 (``online.RecursiveLeastSquares``: the ARX on the window, the long ARX on two windows back to
-back, the stacked one on the window and the model experts' forecasts) join them, and the
+back, the stacked one on the window and the model experts' forecasts) join them, with their
+copies once the sea eases (``refit.Refit``: fitted from the learners' newest samples), and the
 mixture (``online.ExponentialWeights``, ``weighting``) combines them per step. ``learn`` scores
 the step-j forecasts of tick k - j against the roll of tick k, updates the weights and lets the
 learners take the window of tick k - p and its truths (the band and the probabilities have
@@ -18,7 +19,8 @@ import math
 import time
 
 import numpy as np
-from roll_forecaster.forecast import online
+from roll_forecaster.forecast import online, refit
+from roll_forecaster.forecast.inputs import REFIT_SUFFIX
 
 TIMINGS_KEPT = 10000  # learn durations held between two take_latencies calls, at most
 RESTART_HOLD = 50  # ticks a learner must stay far behind the best member before it restarts
@@ -31,7 +33,8 @@ class AdaptiveMixture:
     The experts' mixture and the in-situ learners, for windows of ``d`` ticks of ``channels``.
 
     ``expert_set`` runs the ``m`` model experts at once (``experts.ExpertSet``); ``names`` are
-    the mixture's members (the experts', then ``rls``, ``rls_long``, ``rls_stacked``), ``p``
+    the mixture's members (the experts', then ``rls``, ``rls_long``, ``rls_stacked``, then their
+    copies ``rls_refit``, ...), ``p``
     the horizon, ``roll_column`` the roll's column of the window, ``settings`` the forecaster's
     ``Settings`` (the learners' and the weights' constants, ``rls_warmup``).
     """
@@ -55,16 +58,23 @@ class AdaptiveMixture:
         # start or a dropout, it forecasts as the ARX does), one on the window and the model
         # experts' forecasts of the tick ('stacked': linear stacking, it nests the ARX too).
         self.learners = []
-        if 'rls' in names:
-            self.learners.append((m, online.RecursiveLeastSquares(
-                window_features, p, s.rls_forgetting, s.rls_ridge), 'window'))
-        if long:
-            self.learners.append((m + 1, online.RecursiveLeastSquares(
-                2 * window_features, p, s.rls_forgetting, s.rls_ridge), 'long'))
-        if stacked:
-            self.learners.append((n - 1, online.RecursiveLeastSquares(
-                window_features + m * p, p, s.rls_forgetting, s.rls_ridge), 'stacked'))
+        sizes = {'window': window_features, 'long': 2 * window_features,
+                 'stacked': window_features + m * p}
+        for name, kind in (('rls', 'window'), ('rls_long', 'long'), ('rls_stacked', 'stacked')):
+            if name in names:
+                self.learners.append((names.index(name), online.RecursiveLeastSquares(
+                    sizes[kind], p, s.rls_forgetting, s.rls_ridge), kind))
         self.rls = self.learners[0][1] if 'rls' in names else None
+        # The learners' copies (``refit``): members of the mixture beside them, held out, and
+        # silent until the sea eases and they are fitted from the learners' newest samples.
+        self.primaries = len(self.learners)
+        copied = [(names.index(names[index] + REFIT_SUFFIX), kind)
+                  for index, _, kind in self.learners if names[index] + REFIT_SUFFIX in names]
+        self.refit, self.refit_tick = None, None  # the tick of the copies' last fit
+        if copied:
+            self.refit = refit.Refit([sizes[kind] for _, kind in copied], p, s)
+            self.learners += [(index, copy, kind) for (index, kind), copy in
+                              zip(copied, self.refit.copies)]
         self.weighting = online.ExponentialWeights(
             n, p, s.mixture_discount, s.mixture_eta_scale, s.mixture_warmup,
             scale_free=s.mixture_scale_free, held_out=tuple(i for i, _, _ in self.learners),
@@ -106,8 +116,11 @@ class AdaptiveMixture:
             if known:
                 self.ring_long[slot, :len(features)] = self.ring_features[earlier]
                 self.ring_long[slot, len(features):] = features
-        for index, learner, kind in self.learners:
-            if kind == 'long':
+        silent = self.refit is not None and not self.refit.armed
+        for position, (index, learner, kind) in enumerate(self.learners):
+            if silent and position >= self.primaries:  # the copies, not fitted yet
+                predictions[index] = 0.0
+            elif kind == 'long':
                 predictions[index] = (learner.predict(self.ring_long[slot])
                                       if self.ring_long_valid[slot] else predictions[index - 1])
             else:
@@ -146,18 +159,28 @@ class AdaptiveMixture:
             slots, columns = slots[matured], self.steps[matured] - 1
             self.weighting.score_steps(columns, self.ring_predictions[slots, :, columns].T, truth)
         weight = self._sample_weight(truth) if self.level_gains else 1.0
+        if self.refit is not None and self.refit.watch(truth):  # the sea eased: copies in
+            self.refit_tick = tick
+            for index, copy, _ in self.learners[self.primaries:]:
+                if copy.updates >= self.rls_warmup:
+                    self.weighting.join(index)
         slot = (tick - self.p) % size
         if self.learners and self.ring_valid[slot] and self.ring_tick[slot] == tick - self.p:
             target = roll[-self.p:]
-            for index, learner, kind in self.learners:
+            learners = (self.learners if self.refit is not None and self.refit.armed
+                        else self.learners[:self.primaries])
+            for position, (index, learner, kind) in enumerate(learners):
                 if kind == 'long':
                     if not self.ring_long_valid[slot]:
                         continue
-                    learner.update(self.ring_long[slot], target, weight)
+                    features = self.ring_long[slot]
                 else:
-                    learner.update(self._learner_features(
+                    features = self._learner_features(
                         self.ring_features[slot], self.ring_predictions[slot],
-                        kind == 'stacked'), target, weight)
+                        kind == 'stacked')
+                learner.update(features, target, weight)
+                if self.refit is not None and position < self.primaries:
+                    self.refit.keep(position, features, target, weight)
                 if learner.updates == self.rls_warmup:
                     self.weighting.join(index)
                 elif learner.updates == 0:  # it reset: out until it has warmed up again
@@ -242,6 +265,8 @@ class AdaptiveMixture:
             learner.reset()
         self.slow_level = self.fast_level = 0.0  # the sample weights start again with them
         self.level_count = 0
+        if self.refit is not None:
+            self.refit.reset()
         self.weighting.reset()
 
     @property

@@ -12,6 +12,8 @@ forecaster chooses its model's inputs at construction.
 
 import dataclasses
 
+REFIT_SUFFIX = '_refit'  # a learner's copy, fitted when the sea eases: 'rls' -> 'rls_refit'
+
 
 class SettleWatch:
     """The first ``settle`` seconds of IMU stamps since the grid (re)started."""
@@ -51,7 +53,9 @@ class Choice:
     experts: list  # the model experts that run on them
     channels: tuple  # the grid's channels: those some expert (or an RLS one) reads
     d: int  # the windows' look-back
-    names: list  # the mixture's members: the experts', then 'rls', 'rls_long', 'rls_stacked'
+    # The mixture's members: the experts', then 'rls', 'rls_long', 'rls_stacked', then the
+    # learners' copies ('rls_refit', ...: forecast.refit) where rls_refit_ratio is not 0.
+    names: list
     long: bool  # the long RLS expert joins
     stacked: bool  # the stacked RLS expert joins
     rls: bool  # an in-situ RLS expert (any kind) runs
@@ -89,6 +93,8 @@ def choose(candidates, inputs, present, left_out, settings, p, adaptive):
     stacked = s.rls_stacked and bool(experts)  # without models it is the ARX again
     short = s.rls_expert or (s.rls_stacked and not stacked)
     long = bool(short and s.rls_long and d <= p)  # its first window is in the ring
-    names = ([e.name for e in experts] + (['rls'] if short else [])
-             + (['rls_long'] if long else []) + (['rls_stacked'] if stacked else []))
+    learners = ((['rls'] if short else []) + (['rls_long'] if long else [])
+                + (['rls_stacked'] if stacked else []))
+    copies = [name + REFIT_SUFFIX for name in learners] if s.rls_refit_ratio else []
+    names = [e.name for e in experts] + learners + copies
     return Choice(present, experts, channels, d, names, long, stacked, bool(rls))

@@ -99,6 +99,42 @@ class RecursiveLeastSquares:
         if not (math.isfinite(trace) and trace < RLS_RESET_TRACE * self.n / self.ridge):
             self._reset_counted()
 
+    def fit(self, features, targets, weights):
+        """
+        Start again from the prior and take the samples [N, n - 1], [N, p], [N] at once.
+
+        The same estimate as N ``update`` calls in order, solved in one pass: the information
+        f^N ridge I + sum_i f^(N-i) w_i x_i x_i^T and its right-hand side, by Cholesky (one
+        batch of BLAS work instead of N rank-one updates). Samples, weights or an information
+        matrix that is not finite and positive definite leave the prior (counted as a reset);
+        numpy's LAPACK, so nothing is imported at the first fit.
+        """
+        self.reset()
+        count = len(targets)
+        if not count:
+            return
+        x = np.empty((count, self.n))
+        x[:, :-1] = features
+        x[:, -1] = 1.0
+        discounts = self.forgetting ** np.arange(count - 1, -1, -1, dtype=np.float64)
+        scaled = x * (np.asarray(weights, dtype=np.float64) * discounts)[:, None]
+        information = x.T @ scaled
+        information[np.diag_indices(self.n)] += self.forgetting ** count * self.ridge
+        with np.errstate(all='ignore'):
+            try:
+                root = np.linalg.inv(np.linalg.cholesky(information))  # L^-1: P = L^-T L^-1
+            except np.linalg.LinAlgError:  # not positive definite, or not finite
+                root = None
+            if root is not None:
+                covariance = root.T @ root
+                weights_fit = covariance @ (scaled.T @ targets)
+        if root is None or not (np.isfinite(weights_fit).all() and np.isfinite(covariance).all()):
+            self._reset_counted()
+            return
+        self.weights = weights_fit
+        self._q = np.asfortranarray(covariance)
+        self.updates = count
+
     def _reset_counted(self):
         self.resets += 1
         self.reset()

@@ -57,6 +57,12 @@ class Settings:
     # the last rls_level_ticks (0: every sample alike): after the sea eases, the calmer sea
     # counts as much per sample as the rougher one before it.
     rls_level_ticks: int = 100
+    # When the roll's mean square over the learners' memory reaches this many times that of
+    # the last rls_refit_ticks, each learner gets a copy fitted from its newest
+    # rls_refit_samples samples, beside it in the mixture (forecast.refit; 0: no copies).
+    rls_refit_ratio: float = 3.0
+    rls_refit_samples: int = 600
+    rls_refit_ticks: int = 300
     mixture_discount: float = 0.999
     mixture_eta_scale: float = 1.0
     mixture_scale_free: bool = True  # eta per step from the best expert's mean squared error
@@ -106,7 +112,10 @@ def check_setting(name, value, meta=None):
                     'roll among them')
     if name == 'rls_level_ticks' and not (isinstance(value, int) and value >= 0):
         return f'rls_level_ticks {value} must be 0 (off) or a number of ticks'
-    if name in ('horizon', 'lookback', 'rls_warmup', 'interval_warmup',
+    if name == 'rls_refit_ratio' and not (value == 0 or (math.isfinite(value) and value > 1)):
+        return f'rls_refit_ratio {value:g} must be 0 (no copies) or above 1'
+    if name in ('horizon', 'lookback', 'rls_warmup', 'interval_warmup', 'rls_refit_samples',
+                'rls_refit_ticks',
                 'error_window', 'probability_window') and not value >= 1:
         return f'{name} {value} must be at least 1'
     if name == 'band_restart_ratio' and not (value == 0.0 or value > 1.0):

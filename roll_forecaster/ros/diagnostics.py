@@ -128,7 +128,8 @@ class Diagnostics:
                     f'{math.degrees(r):.4f}' for r in fc.mixture.trailing_rmse())
                 if ready else 'none',
                 rls_resets=','.join(str(learner.resets) for _, learner, _ in fc.mixture.learners)
-                if ready and fc.mixture.learners else 'none')
+                if ready and fc.mixture.learners else 'none',
+                rls_refits=fc.mixture.refit.fits if ready and fc.mixture.refit else 0)
         jumps = fc.intake.assembler.jumps_forward - self.jumps_reported
         self.jumps_reported = fc.intake.assembler.jumps_forward
         channel = fc.intake.assembler.last_jump_channel

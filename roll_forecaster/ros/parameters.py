@@ -116,6 +116,16 @@ PARAMETERS = {
         "the RLS experts weigh each sample by the roll's mean square over their memory over "
         'that of the last this many ticks, within [1/10, 10] (after the sea eases the calmer '
         'sea counts as much per sample as the rougher one); 0: every sample alike')),
+    'rls_refit_ratio': (DEFAULTS.rls_refit_ratio, _descriptor(
+        "once the roll's mean square over the RLS experts' memory reaches this many times "
+        'that of the last rls_refit_ticks (the sea eased), each RLS expert gets a copy fitted '
+        'from its newest rls_refit_samples samples, beside it in the mixture (rls_refit, ...); '
+        'again only after the ratio fell below 1; 0: no copies', low=0.0, high=100.0)),
+    'rls_refit_samples': (DEFAULTS.rls_refit_samples, _descriptor(
+        "the newest samples each RLS expert's copy is fitted from (rls_refit_ratio)")),
+    'rls_refit_ticks': (DEFAULTS.rls_refit_ticks, _descriptor(
+        "ticks of the roll's recent mean square that rls_refit_ratio compares with the RLS "
+        "experts' memory")),
     'error_window': (DEFAULTS.error_window, _descriptor(
         'whole-horizon error vectors kept (the newest): the band comes from them')),
     'probability_window': (DEFAULTS.probability_window, _descriptor(

@@ -37,7 +37,9 @@ def test_evaluate_change_scores_the_span_after_the_change_and_the_settling(tmp_p
                                             / result['steady']['rmse_deg'])
     assert set(result['settling_s']) == {'mixture', 'weights', 'rls', 'band'}
     assert result['band_restarts'] >= 0 and 'band restarts' in printed
-    assert result['experts'] == ['rls', 'rls_long', 'rls_stacked'][:len(result['experts'])]
+    assert result['experts'] == ['rls', 'rls_long', 'rls_refit', 'rls_long_refit']
+    assert result['refits'] >= 0 and "the learners' copies" in printed
+    assert result['refit_s'] is None or result['refits'] >= 1
     assert result['same_waves'] and result['steady']['roll_std_deg'] > 0  # a turn: same waves
     assert 'roll std on the span' in printed and 'another wave train' not in printed
     with pytest.raises(UserError, match='no sea change'):

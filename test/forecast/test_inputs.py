@@ -54,7 +54,8 @@ def test_an_imu_and_one_gauge_leave_out_the_models_that_need_three():
     forecaster, made = run(REPO_MODELS, samples)
     assert forecaster.inputs_present == ('roll', 'wave_bow')
     assert forecaster.channels == ('roll', 'wave_bow')
-    assert forecaster.names == ['rls', 'rls_long']  # no stacking without models
+    # no stacking without models; the copies of the two learners (forecast.refit)
+    assert forecaster.names == ['rls', 'rls_long', 'rls_refit', 'rls_long_refit']
     assert set(forecaster.left_out) == {name[:-3] for name in SHIPPED_EXPERTS}
     assert all(why == 'needs wave_port, wave_starboard (no samples)'
                for why in forecaster.left_out.values())
@@ -67,7 +68,8 @@ def test_no_model_runs_the_rls_experts_alone_with_the_dt_lookback_and_horizon_gi
     settings = dataclasses.replace(SETTINGS, dt=0.2, lookback=10, horizon=10)
     forecaster, made = run([], samples, settings)
     assert (forecaster.dt, forecaster.d, forecaster.p) == (0.2, 10, 10)
-    assert forecaster.meta['arch'] == 'rls' and forecaster.names == ['rls', 'rls_long']
+    assert forecaster.meta['arch'] == 'rls' and forecaster.names == [
+        'rls', 'rls_long', 'rls_refit', 'rls_long_refit']
     first = min(made)
     # Nothing before the RLS experts have learnt from rls_warmup matured windows.
     assert forecaster.warming_up >= SETTINGS.rls_warmup

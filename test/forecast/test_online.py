@@ -124,16 +124,19 @@ def test_the_adaptive_forecaster_is_deterministic_and_bounded_per_tick(tmp_path)
         out = []
         feed.drive(forecaster, _samples(),
                    lambda fc: out.append((fc.tick, fc.roll, fc.interval())))
-        assert forecaster.names == ['a', 'b', 'rls', 'rls_stacked']
+        assert forecaster.names == ['a', 'b', 'rls', 'rls_stacked', 'rls_refit',
+                                    'rls_stacked_refit']  # and their copies (forecast.refit)
         runs.append(out)
     assert runs[0] == runs[1] and len(runs[0]) > 300
     assert forecaster.mixture.weighting.scored.min() > 300  # every step's forecasts met truth
     weights = forecaster.expert_weights()
-    assert np.allclose(weights.sum(axis=0), 1.0) and weights.shape == (4, forecaster.p)
+    assert np.allclose(weights.sum(axis=0), 1.0) and weights.shape == (6, forecaster.p)
     # Both least-squares experts learnt from every matured window; the stacked one's regressors
-    # are the window and the two models' p-step forecasts.
-    (_, rls, _), (_, stacked, _) = forecaster.mixture.learners
-    assert rls.updates == stacked.updates > 200 and forecaster.mixture.weighting.active.all()
+    # are the window and the two models' p-step forecasts. The sea never eased: their copies
+    # were never fitted, are held out and have no weight.
+    (_, rls, _), (_, stacked, _), *copies = forecaster.mixture.learners
+    assert rls.updates == stacked.updates > 200 and forecaster.mixture.weighting.active[:4].all()
+    assert [c.updates for _, c, _ in copies] == [0, 0] and (weights[4:] == 0.0).all()
     assert stacked.n == forecaster.d * len(forecaster.channels) + 2 * forecaster.p + 1
     # The band is the errors' equal-tailed interval: ordered, and around the forecast once
     # its errors are unbiased; these toy models' are not, so only the order is checked.
