@@ -121,7 +121,7 @@ def plot(path, recording, bag, score, dt, p, title, names=None, limits=DEMO_LIMI
                  color=style, lw=0.9, label=f'live forecast {step * dt:g} s ahead')
     top.set_xlim(0, (ticks[-1] - ticks[0]) * dt)
     top.set(xlabel='bag time [s]', ylabel='roll [deg]')
-    top.set_title(textwrap.fill(title, 110), fontsize=10)  # the mixture names its 7 experts
+    top.set_title(textwrap.fill(title, 110), fontsize=10)  # the mixture names its members
     top.legend(loc='upper right', fontsize=8)
     if tables:
         quiet = axes['quiet']

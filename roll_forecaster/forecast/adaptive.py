@@ -70,6 +70,8 @@ class AdaptiveMixture:
         self.primaries = len(self.learners)
         copied = [(names.index(names[index] + REFIT_SUFFIX), kind)
                   for index, _, kind in self.learners if names[index] + REFIT_SUFFIX in names]
+        if len(copied) not in (0, self.primaries):  # ``refit.keep`` counts by position
+            raise ValueError(f'members {names}: every RLS expert has a copy, or none does')
         self.refit, self.refit_tick = None, None  # the tick of the copies' last fit
         if copied:
             self.refit = refit.Refit([sizes[kind] for _, kind in copied], p, s)
