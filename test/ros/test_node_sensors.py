@@ -87,7 +87,8 @@ def test_default_node_on_an_imu_and_a_5_hz_gauge(colcon_install, runs, probe, tm
     assert 'expert convlstmpnet_d20_p20 left out: needs wave_port, wave_starboard' in log
     values = {kv.key: kv.value for kv in model[-1].values}
     assert values['inputs_present'] == 'roll,wave_bow'
-    assert values['experts'] == 'rls,rls_long'
+    assert values['experts'] == 'rls,rls_long,rls_refit,rls_long_refit'  # and their copies
+    assert values['rls_refits'] == '0'  # a steady sea: never fitted
     assert values['experts_left_out'].count('needs wave_port, wave_starboard') == 4
     assert any(s.message.startswith('warming up: RLS ') for s in model)
 
