@@ -106,13 +106,22 @@ class RecursiveLeastSquares:
         The same estimate as N ``update`` calls in order, solved in one pass: the information
         f^N ridge I + sum_i f^(N-i) w_i x_i x_i^T and its right-hand side, by Cholesky (one
         batch of BLAS work instead of N rank-one updates). Samples, weights or an information
-        matrix that is not finite and positive definite leave the prior (counted as a reset);
-        numpy's LAPACK, so nothing is imported at the first fit.
+        matrix that is not finite and positive definite leave the prior (counted as a reset).
+        numpy's LAPACK at one BLAS thread (``threadpoolctl``, which the node has loaded for its
+        diagnostics long before the first fit).
         """
+        from threadpoolctl import threadpool_limits
         self.reset()
         count = len(targets)
         if not count:
             return
+        # One BLAS thread, whatever the process holds: a threaded product or factorisation sums
+        # in another order, and the node (one thread) and an offline tool (its own threads)
+        # would part by 1e-9 rad after the fit; so they agree to the bit.
+        with threadpool_limits(limits=1, user_api='blas'):
+            self._fit(features, targets, weights, count)
+
+    def _fit(self, features, targets, weights, count):
         x = np.empty((count, self.n))
         x[:, :-1] = features
         x[:, -1] = 1.0

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from roll_forecaster.forecast import adaptive, online, refit
 from roll_forecaster.forecast.settings import check_setting, Settings
+import threadpoolctl
 
 
 def _regression(rng, count, n=12, p=4):
@@ -31,6 +32,21 @@ def test_one_batch_fit_is_the_updates_in_order():
     batch.update(x[5], y[7], 2.0)
     one_by_one.update(x[5], y[7], 2.0)
     assert np.allclose(batch.weights, one_by_one.weights, rtol=1e-8, atol=1e-10)
+
+
+def test_a_batch_fit_is_the_same_bits_whatever_threads_the_process_holds():
+    """The node runs one BLAS thread, an offline tool its own: the fit must not tell them apart."""
+    rng = np.random.default_rng(5)
+    x, y, w = _regression(rng, 600, n=160, p=20)
+    fitted = []
+    for threads in (1, 2, None):
+        rls = online.RecursiveLeastSquares(160, 20, forgetting=0.9999, ridge=1e-6)
+        with threadpoolctl.threadpool_limits(limits=threads, user_api='blas'):
+            rls.fit(x, y, w)
+        fitted.append((rls.weights, rls.covariance))
+    for weights, covariance in fitted[1:]:
+        assert np.array_equal(weights, fitted[0][0])
+        assert np.array_equal(covariance, fitted[0][1])
 
 
 @pytest.mark.parametrize('bad', ['nan sample', 'inf weight'])
