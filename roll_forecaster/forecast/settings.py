@@ -21,6 +21,7 @@ from roll_forecaster.forecast.predictive import MAX_SCALE_POWER
 SHIPPED_EXPERTS = ('convlstmpnet_d20_p20.pt', 'convlstmpnet_d20_p20_h150.pt',
                    'convlstmpnet_d20_p20_h120.pt', 'convlstmpnet_d20_p20_h090.pt')
 MAX_ROLL_LIMITS = 8  # limits of the exceedance output, at most
+MAX_REFIT_SAMPLES = 20000  # samples kept per RLS expert for its copy, at most (memory)
 MAX_INTERVAL_MARGIN = 0.05  # of coverage: the band's tracked tails aim at most this far above
 
 
@@ -114,6 +115,8 @@ def check_setting(name, value, meta=None):
         return f'rls_level_ticks {value} must be 0 (off) or a number of ticks'
     if name == 'rls_refit_ratio' and not (value == 0 or (math.isfinite(value) and value > 1)):
         return f'rls_refit_ratio {value:g} must be 0 (no copies) or above 1'
+    if name == 'rls_refit_samples' and not value <= MAX_REFIT_SAMPLES:
+        return f'rls_refit_samples {value} must be at most {MAX_REFIT_SAMPLES} (kept per expert)'
     if name in ('horizon', 'lookback', 'rls_warmup', 'interval_warmup', 'rls_refit_samples',
                 'rls_refit_ticks',
                 'error_window', 'probability_window') and not value >= 1:

@@ -176,6 +176,7 @@ def test_after_the_sea_eases_the_copy_fitted_to_it_joins_and_the_mixture_follows
 @pytest.mark.parametrize('name, value, ok', [
     ('rls_refit_ratio', 0.0, True), ('rls_refit_ratio', 3.0, True),
     ('rls_refit_ratio', 1.0, False), ('rls_refit_ratio', math.inf, False),
-    ('rls_refit_samples', 0, False), ('rls_refit_ticks', 0, False)])
+    ('rls_refit_samples', 0, False), ('rls_refit_samples', 20001, False),
+    ('rls_refit_samples', 20000, True), ('rls_refit_ticks', 0, False)])
 def test_the_copies_settings_are_checked(name, value, ok):
     assert (check_setting(name, value) is None) == ok
