@@ -1,7 +1,18 @@
 """Synthetic roll series for tests: a damped oscillator driven by a random-phase wave sum."""
+import math
+
 import numpy as np
 from roll_forecaster import CHANNELS
 from roll_forecaster.data.dataset import save_series, Series
+
+
+def ar2(n, theta, rng, radius=0.99):
+    """Return an AR(2) series (unit std): a lightly damped oscillation at ``theta`` rad/tick."""
+    a1, a2 = 2 * radius * math.cos(theta), -radius ** 2
+    x = np.zeros(n)
+    for k in range(2, n):
+        x[k] = a1 * x[k - 1] + a2 * x[k - 2] + rng.normal(0, 0.01)
+    return x / x.std()
 
 
 def oscillator_series(n=800, dt=0.1, seed=0, amplitude=0.1, heading=90.0):

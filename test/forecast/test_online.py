@@ -9,7 +9,7 @@ from roll_forecaster.cli import UserError
 from roll_forecaster.forecast import adaptive, blas, feed, live, online
 from roll_forecaster.forecast.settings import Settings
 from roll_forecaster.training import artifact, engine, recipe
-from synthetic import oscillator_series
+from synthetic import ar2, oscillator_series
 
 
 def test_rls_without_forgetting_reaches_the_least_squares_solution():
@@ -255,15 +255,6 @@ def test_the_floor_lets_the_expert_best_for_a_new_sea_take_over_within_ticks():
         online.ExponentialWeights(2, 1, floor=1.0)
 
 
-def _ar2(n, theta, rng, radius=0.99):
-    """Return an AR(2) series: a lightly damped oscillation at ``theta`` rad per tick."""
-    a1, a2 = 2 * radius * math.cos(theta), -radius ** 2
-    x = np.zeros(n)
-    for k in range(2, n):
-        x[k] = a1 * x[k - 1] + a2 * x[k - 2] + rng.normal(0, 0.01)
-    return x / x.std()
-
-
 def _restarts_over(series, p=5, d=6, oracle_noise=0.3):
     """
     Drive an AdaptiveMixture of an oracle (the truth plus noise) and an RLS expert.
@@ -289,10 +280,10 @@ def _restarts_over(series, p=5, d=6, oracle_noise=0.3):
 
 def test_an_rls_expert_that_learnt_a_sea_gone_starts_again_once_and_rejoins():
     rng = np.random.default_rng(2)
-    steady = _ar2(6000, 0.3, rng)
+    steady = ar2(6000, 0.3, rng)
     restarts, updates, weight = _restarts_over(steady)
     assert restarts == 0 and updates > 5000 and weight > 0.5  # better than the oracle, kept
-    changed = np.concatenate([steady[:3000], _ar2(3000, math.pi - 0.3, rng)])
+    changed = np.concatenate([steady[:3000], ar2(3000, math.pi - 0.3, rng)])
     restarts, updates, weight = _restarts_over(changed)
     assert restarts == 1  # once: what it learnt after the restart is the new sea
     assert 2000 < updates < 3000 and weight > 0.5  # it rejoined and leads again

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from roll_forecaster.forecast import adaptive, online, refit
 from roll_forecaster.forecast.settings import check_setting, Settings
+from synthetic import ar2
 import threadpoolctl
 
 
@@ -113,14 +114,6 @@ def test_each_copy_is_fitted_from_the_newest_samples_its_learner_took():
     assert np.allclose(part.copies[0].weights, newest.weights, rtol=1e-6, atol=1e-8)
 
 
-def _ar2(n, theta, rng, radius=0.99):
-    a1, a2 = 2 * radius * math.cos(theta), -radius ** 2
-    x = np.zeros(n)
-    for k in range(2, n):
-        x[k] = a1 * x[k - 1] + a2 * x[k - 2] + rng.normal(0, 0.01)
-    return x / x.std()
-
-
 def _drive(series, settings, p=5, d=6):
     """Drive a mixture of an oracle (the truth plus noise) and the ARX; return the mixture."""
     rng = np.random.default_rng(1)
@@ -143,7 +136,7 @@ SETTINGS = Settings(rls_expert=True, rls_warmup=20, rls_forgetting=0.9999)
 
 
 def test_in_a_steady_sea_the_copy_is_silent_and_changes_no_forecast():
-    series = _ar2(5000, 0.3, np.random.default_rng(2))
+    series = ar2(5000, 0.3, np.random.default_rng(2))
     mixture, forecasts = _drive(series, SETTINGS)
     assert mixture.names[-1] == 'rls_refit' and mixture.refit.fits == 0
     assert mixture.refit_tick is None and not mixture.weighting.active[-1]
@@ -154,7 +147,7 @@ def test_in_a_steady_sea_the_copy_is_silent_and_changes_no_forecast():
 
 def test_after_the_sea_eases_the_copy_fitted_to_it_joins_and_the_mixture_follows():
     rng = np.random.default_rng(3)
-    series = np.concatenate([_ar2(6000, 0.3, rng), 0.2 * _ar2(3000, 0.6, rng)])
+    series = np.concatenate([ar2(6000, 0.3, rng), 0.2 * ar2(3000, 0.6, rng)])
     mixture, forecasts = _drive(series, SETTINGS)
     assert mixture.refit.fits == 1
     assert 6000 < mixture.refit_tick < 6000 + 600  # within a minute of 10 Hz ticks
