@@ -4,8 +4,11 @@ Feed recorded samples to a live forecaster exactly as the node's callbacks do (R
 ``drive`` is how the offline tools (``evaluate bag``, ``scoring.run_live_forecaster``) and the
 tests replay samples through ``roll_forecaster.forecast.live.LiveForecaster``: the same pushes
 in the same order, the same forecasts per sample (at most ``TICKS_PER_SAMPLE``, which the node
-takes too) and ``learn`` after each, so the forecasts equal the live ones.
+takes too) and ``learn`` after each, so the forecasts equal the live ones. At one BLAS thread,
+as the node runs (``roll_forecaster.threads``), whatever the tool's process holds.
 """
+
+from roll_forecaster.forecast import blas
 
 TICKS_PER_SAMPLE = 64  # forecasts the node (and ``drive``) takes after one sample, at most
 
@@ -21,7 +24,21 @@ def drive(forecaster, samples, on_forecast=None):
     complete no window held back until one does (``hold`` / ``release``), then ``forecast``
     until it returns None (at most ``TICKS_PER_SAMPLE`` times) with ``learn`` after each
     forecast, exactly as the node's callbacks do, so the forecasts equal the live ones.
+
+    Held to one BLAS thread (``threadpoolctl``) while it runs, as the node is: the per-tick
+    work is a few products on a few hundred numbers, where a second thread only spins and
+    takes a core from the tool's other workers (``evaluate calibration --jobs 2`` on this
+    2-core machine ran 2.2x as long with each worker's two threads); and a threaded product
+    may sum in another order than the node's. scipy's BLAS, which the learners load when the
+    inputs are chosen, is loaded first, so that the limit holds it too.
     """
+    from threadpoolctl import threadpool_limits
+    blas.routines()
+    with threadpool_limits(limits=1, user_api='blas'):
+        _drive(forecaster, samples, on_forecast)
+
+
+def _drive(forecaster, samples, on_forecast):
     rates = {}
     if 'roll_rate' in forecaster.inputs and 'roll_rate' in samples:
         rates = dict(zip(map(float, samples['roll_rate'][0]), map(float, samples['roll_rate'][1])))

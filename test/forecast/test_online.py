@@ -145,6 +145,30 @@ def test_the_adaptive_forecaster_is_deterministic_and_bounded_per_tick(tmp_path)
     assert all(all(lo <= hi for lo, hi in zip(*bounds)) for bounds in bounded)
 
 
+def test_an_offline_drive_runs_at_one_blas_thread_as_the_node_does(tmp_path):
+    """Whatever the tool's process holds: the same forecasts, and its threads back after."""
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    def blas_threads():
+        return {pool['num_threads'] for pool in threadpool_info() if pool['user_api'] == 'blas'}
+
+    models = [_model(tmp_path, 'a', 0), _model(tmp_path, 'b', 1)]
+    runs = []
+    for threads in (1, 2):
+        with threadpool_limits(limits=threads, user_api='blas'):
+            forecaster = live.LiveForecaster(models, Settings(rls_expert=True, rls_long=True))
+            during, out = set(), []
+
+            def keep(fc):
+                during.update(blas_threads())
+                out.append((fc.tick, fc.roll, fc.interval()))
+            feed.drive(forecaster, _samples(20.0), keep)
+            assert during == {1} and len(out) > 100
+            assert blas_threads() == {threads}  # the process's own limit again
+        runs.append(out)
+    assert runs[0] == runs[1]
+
+
 def test_learning_after_the_forecast_gives_the_numbers_learning_inside_it_does(tmp_path):
     """The node calls learn() after publishing; forecast() learns first when nobody did."""
     models = [_model(tmp_path, 'a', 0), _model(tmp_path, 'b', 1)]
