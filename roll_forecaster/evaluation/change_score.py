@@ -7,9 +7,11 @@ turn the steady run of the same seed at the new heading, for a ramp of Hs and Tp
 run's options with ``--change-from-start`` (a steady run of the new Tp draws other components,
 another wave train: the report says so). Both are driven through the node's ``LiveForecaster`` with
 their samples (``feed.drive``, what the node does), and scored on the same span: from ``after``
-seconds (20) after the change ends to the end of the run. Beside the RMSE, their ratio and the
-band's coverage per step, the settling times, in seconds after the change ends (on ``WINDOW``
-(20 s) windows moved by 1 s; None: not within the run):
+seconds (20) after the change ends to the end of the run. A third run, the steady one from the
+change's end on (``started_at_end``), is what the same forecaster reaches on that span with only
+the new sea's samples since the change ended: how much of the gap the samples allow. Beside the
+RMSE, their ratio and the band's coverage per step, the settling times, in seconds after the
+change ends (on ``WINDOW`` (20 s) windows moved by 1 s; None: not within the run):
 
 - ``mixture``: the windowed RMSE stays within ``RATIO`` (1.15) x the steady run's;
 - ``weights``: the mixture's mean weights stay within a total variation of ``WEIGHTS_TV`` (0.2)
@@ -55,6 +57,14 @@ def drive(bag_path, model_paths, settings, bag=None):
         raise UserError(f'{bag_path}: the forecaster made no forecast')
     truth = scoring.roll_on_grid(bag_path, forecaster.dt)
     return forecaster, record, truth, min(truth)
+
+
+def _from(bag, start):
+    """Return ``bag`` with the samples from ``start`` s after its first roll on (a copy)."""
+    begin = bag.channels['roll'][0][0] + start
+    channels = {name: (stamps[stamps >= begin], values[stamps >= begin])
+                for name, (stamps, values) in bag.channels.items()}
+    return bagio.BagSeries(channels=channels, scenario=bag.scenario, path=bag.path)
 
 
 def _span(record, truth, first, dt, p, start, end):
@@ -103,7 +113,8 @@ def score_change(changed_bag, steady_bag, model_paths, settings):
                         f"run's ({ends[0]:.0f} s): simulate it as long")
     end = change['at_s'] + change['duration_s']
     runs = {}
-    for name, path, bag in (('changed', changed_bag, changed), ('steady', steady_bag, steady)):
+    for name, path, bag in (('changed', changed_bag, changed), ('steady', steady_bag, steady),
+                            ('started_at_end', steady_bag, _from(steady, end))):
         runs[name] = drive(path, model_paths, settings, bag)
     fc, record, truth, first = runs['changed']
     p, dt = fc.p, fc.dt
@@ -119,6 +130,7 @@ def score_change(changed_bag, steady_bag, model_paths, settings):
               'band_restarts': fc.band.errors.restarts}
     spans = {}
     for name, (_, rec, tru, fir) in runs.items():
+        fir = runs['steady'][3] if name == 'started_at_end' else fir  # the steady run's clock
         ticks = _span(rec, tru, fir, dt, p, start, last + dt)
         if not ticks:
             raise UserError(f'{name} run: no forecast from {start:g} s on')
@@ -136,6 +148,14 @@ def score_change(changed_bag, steady_bag, model_paths, settings):
             'band_width_deg': None if width is None else float(np.degrees(width)),
             'forecasts': len(ticks)}
     result['ratio'] = result['changed']['rmse_deg'] / result['steady']['rmse_deg']
+    # a node that knew nothing of the sea before the change ended: what the new sea's own
+    # samples since then give the same forecaster (the steady run from the change's end), over
+    # the ticks it forecast (an RLS-only node publishes once a learner has warmed up)
+    _, steady_record, steady_truth, _ = runs['steady']
+    common = spans['started_at_end']
+    steady_rmse = _rmse_deg(np.array([steady_record[k][0] for k in common]),
+                            _actual(steady_truth, common, p))
+    result['started_at_end_ratio'] = result['started_at_end']['rmse_deg'] / steady_rmse
     # the same waves on the span: a turn's steady run at the new heading, or a run of the sea
     # after the change from the start; a steady run of a new Tp draws other components
     result['same_waves'] = bool(reference is not None
@@ -197,7 +217,7 @@ def report(result):
         f"{c['to']['tp']:g} s, from {c['at_s']:g} s for {c['duration_s']:g} s; scored from "
         f"{result['score_from_s']:g} s to the end",
         f"RMSE after the change {changed['rmse_deg']:.3f} deg, the steady run on the same span "
-        f"{steady['rmse_deg']:.3f} deg: ratio {result['ratio']:.2f} (goal <= {RATIO})",
+        f"{steady['rmse_deg']:.3f} deg: ratio {result['ratio']:.3f} (goal <= {RATIO})",
         f'coverage per step after the change {low:.3f}-{high:.3f} (steady '
         f"{min(steady['coverage_per_step']):.3f}-{max(steady['coverage_per_step']):.3f}); "
         f"band width {changed['band_width_deg']:.3f} deg (steady {steady['band_width_deg']:.3f})",
@@ -207,5 +227,8 @@ def report(result):
         + ("the learners' copies not fitted" if result['refit_s'] is None else
            f"the learners' copies fitted {result['refits']}x, last "
            f"{result['refit_s']:.0f} s after the change ends"),
+        'a node started on the new sea when the change ended (the steady run from then): RMSE '
+        f"{result['started_at_end']['rmse_deg']:.3f} deg, {result['started_at_end_ratio']:.3f}x "
+        'the steady run',
         f"roll std on the span: changed {changed['roll_std_deg']:.3f} deg, steady "
         f"{steady['roll_std_deg']:.3f} deg{other}"]

@@ -3,7 +3,8 @@
 
 A short turn (60 s, at 6 deg/s from 20 s) and the steady run of the new heading, the in-situ
 RLS experts alone (no model: fast); the command prints the RMSE from 20 s after the change ends
-beside the steady run's, the coverage and the settling times, and writes them as JSON; a bag
+beside the steady run's and a node's started when the change ended, the coverage and the settling
+times, and writes them as JSON; a bag
 without a change ends with one line.
 """
 
@@ -36,6 +37,12 @@ def test_evaluate_change_scores_the_span_after_the_change_and_the_settling(tmp_p
     assert result['ratio'] == pytest.approx(result['changed']['rmse_deg']
                                             / result['steady']['rmse_deg'])
     assert set(result['settling_s']) == {'mixture', 'weights', 'rls', 'band'}
+    # the same forecaster on the steady run from the change's end on, from the tick it
+    # forecasts (the RLS experts warmed up again) to the end; its ratio on those ticks
+    started = result['started_at_end']
+    assert 0 < started['forecasts'] < result['steady']['forecasts'] and started['rmse_deg'] > 0
+    assert result['started_at_end_ratio'] > 0 and result['started_at_end_ratio'] != 1.0
+    assert 'a node started on the new sea when the change ended' in printed
     assert result['band_restarts'] >= 0 and 'band restarts' in printed
     assert result['experts'] == ['rls', 'rls_long', 'rls_refit', 'rls_long_refit']
     assert result['refits'] >= 0 and "the learners' copies" in printed
