@@ -27,8 +27,9 @@ def drive(forecaster, samples, on_forecast=None):
 
     Held to one BLAS thread (``threadpoolctl``) while it runs, as the node is: the per-tick
     work is a few products on a few hundred numbers, where a second thread only spins and
-    takes a core from the tool's other workers (``evaluate calibration --jobs 2`` on this
-    2-core machine ran 2.2x as long with each worker's two threads); and a threaded product
+    takes a core from the tool's other workers (``evaluate calibration --jobs 2`` from a plain
+    shell on a 2-core machine ran 3.4-4.5x as long with each worker's two threads,
+    docs/adaptive.md); and a threaded product
     may sum in another order than the node's. scipy's BLAS, which the learners load when the
     inputs are chosen, is loaded first, so that the limit holds it too.
     """

@@ -3,9 +3,8 @@
 
 A short turn (60 s, at 6 deg/s from 20 s) and the steady run of the new heading, the in-situ
 RLS experts alone (no model: fast); the command prints the RMSE from 20 s after the change ends
-beside the steady run's and a node's started when the change ended, the coverage and the settling
-times, and writes them as JSON; a bag
-without a change ends with one line.
+beside the steady run's and a node's started when the change ended, the coverage and the
+settling times, and writes them as JSON; a bag without a change ends with one line.
 """
 
 import json

@@ -152,19 +152,20 @@ def test_an_offline_drive_runs_at_one_blas_thread_as_the_node_does(tmp_path):
     def blas_threads():
         return {pool['num_threads'] for pool in threadpool_info() if pool['user_api'] == 'blas'}
 
+    blas.routines()  # scipy's BLAS loaded, so that the process's limits below hold it too
     models = [_model(tmp_path, 'a', 0), _model(tmp_path, 'b', 1)]
     runs = []
     for threads in (1, 2):
         with threadpool_limits(limits=threads, user_api='blas'):
             forecaster = live.LiveForecaster(models, Settings(rls_expert=True, rls_long=True))
-            during, out = set(), []
+            held, during, out = blas_threads(), set(), []  # 2 or what a 1-core machine gives
 
             def keep(fc):
                 during.update(blas_threads())
                 out.append((fc.tick, fc.roll, fc.interval()))
             feed.drive(forecaster, _samples(20.0), keep)
             assert during == {1} and len(out) > 100
-            assert blas_threads() == {threads}  # the process's own limit again
+            assert blas_threads() == held  # the process's own limit again
         runs.append(out)
     assert runs[0] == runs[1]
 
