@@ -40,7 +40,8 @@ def drive(bag_path, model_paths, settings, bag=None):
     """
     Drive a ``LiveForecaster`` over a bag; return (forecaster, record, truth, first tick).
 
-    ``bag`` is the bag at ``bag_path`` already read (``bagio.read_bag``), or None.
+    ``bag`` is the bag at ``bag_path`` already read (``bagio.read_bag``), or its samples from
+    some time on (``_from``), or None; the truths and the first tick are the whole bag's.
     """
     forecaster = live.LiveForecaster(model_paths, settings)
     record = {}
@@ -130,7 +131,6 @@ def score_change(changed_bag, steady_bag, model_paths, settings):
               'band_restarts': fc.band.errors.restarts}
     spans = {}
     for name, (_, rec, tru, fir) in runs.items():
-        fir = runs['steady'][3] if name == 'started_at_end' else fir  # the steady run's clock
         ticks = _span(rec, tru, fir, dt, p, start, last + dt)
         if not ticks:
             raise UserError(f'{name} run: no forecast from {start:g} s on')
