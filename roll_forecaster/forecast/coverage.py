@@ -6,7 +6,8 @@ The band and the probabilities the live forecaster publishes, from one predictiv
 ``roll_forecaster.forecast.predictive.HorizonErrors`` with the roll of every tick the grid
 serves; once ``interval_warmup`` whole-horizon error vectors have matured, the band at
 ``interval_level`` comes from the newest ``error_window`` kept and the exceedance probabilities
-of each of ``roll_limits`` from the newest ``probability_window`` of them. Before that, the band
+of each of ``roll_limits`` from ``probability_window`` of them (those whose forecasts were most
+alike the served one in shape, ``probability_match``, or the newest). Before that, the band
 is the artifact's split-conformal one (``roll_forecaster.forecast.conformal``: the calibrated
 level nearest ``interval_level``, with the calibration's scale), or nothing without a
 calibration; the probabilities wait for the distribution. The errors are kept scaled by the
@@ -36,7 +37,7 @@ class Band:
         self.errors = HorizonErrors(p, s.error_window, s.interval_warmup, s.interval_tracking,
                                     s.interval_level, s.probability_window, s.band_restart_ratio,
                                     s.interval_margin, s.interval_tail_floor,
-                                    s.interval_scale_power)
+                                    s.interval_scale_power, s.probability_match)
         self.limits = tuple(float(limit) for limit in s.roll_limits)
         self.exceedance_out = np.empty((len(self.limits), p + 1))
 
@@ -96,8 +97,9 @@ class Band:
         """Say where the band comes from (for the log and ``/diagnostics``)."""
         s = self.settings
         distribution = (f'the last {min(self.errors.count, s.error_window)} whole-horizon '
-                        f'errors, level={s.interval_level:g}, probabilities from the newest '
+                        f'errors, level={s.interval_level:g}, probabilities from the '
                         f'{min(self.errors.count, s.error_window, s.probability_window)}'
+                        + (' of forecasts most alike' if s.probability_match else ' newest')
                         + (f', tails tracked (gain {s.interval_tracking:g}, aiming at '
                            f'{s.interval_level + s.interval_margin:g})'
                            if s.interval_tracking else '')

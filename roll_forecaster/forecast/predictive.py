@@ -36,11 +36,18 @@ t+1..t+p, with the correlation between the steps' errors kept. From them:
   between them; at a power of 0.5 with Lbar added, s moves as L to the power 0.25 about the
   mean level (a full L, power 1, widened the band: docs/adaptive.md "A band scaled by the
   roll's level"). The tracked tails count the raw misses, so the tracking's bound holds;
-- ``exceedance``: from the newest ``recent`` of the kept vectors (the recent sea: a calm
-  forecast is not spread by the errors of rough moments minutes ago), for each limit L,
-  P(|roll| > L) at each step and P(|roll| <= L at every step of the horizon), each the
-  midpoint (c + 1/2)/(n + 1) of the conformal bounds [c/(n + 1), (c + 1)/(n + 1)] on the count
-  c of the n trajectories with the event;
+- ``exceedance``: from ``recent`` of the kept vectors, for each limit L, P(|roll| > L) at each
+  step and P(|roll| <= L at every step of the horizon), each the midpoint (c + 1/2)/(n + 1) of
+  the conformal bounds [c/(n + 1), (c + 1)/(n + 1)] on the count c of the n trajectories with
+  the event. Which ``recent``: the newest (the recent sea: a calm forecast is not spread by the
+  errors of rough moments minutes ago), or with ``match`` those whose forecasts were most alike
+  the served one in shape (the largest cosine of the two forecasts, each a vector of p steps:
+  the same phase and period of the roll ahead, whatever its size, which the scale carries; an
+  analog ensemble). A roll forecast near a crest and one near a zero crossing err differently
+  over the horizon (the error grows along the forecast's own oscillation), so the newest errors,
+  made at every phase, spread a forecast's trajectories as if any phase were as likely: the
+  probabilities of a quiet horizon sat too near 1/2 (issue 33, docs/adaptive.md "Probabilities
+  from the forecasts alike");
 - a sea that changes (``restart_ratio`` > 1): when the mean squared error of the newest
   ``recent`` vectors is more than ``restart_ratio`` times that of the older kept ones, or less
   than 1/``restart_ratio`` of it, the window starts again from the newest ``recent`` (and the
@@ -70,7 +77,7 @@ class HorizonErrors:
     """The last ``size`` whole-horizon error vectors of a forecaster; their band, probabilities."""
 
     def __init__(self, p, size=500, warmup=100, tracking=0.0, level=0.9, recent=None,
-                 restart_ratio=0.0, margin=0.0, floor=0.0, scale_power=0.0):
+                 restart_ratio=0.0, margin=0.0, floor=0.0, scale_power=0.0, match=False):
         if not 1 <= warmup <= size:
             raise ValueError(f'warmup {warmup} must be in 1..size ({size})')
         self.recent = size if recent is None else int(recent)  # vectors of the probabilities
@@ -97,6 +104,8 @@ class HorizonErrors:
         self.level = float(level)
         self.errors = np.zeros((self.p, self.size))  # a column per vector: rows are steps
         self.energy = np.zeros(self.size)  # each kept vector's mean squared error
+        self.match = bool(match)  # the probabilities from the vectors of forecasts alike
+        self.shapes = np.zeros((self.p, self.size if self.match else 0))  # unit forecasts
         self.scratch = np.empty((self.p, min(self.recent, self.size)))
         self.peaks = np.empty(self.scratch.shape[1])
         ring = self.p + 1  # the forecasts of the last p ticks still wait for truths
@@ -145,6 +154,22 @@ class HorizonErrors:
         m = min(self.count, self.size, self.recent)
         return (self.count - 1 - np.arange(m)) % self.size
 
+    def alike(self, forecast):
+        """
+        Return the columns of the ``recent`` kept vectors whose forecasts were most alike.
+
+        Alike: the largest cosine between their forecast and ``forecast`` [p] (O(n p)); the
+        newest where ``forecast`` has no direction (all zero, or not finite) or ``recent``
+        holds every kept vector.
+        """
+        n = min(self.count, self.size)
+        m = min(n, self.recent)
+        direction = _unit(forecast)
+        if m == n or not direction.any():
+            return self.newest()
+        cosine = direction @ self.shapes[:, :n]
+        return np.argpartition(cosine, n - m)[n - m:]
+
     def observe(self, tick, truth):
         """Take the roll [rad] at ``tick``; the vector of tick - p matures if it is whole."""
         ring = len(self.truths)
@@ -160,8 +185,11 @@ class HorizonErrors:
         slots = ticks % ring
         if (self.truth_tick[slots] == ticks).all():
             error = self.truths[slots] - self.forecasts[slot]
-            self.errors[:, self.count % self.size] = error / self.scales[slot]
-            self.energy[self.count % self.size] = np.dot(error, error) / self.p
+            column = self.count % self.size
+            self.errors[:, column] = error / self.scales[slot]
+            self.energy[column] = np.dot(error, error) / self.p
+            if self.match:
+                self.shapes[:, column] = _unit(self.forecasts[slot])
             self.count += 1
             if self.restart_ratio:
                 self._restart_on_change()
@@ -180,6 +208,8 @@ class HorizonErrors:
             return
         order = newest[::-1]  # oldest first: they fill columns 0..m-1, the next goes to m
         self.errors[:, :m], self.energy[:m] = self.errors[:, order], self.energy[order]
+        if self.match:
+            self.shapes[:, :m] = self.shapes[:, order]
         self.count = m
         self.tails[:] = self.target
         self.restarts += 1
@@ -266,7 +296,7 @@ class HorizonErrors:
         """
         if not self.ready:
             return None
-        columns = self.newest()
+        columns = self.alike(forecast) if self.match else self.newest()
         n = len(columns)
         trajectories, peaks = self.scratch[:, :n], self.peaks[:n]  # |roll|, [p, n] and [n]
         np.take(self.errors, columns, axis=1, out=trajectories)
@@ -283,3 +313,12 @@ class HorizonErrors:
         out += 0.5
         out /= n + 1
         return out
+
+
+def _unit(vector):
+    """Return ``vector`` [p] over its length; zeros where it has none (zero, not finite)."""
+    vector = np.asarray(vector, dtype=np.float64)
+    length = math.sqrt(float(np.dot(vector, vector)))
+    if not (length > 0.0 and math.isfinite(length)):
+        return np.zeros(len(vector))
+    return vector / length

@@ -80,6 +80,9 @@ class Settings:
     # read the recent sea: issue 33, docs/adaptive.md).
     error_window: int = 2000
     probability_window: int = 200
+    # The probabilities' probability_window vectors: those whose forecasts were most alike the
+    # served one in shape (the phase of the roll ahead; True), or the newest (False).
+    probability_match: bool = True
     interval_warmup: int = 100
     # Each tail of the band tracks its miscoverage per step with this gain (0: the window's
     # plain conformal quantiles; forecast.predictive, docs/node.md).

@@ -129,8 +129,12 @@ PARAMETERS = {
     'error_window': (DEFAULTS.error_window, _descriptor(
         'whole-horizon error vectors kept (the newest): the band comes from them')),
     'probability_window': (DEFAULTS.probability_window, _descriptor(
-        'the newest of the kept whole-horizon error vectors that the exceedance '
-        'probabilities come from')),
+        'how many of the kept whole-horizon error vectors the exceedance probabilities come '
+        'from (probability_match)')),
+    'probability_match': (DEFAULTS.probability_match, _descriptor(
+        'the probabilities come from the probability_window kept error vectors whose '
+        'forecasts were most alike the served one in shape (the phase of the roll ahead); '
+        'false: the newest')),
     'interval_tracking': (DEFAULTS.interval_tracking, _descriptor(
         'gain with which each tail of the band tracks its miscoverage per step (adaptive '
         "conformal: the band keeps interval_level where the window's errors drift); 0: the "

@@ -82,7 +82,8 @@ def test_no_model_runs_the_rls_experts_alone_with_the_dt_lookback_and_horizon_gi
     kept = forecaster.band.errors.count
     assert 200 < kept < SETTINGS.error_window
     assert forecaster.interval_source() == (
-        f'the last {kept} whole-horizon errors, level=0.9, probabilities from the newest 200, '
+        f'the last {kept} whole-horizon errors, level=0.9, probabilities from the 200 of '
+        'forecasts most alike, '
         "tails tracked (gain 0.01, aiming at 0.904), scaled by the roll's level to the power 0.5")
 
 

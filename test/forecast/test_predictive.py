@@ -108,6 +108,36 @@ def test_the_probabilities_read_the_newest_recent_vectors_the_band_all_kept():
         HorizonErrors(p=2, size=5, warmup=1, recent=0)
 
 
+def test_with_match_the_probabilities_read_the_vectors_of_forecasts_alike_in_shape():
+    """Errors of a crest and of a zero crossing: each forecast is spread by its own (issue 33)."""
+    p, size, recent = 2, 12, 3
+    crest, crossing = np.array([0.5, 0.4]), np.array([0.1, -0.3])
+    matched = HorizonErrors(p=p, size=size, warmup=1, recent=recent, match=True)
+    newest = HorizonErrors(p=p, size=size, warmup=1, recent=recent)
+    # Alternate: after a crest the roll fell 2 below the forecast, after a crossing it was met.
+    for k in range(10):
+        forecast, error = (crest, -2.0) if k % 2 == 0 else (crossing, 0.0)
+        base = k * (p + 1)
+        for errors in (matched, newest):
+            errors.issue(base, forecast)
+            for j in range(1, p + 1):
+                errors.observe(base + j, forecast[j - 1] + error)
+    limits = [1.0]
+    # A crest twice the size, the same shape: its three alike vectors all fell 2 below.
+    quiet = matched.exceedance(2.0 * crest, limits)[0, -1] * (recent + 1) - 0.5
+    assert quiet == 0  # |1.0 - 2| and |0.8 - 2| exceed 1 in all three: no trajectory quiet
+    assert sorted(matched.alike(2.0 * crest) % 2) == [0, 0, 0]  # columns of the even vectors
+    assert sorted(matched.alike(crossing) % 2) == [1, 1, 1]
+    assert sorted(matched.alike(-crossing) % 2) == [0, 0, 0]  # the sign is a phase: -1 is far
+    # The newest three mix both (two crossings, one crest): one trajectory of three not quiet.
+    mixed = newest.exceedance(2.0 * crest, limits)[0, -1] * (recent + 1) - 0.5
+    assert mixed == 2
+    # A forecast without a direction, or a window no longer than recent: the newest.
+    assert sorted(matched.alike(np.zeros(p))) == sorted(matched.newest())
+    short = HorizonErrors(p=p, size=size, warmup=1, recent=size, match=True)
+    assert short.alike(crest).size == 0 and (short.shapes.shape == (p, size))
+
+
 def test_the_window_starts_again_from_the_recent_errors_when_their_scale_departs():
     """A turn (issue 33): 4x calmer errors restart the band from the newest; a steady sea not."""
     rng = np.random.default_rng(5)
@@ -132,11 +162,11 @@ def test_the_window_starts_again_from_the_recent_errors_when_their_scale_departs
 
 @settings(max_examples=60, deadline=None)
 @given(st.lists(st.tuples(st.integers(-5, 200), st.floats(-1e6, 1e6), st.booleans()),
-                max_size=300), st.sampled_from([0.0, 0.5, 2.0]))
-def test_any_tick_sequence_costs_one_bounded_step_and_stays_finite(events, scale_power):
+                max_size=300), st.sampled_from([0.0, 0.5, 2.0]), st.booleans())
+def test_any_tick_sequence_costs_one_bounded_step_and_stays_finite(events, scale_power, match):
     """Ticks that jump, repeat or go back: each call does O(p) work, counts stay bounded."""
     errors = HorizonErrors(p=4, size=16, warmup=2, recent=5, restart_ratio=2.0, tracking=0.05,
-                           floor=0.1, scale_power=scale_power)
+                           floor=0.1, scale_power=scale_power, match=match)
     for tick, value, issue in events:
         before = errors.count
         errors.observe(tick, value)
@@ -149,8 +179,9 @@ def test_any_tick_sequence_costs_one_bounded_step_and_stays_finite(events, scale
     if errors.ready:
         lower, upper = errors.band(np.zeros(4), 0.9)
         assert (lower <= upper).all()
-        table = errors.exceedance(np.zeros(4), [1.0])
-        assert ((table > 0) & (table < 1)).all()
+        for forecast in (np.zeros(4), np.full(4, value), np.array([1.0, -1.0, 0.5, 1e300])):
+            table = errors.exceedance(forecast, [1.0])
+            assert ((table > 0) & (table < 1)).all() and table.shape == (1, 5)
 
 
 def test_scores_of_the_probabilities_and_the_band():
