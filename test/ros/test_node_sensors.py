@@ -105,7 +105,8 @@ def test_no_model_on_an_imu_only_ship(colcon_install, runs, probe, tmp_path):
     values = {kv.key: kv.value for kv in model[-1].values}
     assert values['arch'] == 'rls' and values['inputs_present'] == 'roll'
     assert re.match(r'the last \d+ whole-horizon errors, level=0.9, probabilities from the '
-                    r'newest 200, tails tracked', values['intervals']), values['intervals']
+                    r'200 of forecasts most alike, tails tracked',
+                    values['intervals']), values['intervals']
 
 
 @pytest.mark.parametrize('value, message', [
