@@ -43,11 +43,10 @@ t+1..t+p, with the correlation between the steps' errors kept. From them:
   errors of rough moments minutes ago), or with ``match`` those whose forecasts were most alike
   the served one in shape (the largest cosine of the two forecasts, each a vector of p steps:
   the same phase and period of the roll ahead, whatever its size, which the scale carries; an
-  analog ensemble). A roll forecast near a crest and one near a zero crossing err differently
-  over the horizon (the error grows along the forecast's own oscillation), so the newest errors,
-  made at every phase, spread a forecast's trajectories as if any phase were as likely: the
-  probabilities of a quiet horizon sat too near 1/2 (issue 33, docs/adaptive.md "Probabilities
-  from the forecasts alike");
+  analog ensemble). The newest errors are those of forecasts made at every phase of the roll;
+  with them the probabilities of a quiet horizon sat too near 1/2 in the middle bins, and the
+  errors of forecasts alike brought those bins closer (issue 33, docs/adaptive.md
+  "Probabilities from the forecasts alike": measured, not derived);
 - a sea that changes (``restart_ratio`` > 1): when the mean squared error of the newest
   ``recent`` vectors is more than ``restart_ratio`` times that of the older kept ones, or less
   than 1/``restart_ratio`` of it, the window starts again from the newest ``recent`` (and the
