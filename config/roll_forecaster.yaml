@@ -23,7 +23,8 @@
     rls_refit_samples: 600          # fitted from its newest 600 samples (60 s), beside it in the mixture
     rls_refit_ticks: 300            # the recent mean square's ticks (30 s)
     error_window: 2000              # whole-horizon error vectors kept: the band's (200 s at dt 0.1 s)
-    probability_window: 200         # the newest of them: the exceedance probabilities' (20 s)
+    probability_window: 200         # of them: the exceedance probabilities'
+    probability_match: true         # those of the forecasts most alike in shape (false: the newest, 20 s)
     interval_warmup: 100            # of them matured before the band and probabilities use them
     interval_tracking: 0.01         # gain of the band's tracked tails per step (0: plain window quantiles)
     interval_margin: 0.004          # the tracked tails aim at interval_level + this
