@@ -104,6 +104,7 @@ def adaptive_setup(args):
         dt=args.dt, lookback=args.lookback, horizon=args.horizon, gap_factor=args.gap_factor,
         max_input_staleness=args.max_gap, error_window=args.error_window,
         probability_window=args.probability_window, band_restart_ratio=args.band_restart_ratio,
+        probability_match=not args.no_probability_match,
         interval_warmup=args.interval_warmup, interval_tracking=args.interval_tracking,
         interval_margin=args.interval_margin, interval_tail_floor=args.interval_tail_floor,
         interval_scale_power=args.interval_scale_power,
@@ -211,7 +212,10 @@ def main(argv=None):
         sub.add_argument('--error-window', type=int, default=Settings.error_window,
                          help='whole-horizon errors of the band')
         sub.add_argument('--probability-window', type=int, default=Settings.probability_window,
-                         help='the newest of them that the exceedance probabilities come from')
+                         help='how many of them the exceedance probabilities come from')
+        sub.add_argument('--no-probability-match', action='store_true',
+                         help="the node's probability_match false: the probabilities from the "
+                         'newest errors, not from those of the forecasts most alike')
         sub.add_argument('--interval-warmup', type=int, default=Settings.interval_warmup,
                          help='matured whole-horizon errors before it serves')
         sub.add_argument('--interval-tracking', type=float, default=Settings.interval_tracking,

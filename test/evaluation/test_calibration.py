@@ -67,6 +67,18 @@ def test_a_variant_is_label_and_settings_by_name_and_a_bad_one_is_one_line():
     assert (settings.error_window, settings.interval_tracking, settings.rls_long) == (
         200, 0.0025, False)
     assert settings.probability_window == Settings().probability_window
+    _, settings = calibration_score.parse_variant('before:probability_match=0', Settings())
+    assert settings.probability_match is False and Settings().probability_match is True
+
+
+def test_the_offline_tools_take_the_nodes_probability_match(monkeypatch):
+    from roll_forecaster import evaluate
+    taken = []
+    monkeypatch.setattr(evaluate, 'calibration_command',
+                        lambda args: taken.append(evaluate.adaptive_setup(args)[1]))
+    evaluate.main(['calibration', 'bag', '--no-experts'])
+    evaluate.main(['calibration', 'bag', '--no-experts', '--no-probability-match'])
+    assert [settings.probability_match for settings in taken] == [True, False]
     for text, message in (('before', 'expected LABEL'), ('x:no_such=1', 'not NAME=VALUE'),
                           ('x:error_window=many', 'takes int values'),
                           ('x:interval_tracking=2', 'must be in')):
