@@ -69,6 +69,11 @@ def test_a_variant_is_label_and_settings_by_name_and_a_bad_one_is_one_line():
     assert settings.probability_window == Settings().probability_window
     _, settings = calibration_score.parse_variant('before:probability_match=0', Settings())
     assert settings.probability_match is False and Settings().probability_match is True
+    for text, message in (('before', 'expected LABEL'), ('x:no_such=1', 'not NAME=VALUE'),
+                          ('x:error_window=many', 'takes int values'),
+                          ('x:interval_tracking=2', 'must be in')):
+        with pytest.raises(UserError, match=message):
+            calibration_score.parse_variant(text, Settings())
 
 
 def test_the_offline_tools_take_the_nodes_probability_match(monkeypatch):
@@ -79,11 +84,6 @@ def test_the_offline_tools_take_the_nodes_probability_match(monkeypatch):
     evaluate.main(['calibration', 'bag', '--no-experts'])
     evaluate.main(['calibration', 'bag', '--no-experts', '--no-probability-match'])
     assert [settings.probability_match for settings in taken] == [True, False]
-    for text, message in (('before', 'expected LABEL'), ('x:no_such=1', 'not NAME=VALUE'),
-                          ('x:error_window=many', 'takes int values'),
-                          ('x:interval_tracking=2', 'must be in')):
-        with pytest.raises(UserError, match=message):
-            calibration_score.parse_variant(text, Settings())
 
 
 def _calibrated_series(rng, runs, length, repeat):
